@@ -1,0 +1,89 @@
+"""The NumPy reference backend: the oracle of the kernel tests and the CPU fallback.
+
+It computes, in float64, exactly the functions the OpenCL kernels compute (Hoffmann, Herbst and
+Hunter, "Occlusions and Active Appearance Models", VISAPP 2007: the texture error of eq. 4 and the
+Lorentzian of eq. 16), with the out-of-image rule of :mod:`aamtrack.backends.base`. It favours
+clarity over speed, but is vectorised over particles (chunked to bound memory).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .base import Backend, ModelTables, SampleResult, ScoreResult, lorentzian, standardise
+
+#: Particles per chunk: bounds the ``(chunk, m, 3, 2)`` float64 temporaries to ~100 MB at m = 20000.
+_CHUNK_ELEMENTS = 4_000_000
+
+
+def bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray):
+    """Sample ``image (rows, cols)`` at (x, y) with the one out-of-image rule.
+
+    Returns ``(values, outside)``: float64 values of ``x``'s shape and a boolean mask of the
+    positions outside ``[0, W-1] x [0, H-1]`` (NaN counts as outside and is sampled at 0).
+    """
+    img = np.asarray(image, dtype=np.float64)
+    h, w = img.shape
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        outside = ~((x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1))
+    xc = np.where(np.isnan(x), 0.0, np.clip(x, 0, w - 1))
+    yc = np.where(np.isnan(y), 0.0, np.clip(y, 0, h - 1))
+    x0 = np.minimum(np.floor(xc), w - 2).astype(np.intp)
+    y0 = np.minimum(np.floor(yc), h - 2).astype(np.intp)
+    fx = xc - x0
+    fy = yc - y0
+    top = img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx
+    bot = img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx
+    return top * (1 - fy) + bot * fy, outside
+
+
+class NumpyBackend(Backend):
+    """Reference backend (float64 internally). See the module docstring."""
+
+    name = "numpy"
+
+    def __init__(self):
+        self.tables: ModelTables | None = None
+
+    def prepare(self, tables: ModelTables) -> None:
+        self.tables = tables
+
+    def upload(self, frame: np.ndarray):
+        return np.asarray(frame, dtype=np.float64)
+
+    def _chunks(self, n: int):
+        m = self.tables.n_pixels
+        step = max(1, _CHUNK_ELEMENTS // (6 * m))
+        for start in range(0, n, step):
+            yield slice(start, min(n, start + step))
+
+    def _sample_chunk(self, frame, shapes):
+        t = self.tables
+        v = shapes[:, t.pixel_vertices, :]  # (N, m, 3, 2)
+        pos = np.einsum("nmkd,mk->nmd", v, t.pixel_weights)
+        values, outside = bilinear(frame, pos[..., 0], pos[..., 1])
+        return values, outside.sum(axis=1).astype(np.int32)
+
+    def sample(self, frame, shapes) -> SampleResult:
+        shapes = np.asarray(shapes, dtype=np.float64)
+        n = shapes.shape[0]
+        tex = np.empty((n, self.tables.n_pixels))
+        nout = np.empty(n, dtype=np.int32)
+        for sl in self._chunks(n):
+            tex[sl], nout[sl] = self._sample_chunk(frame, shapes[sl])
+        return SampleResult(tex, nout)
+
+    def score(self, frame, shapes, c, sigma_s) -> ScoreResult:
+        t = self.tables
+        shapes = np.asarray(shapes, dtype=np.float64)
+        c = np.asarray(c, dtype=np.float64).reshape(shapes.shape[0], t.n_modes)
+        n = shapes.shape[0]
+        E = np.empty(n)
+        nout = np.empty(n, dtype=np.int32)
+        for sl in self._chunks(n):
+            values, nout[sl] = self._sample_chunk(frame, shapes[sl])
+            g_model = t.mean_texture[None, :] + c[sl] @ t.texture_basis.T
+            E[sl] = np.sum((g_model - standardise(values)) ** 2, axis=1)
+        return ScoreResult(E, lorentzian(E, sigma_s), nout)

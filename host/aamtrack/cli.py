@@ -1,0 +1,259 @@
+"""The ``aamtrack`` command line.
+
+Exit status: 0 on success, 2 on bad input (a one-line message naming the file and the problem),
+1 on an internal failure, 130 when interrupted (the rows so far are kept, marked incomplete).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .errors import AamtrackError, InputError
+
+log = logging.getLogger("aamtrack")
+
+EXAMPLES_TRAIN = """examples:
+  aamtrack train frames/f000.png frames/f040.png frames/f080.png -o model.npz
+  aamtrack train img/*.png -o face.npz --contour 0-16:open
+each IMAGE's landmarks are in a file beside it with the same stem and suffix .pts (or .asf)."""
+
+EXAMPLES_TRACK = """examples:
+  aamtrack track video.avi -m model.npz --init init.pts --tracker aam -o track.csv
+  aamtrack track frames/ -m model.npz --init init.pts --tracker aam -o track.csv --backend numpy
+TRACK.csv: header frame,occluded,x0,y0,...; one row per frame from 0; 0-based pixel coordinates,
+empty on frames without an estimate."""
+
+EXAMPLES_FIT = """examples:
+  aamtrack fit image.png -m model.npz --init start.pts -o fitted.pts"""
+
+EXAMPLES_DEMO = """examples:
+  aamtrack demo                      # writes ./aamtrack-demo
+  aamtrack demo --out /tmp/demo --quick"""
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("-q", "--quiet", action="store_true", help="no progress bar, only errors")
+    g.add_argument("-v", "--verbose", action="store_true", help="per-frame details on standard error")
+
+
+def _add_backend(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", choices=("auto", "opencl", "numpy"), default="auto",
+                   help="compute backend: opencl (the kernels), numpy (the float64 reference) or auto "
+                        "(opencl when an OpenCL device is found, else numpy); default auto")
+    p.add_argument("--device", default=None,
+                   help="OpenCL device in PYOPENCL_CTX syntax, e.g. '0' or '0:1' (platform:device); "
+                        "default: $PYOPENCL_CTX, else the first device")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="aamtrack", description="Occlusion-robust Active Appearance Model tracking "
+                                     "(Hoffmann, Herbst and Hunter, VISAPP 2007).")
+    parser.add_argument("--version", action="version", version=f"aamtrack {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("train", help="train an AAM from annotated images", epilog=EXAMPLES_TRAIN,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("images", nargs="+", metavar="IMAGE")
+    p.add_argument("-o", "--output", required=True, metavar="MODEL.npz")
+    p.add_argument("--contour", default=None, metavar="SPEC",
+                   help="the outline points and whether the outline is closed, e.g. 0-13:closed or 0-16:open; default all points, closed")
+    p.add_argument("--variance", type=float, default=0.98, help="fraction of variance kept by each PCA (default 0.98)")
+    p.add_argument("--modes", type=int, default=None, help="number of combined modes instead of --variance")
+    p.add_argument("--texture-scale", type=float, default=None,
+                   help="texture resolution relative to the training images (default: 1, capped at --max-texture-pixels)")
+    p.add_argument("--max-texture-pixels", type=int, default=5000, help="cap of the default texture scale (default 5000)")
+    p.add_argument("--perturbations", type=int, default=1500, help="regression samples for the update matrices (default 1500)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the perturbation draws (default 0)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output")
+    _add_common(p)
+
+    p = sub.add_parser("track", help="track an object through a video", epilog=EXAMPLES_TRACK,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("video", metavar="VIDEO", help="a video file OpenCV can read, or a directory of frames (sorted by name)")
+    p.add_argument("-m", "--model", required=True, metavar="MODEL.npz")
+    p.add_argument("--init", required=True, metavar="INIT.pts", help="the object's landmarks on the first frame (.pts)")
+    p.add_argument("--tracker", default="aam", help="aam (deterministic AAM tracker); default aam")
+    p.add_argument("-o", "--output", required=True, metavar="TRACK.csv")
+    p.add_argument("--max-iter", type=int, default=30, help="AAM search iterations per frame (default 30)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (particle trackers); default 0")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output")
+    _add_backend(p)
+    _add_common(p)
+
+    p = sub.add_parser("fit", help="one AAM search on one image", epilog=EXAMPLES_FIT,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("image", metavar="IMAGE")
+    p.add_argument("-m", "--model", required=True, metavar="MODEL.npz")
+    p.add_argument("--init", required=True, metavar="INIT.pts")
+    p.add_argument("-o", "--output", required=True, metavar="OUT.pts")
+    p.add_argument("--max-iter", type=int, default=30)
+    p.add_argument("--force", action="store_true", help="overwrite an existing output")
+    _add_backend(p)
+    _add_common(p)
+
+    p = sub.add_parser("demo", help="the paper's experiment on the built-in synthetic sequence", epilog=EXAMPLES_DEMO,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="aamtrack-demo", metavar="DIR", help="output folder (default ./aamtrack-demo)")
+    p.add_argument("--quick", action="store_true", help="fewer particles and iterations (for tests)")
+    p.add_argument("--seed", type=int, default=0)
+    _add_backend(p)
+    _add_common(p)
+    return parser
+
+
+def _setup_logging(args) -> None:
+    level = logging.DEBUG if getattr(args, "verbose", False) else logging.ERROR if getattr(args, "quiet", False) else logging.WARNING
+    logging.basicConfig(level=level, format="aamtrack: %(message)s", stream=sys.stderr)
+
+
+def _show_progress(args) -> bool | None:
+    return False if getattr(args, "quiet", False) else None
+
+
+def cmd_train(args) -> int:
+    from .landmarks import find_landmarks_for, read_landmarks
+    from .modelfile import save_model
+    from .output import check_writable
+    from .progress import Progress
+    from .training import TrainingOptions, train
+    from .video import read_image
+
+    check_writable(args.output, force=args.force)
+    images, lms, names = [], [], []
+    for path in args.images:
+        img = read_image(path)
+        lm_path = find_landmarks_for(path)
+        lms.append(read_landmarks(lm_path, (img.shape[1], img.shape[0])))
+        images.append(img)
+        names.append(str(path))
+    opt = TrainingOptions(variance=args.variance, n_modes=args.modes, texture_scale=args.texture_scale,
+                          max_texture_pixels=args.max_texture_pixels, n_perturbations=args.perturbations, seed=args.seed)
+    bar = Progress("training", len(images), enabled=_show_progress(args))
+    model = train(images, lms, opt, contour=args.contour, names=names, progress=lambda d, t: bar.update(d, t))
+    bar.close()
+    save_model(model, args.output, force=args.force)
+    if not args.quiet:
+        print(f"{args.output}: {model.n_points} points, {model.n_pixels} texture pixels, {model.n_modes} modes, "
+              f"trained on {len(images)} images")
+    return 0
+
+
+def _backend(args):
+    from .backends import get_backend
+
+    return get_backend(args.backend, device=args.device)
+
+
+def _read_init(path, n_points):
+    from .checks import as_points
+    from .landmarks import read_landmarks
+
+    pts = read_landmarks(path)
+    if len(pts) != n_points:
+        raise InputError(f"{path}: {len(pts)} points, but the model has {n_points}")
+    return as_points(pts, str(path), n_points)
+
+
+def cmd_track(args) -> int:
+    from .modelfile import load_model
+    from .output import TrackWriter, check_writable
+    from .progress import Progress
+    from .trackers import make_tracker
+    from .video import FrameSource
+
+    check_writable(args.output, force=args.force)
+    model = load_model(args.model)
+    init = _read_init(args.init, model.n_points)
+    source = FrameSource.open(args.video)
+    options = {"max_iter": args.max_iter}
+    tracker = make_tracker(args.tracker, model, _backend(args), **options)
+    writer = TrackWriter(args.output, model.n_points, force=args.force)
+    bar = Progress("tracking", source.reported_count, enabled=_show_progress(args))
+    try:
+        for res in tracker.track(iter(source), init):
+            writer.write(res.index, res.occluded, res.shape)
+            bar.update(res.index + 1)
+            log.debug("frame %d: occluded=%d E=%s %s", res.index, res.occluded, res.error, res.info)
+    except BaseException as e:
+        bar.close()
+        kept = writer.abandon()
+        if isinstance(e, KeyboardInterrupt):
+            print(f"aamtrack: interrupted after {writer.rows} frames; the rows so far are in {kept}", file=sys.stderr)
+            return 130
+        if isinstance(e, AamtrackError):
+            raise InputError(f"{e} (stopped after {writer.rows} frames; the rows so far are in {kept})") from None
+        raise
+    bar.close()
+    writer.commit()
+    if source.stopped_early:
+        print(f"aamtrack: {args.video}: reading stopped after {source.n_read} of {source.reported_count} frames "
+              f"(corrupt or truncated file); {args.output} has {writer.rows} rows", file=sys.stderr)
+    elif not args.quiet:
+        print(f"{args.output}: {writer.rows} frames tracked with {args.tracker}")
+    return 0
+
+
+def cmd_fit(args) -> int:
+    from .fitting import Fitter
+    from .landmarks import write_pts
+    from .modelfile import load_model
+    from .output import check_writable
+    from .video import read_image
+
+    check_writable(args.output, force=args.force)
+    model = load_model(args.model)
+    init = _read_init(args.init, model.n_points)
+    frame = read_image(args.image)
+    fitter = Fitter(model, _backend(args), max_iter=args.max_iter)
+    res = fitter.fit_from_shape(fitter.backend.upload(frame), init)
+    write_pts(args.output, res.shape)
+    print(f"{args.output}: error {res.error:.4g} after {res.iterations} iterations"
+          f"{'' if res.converged else ' (not converged)'}; {res.n_outside} samples off the image")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .demo import run_demo
+
+    run_demo(args.out, quick=args.quick, seed=args.seed, backend=args.backend, device=args.device,
+             quiet=args.quiet, show_progress=_show_progress(args))
+    return 0
+
+
+COMMANDS = {"train": cmd_train, "track": cmd_track, "fit": cmd_fit, "demo": cmd_demo}
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    _setup_logging(args)
+    try:
+        return COMMANDS[args.command](args)
+    except InputError as e:
+        print(f"aamtrack: error: {e}", file=sys.stderr)
+        return 2
+    except AamtrackError as e:
+        print(f"aamtrack: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("aamtrack: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # an internal failure: one line, the traceback only with --verbose
+        if getattr(args, "verbose", False):
+            raise
+        print(f"aamtrack: internal error: {type(e).__name__}: {e} (rerun with --verbose for the traceback)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,143 @@
+"""The reference frame: a triangulation of the mean shape and the texture-pixel table.
+
+Every texture pixel ``j`` (an integer (x, y) position of the reference frame inside the mesh) has
+a fixed triangle ``t_j`` and fixed barycentric coordinates ``w_j``, so that for any shape its
+image position is ``sum_k w_jk * shape[triangles[t_j, k]]`` (the piecewise-affine warp).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .errors import InputError
+
+
+def delaunay(points: np.ndarray) -> np.ndarray:
+    """Delaunay triangles ``(T, 3) int32`` (vertex indices, counter-clockwise) of ``(n, 2)`` points."""
+    points = np.asarray(points, dtype=np.float64)
+    lo = points.min(axis=0) - 10.0
+    hi = points.max(axis=0) + 10.0
+    subdiv = cv2.Subdiv2D((float(lo[0]), float(lo[1]), float(hi[0] - lo[0]), float(hi[1] - lo[1])))
+    for x, y in points:
+        subdiv.insert((float(x), float(y)))
+    tris = []
+    for t in subdiv.getTriangleList().reshape(-1, 3, 2):
+        idx = []
+        for v in t:
+            d = np.sum((points - v) ** 2, axis=1)
+            k = int(np.argmin(d))
+            if d[k] > 1e-6:
+                break
+            idx.append(k)
+        if len(idx) == 3 and len(set(idx)) == 3:
+            tris.append(idx)
+    tris = np.array(sorted({tuple(sorted(t)) for t in tris}), dtype=np.int32).reshape(-1, 3)
+    # Orient counter-clockwise in (x, y) so that signed areas are positive.
+    p = points[tris]
+    area = (p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1])
+    flip = area < 0
+    tris[flip] = tris[flip][:, [0, 2, 1]]
+    return tris
+
+
+def triangle_areas(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Signed areas ``(T,)`` of ``triangles`` over ``(n, 2)`` points (positive when counter-clockwise)."""
+    p = np.asarray(points, dtype=np.float64)[triangles]
+    return 0.5 * ((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1]))
+
+
+def drop_outside(points: np.ndarray, triangles: np.ndarray, outline: np.ndarray) -> np.ndarray:
+    """Keep the triangles whose centroid lies inside the closed polygon through ``outline`` indices."""
+    poly = np.asarray(points, dtype=np.float32)[outline].reshape(-1, 1, 2)
+    cent = np.asarray(points, dtype=np.float64)[triangles].mean(axis=1)
+    keep = [cv2.pointPolygonTest(poly, (float(x), float(y)), False) >= 0 for x, y in cent]
+    return triangles[np.array(keep, dtype=bool)]
+
+
+@dataclass(frozen=True)
+class TextureTable:
+    """Which reference-frame pixels form the texture and how each follows the mesh.
+
+    Attributes
+    ----------
+    triangles : ``(T, 3) int32``
+        Vertex indices of each triangle.
+    pixel_triangle : ``(m,) int32``
+        Triangle of each texture pixel.
+    pixel_vertices : ``(m, 3) int32``
+        The three vertex indices of each pixel's triangle (``triangles[pixel_triangle]``).
+    pixel_weights : ``(m, 3) float64``
+        Barycentric coordinates of each pixel in its triangle (they sum to 1).
+    pixel_xy : ``(m, 2) int32``
+        The pixel's (x, y) position in the texture image (0-based, column then row).
+    image_size : ``(width, height)``
+        Size of the texture image that ``pixel_xy`` indexes.
+    """
+
+    triangles: np.ndarray
+    pixel_triangle: np.ndarray
+    pixel_vertices: np.ndarray
+    pixel_weights: np.ndarray
+    pixel_xy: np.ndarray
+    image_size: tuple[int, int]
+
+    @property
+    def n_pixels(self) -> int:
+        return int(self.pixel_triangle.shape[0])
+
+    def positions(self, shapes: np.ndarray) -> np.ndarray:
+        """Warp every texture pixel through ``(N, n, 2)`` shapes: ``(N, m, 2)`` (x, y) float64."""
+        shapes = np.asarray(shapes, dtype=np.float64)
+        v = shapes[:, self.pixel_vertices, :]  # (N, m, 3, 2)
+        return np.einsum("nmkd,mk->nmd", v, self.pixel_weights)
+
+    def to_image(self, texture: np.ndarray, fill: float = 0.0) -> np.ndarray:
+        """Paint a texture vector ``(m,)`` into its ``(height, width)`` texture image."""
+        w, h = self.image_size
+        img = np.full((h, w), fill, dtype=np.float64)
+        img[self.pixel_xy[:, 1], self.pixel_xy[:, 0]] = texture
+        return img
+
+
+def build_texture_table(ref_points: np.ndarray, triangles: np.ndarray) -> TextureTable:
+    """Rasterise the reference shape ``(n, 2)`` (pixels) over ``triangles``.
+
+    A pixel centre on an edge shared by two triangles goes to the first of them; barycentric
+    coordinates are computed in float64.
+    """
+    ref = np.asarray(ref_points, dtype=np.float64)
+    areas = triangle_areas(ref, triangles)
+    if np.any(np.abs(areas) < 1e-9):
+        bad = np.flatnonzero(np.abs(areas) < 1e-9).tolist()
+        raise InputError(f"the mean shape has degenerate (zero-area) triangle(s) {bad}: check for duplicate or collinear landmarks")
+    lo = np.floor(ref.min(axis=0)).astype(int)
+    hi = np.ceil(ref.max(axis=0)).astype(int)
+    xs, ys = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1))
+    grid = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64)
+    owner = np.full(len(grid), -1, dtype=np.int64)
+    weights = np.zeros((len(grid), 3))
+    eps = 1e-9
+    for t, (i, j, k) in enumerate(triangles):
+        a, b, c = ref[i], ref[j], ref[k]
+        m = np.array([[b[0] - a[0], c[0] - a[0]], [b[1] - a[1], c[1] - a[1]]])
+        uv = np.linalg.solve(m, (grid - a).T).T
+        w = np.stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
+        inside = np.all(w >= -eps, axis=1) & (owner < 0)
+        owner[inside] = t
+        weights[inside] = w[inside]
+    sel = owner >= 0
+    if not np.any(sel):
+        raise InputError("the reference frame contains no texture pixel: the texture scale is too small")
+    pix = (grid[sel] - lo).astype(np.int32)
+    tri_of = owner[sel].astype(np.int32)
+    return TextureTable(
+        triangles=np.ascontiguousarray(triangles, dtype=np.int32),
+        pixel_triangle=tri_of,
+        pixel_vertices=np.ascontiguousarray(triangles[tri_of], dtype=np.int32),
+        pixel_weights=np.clip(weights[sel], 0.0, 1.0) / np.clip(weights[sel], 0.0, 1.0).sum(axis=1, keepdims=True),
+        pixel_xy=pix,
+        image_size=(int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1)),
+    )

@@ -1,0 +1,147 @@
+"""Model files: ``np.savez`` arrays plus a JSON header, read with ``allow_pickle=False``.
+
+The header (array ``header``, a JSON string) holds ``format_version``, the package version, the
+training options, the number of points, the contour spec, the shape weight and training stats.
+A file of another format version, a truncated file, missing arrays, wrong shapes or a pickled
+object each give a :class:`~aamtrack.errors.ModelFormatError` naming what is wrong; nothing in
+the file is ever executed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ModelFormatError
+from .mesh import TextureTable
+from .model import AppearanceModel, ContourSpec
+from .output import check_writable, temporary_path
+
+FORMAT_VERSION = 1
+
+_ARRAYS = ("mean_shape", "shape_modes", "shape_variances", "triangles", "pixel_triangle", "pixel_vertices",
+           "pixel_weights", "pixel_xy", "mean_texture", "texture_modes", "texture_variances", "combined_modes",
+           "combined_variances", "update_pose", "update_appearance")
+
+
+def save_model(model: AppearanceModel, path, force: bool = True) -> None:
+    """Write ``model`` to ``path`` (``.npz``) through a temporary file and a rename."""
+    from . import __version__
+
+    p = check_writable(path, force=force)
+    t = model.table
+    header = {
+        "format_version": FORMAT_VERSION,
+        "package": "aamtrack",
+        "package_version": __version__,
+        "n_points": model.n_points,
+        "n_pixels": model.n_pixels,
+        "n_modes": model.n_modes,
+        "contour": str(model.contour),
+        "shape_weight": model.shape_weight,
+        "texture_image_size": list(t.image_size),
+        "options": model.options,
+        "stats": model.stats,
+    }
+    arrays = dict(
+        mean_shape=model.mean_shape, shape_modes=model.shape_modes, shape_variances=model.shape_variances,
+        triangles=t.triangles, pixel_triangle=t.pixel_triangle, pixel_vertices=t.pixel_vertices,
+        pixel_weights=t.pixel_weights, pixel_xy=t.pixel_xy, mean_texture=model.mean_texture,
+        texture_modes=model.texture_modes, texture_variances=model.texture_variances,
+        combined_modes=model.combined_modes, combined_variances=model.combined_variances,
+        update_pose=model.update_pose, update_appearance=model.update_appearance,
+    )
+    tmp = temporary_path(p.with_suffix(".npz"))
+    try:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, header=np.array(json.dumps(header)), **arrays)
+        os.replace(tmp, p)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def load_model(path) -> AppearanceModel:
+    """Load a model file written by :func:`save_model`."""
+    p = Path(path)
+    if not p.exists():
+        raise ModelFormatError(f"{p}: no such model file")
+    if p.is_dir():
+        raise ModelFormatError(f"{p}: is a directory, not a model file")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            names = set(z.files)
+            if "header" not in names:
+                raise ModelFormatError(f"{p}: not an aamtrack model (no header array)")
+            try:
+                header = json.loads(str(z["header"][()]))
+            except (ValueError, TypeError) as e:
+                raise ModelFormatError(f"{p}: the header is not valid JSON ({e})") from None
+            if not isinstance(header, dict) or header.get("package") != "aamtrack":
+                raise ModelFormatError(f"{p}: not an aamtrack model file")
+            version = header.get("format_version")
+            if version != FORMAT_VERSION:
+                raise ModelFormatError(f"{p}: model format version {version!r}, this aamtrack reads version {FORMAT_VERSION}; retrain the model")
+            missing = [a for a in _ARRAYS if a not in names]
+            if missing:
+                raise ModelFormatError(f"{p}: missing array(s) {', '.join(missing)}")
+            arr = {a: z[a] for a in _ARRAYS}
+    except ModelFormatError:
+        raise
+    except ValueError as e:
+        if "pickle" in str(e).lower():
+            raise ModelFormatError(f"{p}: contains a pickled object; refused (model files hold plain arrays only)") from None
+        raise ModelFormatError(f"{p}: unreadable model file ({e})") from None
+    except (zipfile.BadZipFile, EOFError, OSError, KeyError) as e:
+        raise ModelFormatError(f"{p}: truncated or not a model file ({type(e).__name__}: {e})") from None
+    for a, v in arr.items():
+        if v.dtype == object or not (np.issubdtype(v.dtype, np.number)):
+            raise ModelFormatError(f"{p}: array {a} has dtype {v.dtype}, expected numbers")
+        if np.issubdtype(v.dtype, np.floating) and not np.all(np.isfinite(v)):
+            raise ModelFormatError(f"{p}: array {a} has non-finite values")
+    try:
+        n = int(header["n_points"])
+        ms = arr["mean_shape"]
+        m = arr["mean_texture"].shape[0] if arr["mean_texture"].ndim == 1 else -1
+        ks = arr["shape_modes"].shape[1] if arr["shape_modes"].ndim == 2 else -1
+        kg = arr["texture_modes"].shape[1] if arr["texture_modes"].ndim == 2 else -1
+        k = arr["combined_modes"].shape[1] if arr["combined_modes"].ndim == 2 else -1
+        T = arr["triangles"].shape[0]
+        expect = {
+            "mean_shape": (n, 2), "shape_modes": (2 * n, ks), "shape_variances": (ks,), "triangles": (T, 3),
+            "pixel_triangle": (m,), "pixel_vertices": (m, 3), "pixel_weights": (m, 3), "pixel_xy": (m, 2),
+            "mean_texture": (m,), "texture_modes": (m, kg), "texture_variances": (kg,), "combined_modes": (ks + kg, k),
+            "combined_variances": (k,), "update_pose": (4, m), "update_appearance": (k, m),
+        }
+        for a, shp in expect.items():
+            if arr[a].shape != shp or min(shp) < 1:
+                raise ModelFormatError(f"{p}: array {a} has shape {arr[a].shape}, expected {shp}")
+        for a in ("triangles", "pixel_vertices"):
+            if arr[a].min() < 0 or arr[a].max() >= n:
+                raise ModelFormatError(f"{p}: array {a} indexes points outside 0..{n - 1}")
+        if arr["pixel_triangle"].min() < 0 or arr["pixel_triangle"].max() >= T:
+            raise ModelFormatError(f"{p}: array pixel_triangle indexes triangles outside 0..{T - 1}")
+        contour = ContourSpec.parse(header.get("contour"), n)
+        size = tuple(int(v) for v in header["texture_image_size"])
+        table = TextureTable(
+            triangles=arr["triangles"].astype(np.int32), pixel_triangle=arr["pixel_triangle"].astype(np.int32),
+            pixel_vertices=arr["pixel_vertices"].astype(np.int32), pixel_weights=arr["pixel_weights"].astype(np.float64),
+            pixel_xy=arr["pixel_xy"].astype(np.int32), image_size=size,
+        )
+        return AppearanceModel(
+            mean_shape=ms.astype(np.float64), shape_modes=arr["shape_modes"].astype(np.float64),
+            shape_variances=arr["shape_variances"].astype(np.float64), table=table,
+            mean_texture=arr["mean_texture"].astype(np.float64), texture_modes=arr["texture_modes"].astype(np.float64),
+            texture_variances=arr["texture_variances"].astype(np.float64), shape_weight=float(header["shape_weight"]),
+            combined_modes=arr["combined_modes"].astype(np.float64), combined_variances=arr["combined_variances"].astype(np.float64),
+            update_pose=arr["update_pose"].astype(np.float64), update_appearance=arr["update_appearance"].astype(np.float64),
+            contour=contour, stats=dict(header.get("stats", {})), options=dict(header.get("options", {})),
+        )
+    except ModelFormatError:
+        raise
+    except (KeyError, TypeError, ValueError, IndexError) as e:
+        raise ModelFormatError(f"{p}: inconsistent model file ({type(e).__name__}: {e})") from None

@@ -1,0 +1,41 @@
+"""The deterministic AAM tracker (Stegmann 2001): the AAM search on each frame, started from the
+previous frame's result. No occlusion detection: it is the baseline that fails under occlusion
+(Hoffmann et al. 2007, Fig. 1)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..backends import Backend
+from ..fitting import Fitter
+from ..model import AppearanceModel
+from .base import FrameResult, Tracker
+
+
+class AAMTracker(Tracker):
+    """Deterministic AAM tracker. ``max_iter``: search iterations per frame."""
+
+    name = "aam"
+
+    def __init__(self, model: AppearanceModel, backend: Backend | None = None, max_iter: int = 30):
+        self.model = model
+        self.fitter = Fitter(model, backend, max_iter=max_iter)
+        self.backend = self.fitter.backend
+        self.index = -1
+        self.pose = None
+        self.appearance = None
+
+    def _result(self, fit) -> FrameResult:
+        self.pose, self.appearance = fit.pose, fit.appearance
+        return FrameResult(self.index, fit.shape, False, fit.error, fit.pose, fit.appearance,
+                           {"iterations": fit.iterations, "n_outside": fit.n_outside})
+
+    def start(self, frame, init_shape) -> FrameResult:
+        self.index = 0
+        fh = self.backend.upload(frame)
+        return self._result(self.fitter.fit_from_shape(fh, init_shape))
+
+    def step(self, frame) -> FrameResult:
+        self.index += 1
+        fh = self.backend.upload(frame)
+        return self._result(self.fitter.fit(fh, self.pose, self.appearance))

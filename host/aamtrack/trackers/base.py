@@ -1,0 +1,56 @@
+"""What every tracker returns per frame, and the interface they share."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Iterable, Iterator
+
+import numpy as np
+
+
+@dataclass
+class FrameResult:
+    """One frame's output.
+
+    index : 0-based frame number.
+    shape : ``(n, 2)`` (x, y) image pixels, or ``None`` when the tracker gives no estimate.
+    occluded : whether the tracker declared occlusion on this frame.
+    error : ``E`` (eq. 4) of the estimate, when there is one.
+    pose, appearance : the AAM state of the estimate, when there is one.
+    info : tracker-specific per-frame details (particle statistics, iterations, ...).
+    """
+
+    index: int
+    shape: np.ndarray | None
+    occluded: bool = False
+    error: float | None = None
+    pose: np.ndarray | None = None
+    appearance: np.ndarray | None = None
+    info: dict = field(default_factory=dict)
+
+
+class Tracker(ABC):
+    """A tracker consumes grey ``(rows, cols) float32`` frames and yields one result per frame."""
+
+    name = "abstract"
+
+    @abstractmethod
+    def start(self, frame: np.ndarray, init_shape: np.ndarray) -> FrameResult:
+        """Initialise on the first frame from a starting shape ``(n, 2)``; returns frame 0's result."""
+
+    @abstractmethod
+    def step(self, frame: np.ndarray) -> FrameResult:
+        """Process the next frame."""
+
+    def track(self, frames: Iterable, init_shape: np.ndarray) -> Iterator[FrameResult]:
+        """Track over ``frames`` (arrays, or ``(index, array)`` pairs) from ``init_shape`` on the first."""
+        first = True
+        for item in frames:
+            frame = item[1] if isinstance(item, tuple) else item
+            if first:
+                res = self.start(frame, init_shape)
+                first = False
+            else:
+                res = self.step(frame)
+            yield res

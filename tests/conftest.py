@@ -1,0 +1,33 @@
+import numpy as np
+import pytest
+
+from aamtrack import synthetic
+from aamtrack.training import train
+
+
+@pytest.fixture(scope="session")
+def sequence():
+    return synthetic.make_sequence(seed=0)
+
+
+@pytest.fixture(scope="session")
+def model(sequence):
+    idx = sequence.training_frames
+    return train([sequence.frames[i] for i in idx], [sequence.landmarks[i] for i in idx], contour=sequence.contour)
+
+
+@pytest.fixture(scope="session")
+def sequence_files(sequence, tmp_path_factory):
+    return sequence.write(tmp_path_factory.mktemp("sequence"))
+
+
+def similarity_jitter(points, rng, translation=0.1, scale=0.1, rotation_deg=10.0):
+    """Displace a shape by a random similarity: up to `translation` of its size, `scale`, `rotation_deg`."""
+    from aamtrack.shapes import shape_size
+
+    size = shape_size(points)
+    c = points.mean(axis=0)
+    a = np.deg2rad(rng.uniform(-rotation_deg, rotation_deg))
+    s = 1 + rng.uniform(-scale, scale)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    return (points - c) @ rot.T * s + c + rng.uniform(-translation, translation, 2) * size

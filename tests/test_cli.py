@@ -1,0 +1,87 @@
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from aamtrack.cli import main
+from aamtrack.landmarks import read_pts, write_pts
+from aamtrack.output import read_track
+from aamtrack.shapes import normalised_error
+
+
+@pytest.fixture(scope="module")
+def trained(sequence_files, tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "model.npz"
+    assert main(["train", *sequence_files["images"], "-o", str(out), "--contour", "0-13:closed", "-q"]) == 0
+    return out
+
+
+def test_track_end_to_end(trained, sequence_files, sequence, tmp_path):
+    out = tmp_path / "track.csv"
+    rc = main(["track", sequence_files["video"], "-m", str(trained), "--init", sequence_files["init"],
+               "--tracker", "aam", "-o", str(out), "--backend", "numpy", "-q"])
+    assert rc == 0
+    header = out.read_text().splitlines()[0]
+    assert header == "frame,occluded," + ",".join(f"x{i},y{i}" for i in range(14))
+    frames, occ, shapes = read_track(out)
+    np.testing.assert_array_equal(frames, np.arange(sequence.n_frames))
+    assert not occ.any()
+    err = normalised_error(shapes, sequence.landmarks)
+    assert np.all(err[:50] < 0.05)
+    assert not list(tmp_path.glob(".*part*"))
+
+
+def test_track_from_a_frame_directory(trained, sequence, sequence_files, tmp_path):
+    import cv2
+    d = tmp_path / "frames"
+    d.mkdir()
+    for i in range(8):
+        cv2.imwrite(str(d / f"frame{i}.png"), sequence.frames[i])
+    (d / "notes.txt").write_text("not an image")
+    out = tmp_path / "t.csv"
+    assert main(["track", str(d), "-m", str(trained), "--init", sequence_files["init"], "-o", str(out), "--backend", "numpy", "-q"]) == 0
+    frames, _, shapes = read_track(out)
+    assert len(frames) == 8 and np.all(normalised_error(shapes, sequence.landmarks[:8]) < 0.05)
+
+
+def test_fit_end_to_end(trained, sequence, tmp_path, capsys):
+    import cv2
+    img = tmp_path / "f.png"
+    cv2.imwrite(str(img), sequence.frames[33])
+    start = tmp_path / "start.pts"
+    write_pts(start, sequence.landmarks[33] + [6.0, -4.0])
+    out = tmp_path / "fit.pts"
+    assert main(["fit", str(img), "-m", str(trained), "--init", str(start), "-o", str(out), "--backend", "numpy"]) == 0
+    assert "error" in capsys.readouterr().out
+    assert normalised_error(read_pts(out), sequence.landmarks[33]) < 0.05
+
+
+def test_bad_inputs_exit_2_with_one_line(trained, sequence_files, tmp_path):
+    bad_pts = tmp_path / "short.pts"
+    write_pts(bad_pts, np.zeros((5, 2)) + 10)
+    cases = [
+        ["track", str(tmp_path / "missing.avi"), "-m", str(trained), "--init", sequence_files["init"], "-o", str(tmp_path / "a.csv")],
+        ["track", sequence_files["video"], "-m", str(tmp_path / "missing.npz"), "--init", sequence_files["init"], "-o", str(tmp_path / "b.csv")],
+        ["track", sequence_files["video"], "-m", str(trained), "--init", str(bad_pts), "-o", str(tmp_path / "c.csv")],
+        ["fit", sequence_files["images"][0], "-m", str(trained), "--init", str(bad_pts), "-o", str(tmp_path / "e.pts")],
+        ["train", sequence_files["images"][0], sequence_files["images"][1], "-o", str(tmp_path / "m.npz")],
+    ]
+    (tmp_path / "notvideo.avi").write_bytes(b"this is not a video")
+    cases.append(["track", str(tmp_path / "notvideo.avi"), "-m", str(trained), "--init", sequence_files["init"], "-o", str(tmp_path / "f.csv")])
+    for argv in cases:
+        p = subprocess.run([sys.executable, "-m", "aamtrack", *argv, "--backend" if argv[0] != "train" else "-q",
+                            *(["numpy"] if argv[0] != "train" else [])], capture_output=True, text=True)
+        assert p.returncode == 2, (argv, p.stderr)
+        lines = [l for l in p.stderr.splitlines() if l.strip()]
+        assert len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
+        assert lines[0].startswith("aamtrack: error:")
+    assert not [f for f in tmp_path.iterdir() if f.suffix in (".csv", ".npz") or f.name.endswith(".pts") and f.name == "e.pts"]
+
+
+def test_existing_output_needs_force(trained, sequence_files, tmp_path):
+    out = tmp_path / "exists.csv"
+    out.write_text("keep me")
+    rc = main(["track", sequence_files["video"], "-m", str(trained), "--init", sequence_files["init"], "-o", str(out), "--backend", "numpy", "-q"])
+    assert rc == 2 and out.read_text() == "keep me"

@@ -1,0 +1,158 @@
+import json
+import zipfile
+
+import numpy as np
+import pytest
+
+from aamtrack.errors import InputError, ModelFormatError
+from aamtrack.landmarks import parse_asf, parse_pts, read_asf, read_landmarks, read_pts, write_asf, write_pts
+from aamtrack.modelfile import load_model, save_model
+
+
+def test_pts_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(0, 300, size=(17, 2))
+    write_pts(tmp_path / "a.pts", pts)
+    np.testing.assert_allclose(read_pts(tmp_path / "a.pts"), pts, atol=1e-6)
+
+
+def test_pts_hand_written_file_is_one_based(tmp_path):
+    text = "version: 1\r\nn_points:  3\r\n{\r\n1 1\r\n10.5 20   \r\n  100 200\r\n}\r\n\r\n"
+    (tmp_path / "h.pts").write_bytes(text.encode())
+    np.testing.assert_allclose(read_pts(tmp_path / "h.pts"), [[0, 0], [9.5, 19], [99, 199]])
+    commented = "# annotated by hand\nversion: 1\nn_points: 2\n{\n// first\n5 6\n7 8\n}\n"
+    np.testing.assert_allclose(parse_pts(commented), [[4, 5], [6, 7]])
+
+
+@pytest.mark.parametrize("text,match", [
+    ("version: 1\nn_points: 3\n{\n1 1\n2 2\n", "truncated"),
+    ("version: 1\nn_points: 3\n{\n1 1\n2 2\n}\n", "3 but 2"),
+    ("version: 1\nn_points: 2\n{\n1 x\n2 2\n}\n", "not a number"),
+    ("version: 1\nn_points: 2\n{\n1 nan\n2 2\n}\n", "not finite"),
+    ("version: 1\nn_points: 2\n{\n1 inf\n2 2\n}\n", "not finite"),
+    ("version: 1\n{\n1 1\n}\n", "n_points"),
+    ("", "no '\\{'"),
+])
+def test_pts_errors(tmp_path, text, match):
+    p = tmp_path / "bad.pts"
+    p.write_text(text)
+    with pytest.raises(InputError, match=match) as e:
+        read_pts(p)
+    assert str(p) in str(e.value)
+
+
+ASF = """######################################################################
+#
+#    AAM Shape File  -  written: Monday May 08 - 2000 [15:22]
+#
+######################################################################
+
+#
+# number of model points
+#
+3
+
+#
+# model points
+#
+# format: <path#> <type> <x rel.> <y rel.> <point#> <connects from> <connects to>
+#
+0	0	0.25	0.5	0	2	1
+0	0	0.5	0.25	1	0	2
+0	0	0.75	0.75	2	1	0   
+
+#
+# host image
+#
+01-1m.bmp
+"""
+
+
+def test_asf_hand_written_file(tmp_path):
+    p = tmp_path / "a.asf"
+    p.write_bytes(ASF.replace("\n", "\r\n").encode())
+    s = read_asf(p)
+    np.testing.assert_allclose(s.absolute(200, 100), [[50, 50], [100, 25], [150, 75]])
+    assert s.host_image == "01-1m.bmp"
+    np.testing.assert_array_equal(s.connects_to, [1, 2, 0])
+    np.testing.assert_allclose(read_landmarks(p, (200, 100)), [[50, 50], [100, 25], [150, 75]])
+
+
+def test_asf_round_trip(tmp_path):
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(0, 100, size=(9, 2))
+    write_asf(tmp_path / "b.asf", pts, 160, 120, "img.png")
+    np.testing.assert_allclose(read_landmarks(tmp_path / "b.asf", (160, 120)), pts, atol=1e-5)
+    assert read_asf(tmp_path / "b.asf").host_image == "img.png"
+
+
+def test_asf_errors(tmp_path):
+    with pytest.raises(InputError, match="truncated"):
+        parse_asf("3\n0 0 0.1 0.1 0 2 1\n")
+    with pytest.raises(InputError, match="7 fields"):
+        parse_asf("1\n0 0 0.1\n")
+    with pytest.raises(InputError, match="not a number"):
+        parse_asf("1\n0 0 zz 0.1 0 0 0\n")
+    with pytest.raises(InputError, match="no such file"):
+        read_asf(tmp_path / "missing.asf")
+
+
+def test_model_round_trip(model, tmp_path):
+    save_model(model, tmp_path / "m.npz")
+    m2 = load_model(tmp_path / "m.npz")
+    for a in ("mean_shape", "shape_modes", "mean_texture", "texture_modes", "combined_modes", "update_pose", "update_appearance"):
+        np.testing.assert_array_equal(getattr(m2, a), getattr(model, a))
+    np.testing.assert_array_equal(m2.table.pixel_vertices, model.table.pixel_vertices)
+    assert m2.contour == model.contour and m2.shape_weight == model.shape_weight
+    assert m2.stats["E_truth_mean"] == model.stats["E_truth_mean"]
+
+
+def _rewrite(src, dst, drop=(), replace=None, header=None):
+    with np.load(src, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files if k not in drop}
+    if replace:
+        arrays.update(replace)
+    if header is not None:
+        arrays["header"] = np.array(json.dumps(header))
+    np.savez(dst, **arrays)
+
+
+def test_model_file_errors(model, tmp_path):
+    good = tmp_path / "m.npz"
+    save_model(model, good)
+    with pytest.raises(ModelFormatError, match="no such"):
+        load_model(tmp_path / "none.npz")
+    trunc = tmp_path / "t.npz"
+    trunc.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    with pytest.raises(ModelFormatError, match="truncated"):
+        load_model(trunc)
+    _rewrite(good, tmp_path / "miss.npz", drop=("update_pose",))
+    with pytest.raises(ModelFormatError, match="update_pose"):
+        load_model(tmp_path / "miss.npz")
+    with np.load(good, allow_pickle=False) as z:
+        h = json.loads(str(z["header"][()]))
+    h["format_version"] = 99
+    _rewrite(good, tmp_path / "v.npz", header=h)
+    with pytest.raises(ModelFormatError, match="99"):
+        load_model(tmp_path / "v.npz")
+    _rewrite(good, tmp_path / "shape.npz", replace={"mean_texture": np.zeros(7)})
+    with pytest.raises(ModelFormatError, match="shape"):
+        load_model(tmp_path / "shape.npz")
+
+
+def test_model_file_with_pickle_is_refused(model, tmp_path):
+    good = tmp_path / "m.npz"
+    save_model(model, good)
+    with np.load(good, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    marker = tmp_path / "ran"
+
+    class Evil:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    arrays["update_pose"] = np.array([Evil()], dtype=object)
+    np.savez(tmp_path / "evil.npz", **arrays)
+    with pytest.raises(ModelFormatError, match="pickle"):
+        load_model(tmp_path / "evil.npz")
+    assert not marker.exists()

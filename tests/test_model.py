@@ -1,0 +1,138 @@
+import numpy as np
+import pytest
+
+from aamtrack import shapes as sh
+from aamtrack.backends import NumpyBackend
+from aamtrack.backends.base import standardise
+from aamtrack.backends.numpy_backend import bilinear
+from aamtrack.errors import InputError
+from aamtrack.fitting import Fitter
+from aamtrack.mesh import build_texture_table, delaunay
+from aamtrack.model import ContourSpec
+from aamtrack.training import TrainingOptions, train
+
+from conftest import similarity_jitter
+
+
+def test_pca_reconstructs_the_training_data_at_full_variance(sequence):
+    idx = sequence.training_frames
+    frames = [sequence.frames[i] for i in idx]
+    lms = [sequence.landmarks[i] for i in idx]
+    model = train(frames, lms, TrainingOptions(variance=1.0, n_perturbations=60), contour=sequence.contour)
+    be = NumpyBackend()
+    be.prepare(model.tables())
+    for i, (f, lm) in enumerate(zip(frames, lms)):
+        p, c = np.array(model.stats["training_poses"][i]), np.array(model.stats["training_appearance"][i])
+        np.testing.assert_allclose(model.image_shape(p, c), lm, atol=1e-6)
+        tex = standardise(be.sample(be.upload(f.astype(np.float32)), lm[None]).textures)[0]
+        np.testing.assert_allclose(model.model_texture(c), tex, atol=1e-6)
+
+
+def test_warp_reproduces_a_painted_texture():
+    rng = np.random.default_rng(0)
+    ref = np.array([[0, 0], [40, 2], [45, 38], [3, 42], [22, 20]], dtype=float)
+    table = build_texture_table(ref, delaunay(ref))
+    texture = rng.uniform(0, 255, table.n_pixels)
+    # Paint the texture into an image through the mesh at a known pose; sample it back there.
+    pose = sh.pose_from_similarity(1.0, 0.0, 30.0, 20.0)  # integer translation keeps pixels on pixels
+    img = np.zeros((100, 120))
+    xy = table.pixel_xy + np.floor(ref.min(axis=0)).astype(int) + [30, 20]
+    img[xy[:, 1], xy[:, 0]] = texture
+    be = NumpyBackend()
+    from aamtrack.backends.base import ModelTables
+    be.prepare(ModelTables(table.pixel_vertices, table.pixel_weights, np.zeros(table.n_pixels), np.zeros((table.n_pixels, 1)), len(ref)))
+    out = be.sample(be.upload(img.astype(np.float32)), sh.apply_pose(pose, ref)[None])
+    np.testing.assert_allclose(out.textures[0], texture, atol=1e-9)
+    assert out.n_outside[0] == 0
+    np.testing.assert_allclose(table.to_image(texture)[table.pixel_xy[:, 1], table.pixel_xy[:, 0]], texture)
+
+
+def test_bilinear_out_of_image_rule():
+    img = np.arange(12, dtype=float).reshape(3, 4)
+    v, out = bilinear(img, np.array([-5.0, 3.0, 1.5, np.nan, 10.0]), np.array([0.0, 2.0, 0.5, 1.0, 10.0]))
+    np.testing.assert_allclose(v, [0.0, 11.0, 3.5, img[1, 0], 11.0])
+    np.testing.assert_array_equal(out, [True, False, False, True, True])
+
+
+def test_regression_update_lowers_the_error(model, sequence):
+    fitter = Fitter(model)
+    rng = np.random.default_rng(5)
+    lowered = 0
+    trials = 0
+    for f in (3, 20, 90):
+        fh = fitter.backend.upload(sequence.frames[f])
+        p0, c0 = fitter.initial_state(fh, sequence.landmarks[f])
+        for _ in range(10):
+            dp = sh.pose_from_similarity(1 + rng.uniform(-0.05, 0.05), np.deg2rad(rng.uniform(-5, 5)),
+                                         *rng.uniform(-0.05, 0.05, 2) * model.reference_size)
+            p = sh.compose_poses(p0, dp)
+            r, E, _ = fitter.residuals(fh, p[None], c0[None])
+            delta = model.update_matrix() @ r[0]
+            from aamtrack.model import apply_update
+            p1, c1 = apply_update(p, c0, delta)
+            _, E1, _ = fitter.residuals(fh, p1[None], c1[None])
+            lowered += E1[0] < E[0]
+            trials += 1
+    assert lowered / trials >= 0.9
+
+
+@pytest.mark.parametrize("which", ["training", "unseen"])
+def test_search_converges_from_random_starts(model, sequence, which):
+    frames = list(sequence.training_frames) if which == "training" else [2, 9, 23, 37, 48, 71, 85, 97, 110]
+    fitter = Fitter(model)
+    rng = np.random.default_rng(11)
+    errors = []
+    for f in frames:
+        fh = fitter.backend.upload(sequence.frames[f])
+        for _ in range(6):
+            init = similarity_jitter(sequence.landmarks[f], rng)
+            res = fitter.fit_from_shape(fh, init)
+            assert np.all(np.isfinite(res.shape))
+            errors.append(sh.normalised_error(res.shape, sequence.landmarks[f]))
+    assert np.mean(np.array(errors) < 0.05) >= 0.9
+
+
+def test_search_from_a_start_off_the_image_stays_finite(model, sequence):
+    fitter = Fitter(model)
+    fh = fitter.backend.upload(sequence.frames[0])
+    for shift in ([-400, 0], [0, 900], [5000, -5000]):
+        res = fitter.fit_from_shape(fh, sequence.landmarks[0] + shift)
+        assert np.all(np.isfinite(res.shape)) and np.isfinite(res.error)
+        assert res.n_outside > 0
+
+
+def test_training_input_errors(sequence):
+    f = [sequence.frames[i] for i in sequence.training_frames]
+    lm = [sequence.landmarks[i] for i in sequence.training_frames]
+    with pytest.raises(InputError, match="at least 3"):
+        train(f[:2], lm[:2])
+    with pytest.raises(InputError, match="same points"):
+        train(f[:3], [lm[0], lm[1], lm[2][:10]])
+    dup = lm[0].copy(); dup[3] = dup[4]
+    with pytest.raises(InputError, match="coincide"):
+        train(f[:3], [dup, lm[1], lm[2]])
+    off = lm[0].copy(); off[0] = [-20, 5]
+    with pytest.raises(InputError, match="outside"):
+        train(f[:3], [off, lm[1], lm[2]])
+    line = np.stack([np.arange(14.0) * 5 + 10, np.arange(14.0) * 3 + 10], axis=1)
+    with pytest.raises(InputError, match="collinear"):
+        train(f[:3], [line, lm[1], lm[2]])
+
+
+def test_contour_spec():
+    assert ContourSpec.parse("0-13:closed", 14) == ContourSpec(tuple(range(14)), True)
+    assert ContourSpec.parse("0-16:open", 68).closed is False
+    assert ContourSpec.parse(None, 5) == ContourSpec((0, 1, 2, 3, 4), True)
+    assert str(ContourSpec.parse("2,0-1:open", 5)) == "2,0,1:open"
+    for bad in ("0-20:closed", "a-b", "0-5:shut", "0,1"):
+        with pytest.raises(InputError):
+            ContourSpec.parse(bad, 14)
+
+
+def test_concave_outline_drops_the_triangles_outside(model, sequence):
+    # The neck is concave: no texture pixel may lie outside the mean outline polygon.
+    import cv2
+    poly = model.mean_shape.astype(np.float32).reshape(-1, 1, 2)
+    pos = model.table.positions(model.mean_shape[None])[0]
+    inside = [cv2.pointPolygonTest(poly, (float(x), float(y)), True) >= -0.75 for x, y in pos]
+    assert all(inside)
