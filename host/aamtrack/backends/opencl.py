@@ -1,0 +1,293 @@
+"""The OpenCL backend: device selection, program builds, constant uploads and kernel launches.
+
+Device selection follows pyopencl's conventions: ``device`` (the CLI's ``--device``) or, when it
+is not given, ``$PYOPENCL_CTX`` (``"0"``, ``"0:1"``: platform, then device), else the first
+device found; never an interactive prompt. Programs are built once per (source, options,
+device) and their kernel objects kept. Model constants are uploaded once per model
+(:meth:`OpenCLBackend.prepare`), frames once per frame (:meth:`OpenCLBackend.upload`).
+
+The kernel variant is chosen per device type: ``aam_score_vec`` (one work-item per particle,
+explicit vectors) on CPU devices, ``aam_score_group`` (one work-group per particle) elsewhere.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import BackendUnavailable
+from .base import Backend, ModelTables, SampleResult, ScoreResult
+
+log = logging.getLogger(__name__)
+
+NO_PLATFORM_HELP = ('install an OpenCL platform: pip install "pyopencl[pocl]" gives a CPU device; '
+                    "choose a device with --device or PYOPENCL_CTX (e.g. PYOPENCL_CTX=0:0), "
+                    "or run the NumPy reference with --backend numpy")
+
+KERNEL_FILES = ("aam_sample.cl", "aam_score.cl")
+
+
+def kernel_dir() -> Path:
+    """The folder of the ``.cl`` sources: inside the installed package (wheel), else the
+    repository's top-level ``kernels/`` (editable install)."""
+    here = Path(__file__).resolve().parent.parent
+    for cand in (here / "kernels", here.parent.parent / "kernels"):
+        if (cand / "aam_common.h").is_file():
+            return cand
+    raise BackendUnavailable(f"the OpenCL kernel sources are missing (looked in {here / 'kernels'} and {here.parent.parent / 'kernels'})")
+
+
+def _cl():
+    try:
+        import pyopencl as cl
+    except ImportError as e:
+        raise BackendUnavailable(f"pyopencl is not installed ({e}); {NO_PLATFORM_HELP}") from None
+    return cl
+
+
+def list_devices():
+    """``[(platform_index, device_index, platform, device)]`` of every OpenCL device found."""
+    cl = _cl()
+    try:
+        platforms = cl.get_platforms()
+    except cl.Error as e:
+        raise BackendUnavailable(f"no OpenCL platform found ({e}); {NO_PLATFORM_HELP}") from None
+    out = []
+    for pi, p in enumerate(platforms):
+        try:
+            devs = p.get_devices()
+        except cl.Error:
+            continue
+        for di, d in enumerate(devs):
+            out.append((pi, di, p, d))
+    if not out:
+        raise BackendUnavailable(f"no OpenCL device found; {NO_PLATFORM_HELP}")
+    return out
+
+
+def choose_device(spec: str | None = None):
+    """The device named by ``spec`` (``"P"`` or ``"P:D"``), else by ``$PYOPENCL_CTX``, else the first."""
+    devices = list_devices()
+    spec = spec if spec is not None else os.environ.get("PYOPENCL_CTX")
+    if not spec:
+        return devices[0][3]
+    parts = str(spec).split(":")
+    try:
+        pi = int(parts[0]) if parts[0] else 0
+        di = int(parts[1]) if len(parts) > 1 and parts[1] else 0
+    except ValueError:
+        # pyopencl also accepts a platform name fragment: match it
+        frag = parts[0].lower()
+        for _, _, p, d in devices:
+            if frag in p.name.lower() or frag in d.name.lower():
+                return d
+        raise BackendUnavailable(f"no OpenCL device matches {spec!r}; found: " + "; ".join(f"{a}:{b} {d.name}" for a, b, _, d in devices)) from None
+    for a, b, _, d in devices:
+        if a == pi and b == di:
+            return d
+    raise BackendUnavailable(f"no OpenCL device {pi}:{di}; found: " + "; ".join(f"{a}:{b} {d.name}" for a, b, _, d in devices))
+
+
+def vector_width(device) -> int:
+    """Pixels per vector of ``aam_score_vec``: 8 on CPU devices (float16 made PyPI's PoCL hang)."""
+    cl = _cl()
+    return 8 if device.type & cl.device_type.CPU else 1
+
+
+def build_options(tables: ModelTables, device, local_size: int = 64) -> list[str]:
+    """The ``-D`` list of a model on a device; it is the program cache key (with the sources)."""
+    d = kernel_dir()
+    # The header's hash among the options: a changed header is a new cache key for every cache
+    # (ours, pyopencl's and PoCL's), so no stale build of it is ever reused.
+    header_hash = hashlib.sha256((d / "aam_common.h").read_bytes()).hexdigest()[:16]
+    return [f"-DN_POINTS={tables.n_points}", f"-DN_PIXELS={tables.n_pixels}", f"-DN_MODES={tables.n_modes}",
+            f"-DLOCAL_SIZE={local_size}", f"-DAAM_VEC={vector_width(device)}", f"-DAAM_HEADER_HASH=0x{header_hash}",
+            f"-I{d}"]
+
+
+@dataclass(frozen=True)
+class Kernels:
+    sample: object
+    score_vec: object | None
+    score_group: object
+
+
+_PROGRAMS: dict = {}
+
+
+def build_program(context, device, filename: str, options: list[str]):
+    """Build (once per source, options and device) one ``.cl`` file; errors name the file, the
+    options and the device, with the compiler's log."""
+    cl = _cl()
+    d = kernel_dir()
+    src = (d / filename).read_text()
+    key = (hashlib.sha256(src.encode()).hexdigest(), tuple(options), device.int_ptr, context.int_ptr)
+    prg = _PROGRAMS.get(key)
+    if prg is None:
+        try:
+            prg = cl.Program(context, src).build(options=options, devices=[device])
+        except cl.RuntimeError as e:
+            raise BackendUnavailable(f"building {d / filename} failed on {device.name} with options {' '.join(options)}:\n{e}") from None
+        _PROGRAMS[key] = prg
+    return prg
+
+
+class OpenCLBackend(Backend):
+    """Backend running the kernels of ``kernels/`` on one OpenCL device (see the module docstring)."""
+
+    name = "opencl"
+
+    def __init__(self, device: str | None = None, profile: bool = False, local_size: int = 64,
+                 variant: str | None = None):
+        cl = _cl()
+        self.cl = cl
+        self.device = choose_device(device)
+        self.context = cl.Context([self.device])
+        props = cl.command_queue_properties.PROFILING_ENABLE if profile else 0
+        self.queue = cl.CommandQueue(self.context, properties=props)
+        self.profile = profile
+        self.events: list = []
+        if local_size & (local_size - 1):
+            raise ValueError(f"local_size must be a power of two, got {local_size}")
+        self.local_size = min(local_size, self.device.max_work_group_size)
+        is_cpu = bool(self.device.type & cl.device_type.CPU)
+        self.variant = variant or ("vec" if is_cpu else "group")
+        self.tables = None
+        self._bufs: dict = {}
+        #: Tests set this: outputs are pre-filled with NaN (ints with -1) so an unwritten one shows.
+        self.prefill_outputs = False
+
+    def __repr__(self):
+        return f"OpenCLBackend({self.device.name!r}, {self.device.platform.name!r}, variant={self.variant!r})"
+
+    # -- set-up ----------------------------------------------------------------------------------
+    def prepare(self, tables: ModelTables) -> None:
+        if self.tables is tables:
+            return
+        cl = self.cl
+        opts = build_options(tables, self.device, self.local_size)
+        self.options = opts
+        psample = build_program(self.context, self.device, "aam_sample.cl", opts)
+        pscore = build_program(self.context, self.device, "aam_score.cl", opts)
+        vec_ok = vector_width(self.device) > 1
+        self.kernels = Kernels(
+            sample=psample.aam_sample,
+            score_vec=pscore.aam_score_vec if vec_ok else None,
+            score_group=pscore.aam_score_group,
+        )
+        if self.kernels.score_vec is None and self.variant == "vec":
+            self.variant = "group"
+        mf = cl.mem_flags
+        ro = mf.READ_ONLY | mf.COPY_HOST_PTR
+
+        def const(a, dt):
+            return cl.Buffer(self.context, ro, hostbuf=np.ascontiguousarray(a, dtype=dt))
+
+        self.pix_vert = const(tables.pixel_vertices.T, np.int32)  # [3][m]
+        self.pix_w = const(tables.pixel_weights.T, np.float32)  # [3][m]
+        self.mean_tex = const(tables.mean_texture, np.float32)
+        self.basis = const(tables.texture_basis.T, np.float32)  # [k][m]
+        self.tables = tables
+
+    def upload(self, frame: np.ndarray):
+        f = np.ascontiguousarray(frame, dtype=np.float32)
+        if f.ndim != 2 or f.shape[0] < 2 or f.shape[1] < 2:
+            raise ValueError(f"frame must be a (rows, cols) array of at least 2 x 2, got {f.shape}")
+        buf = self.cl.Buffer(self.context, self.cl.mem_flags.READ_ONLY | self.cl.mem_flags.COPY_HOST_PTR, hostbuf=f)
+        return _Frame(buf, f.shape[1], f.shape[0])
+
+    def _buffer(self, name: str, nbytes: int):
+        """A grow-only scratch buffer."""
+        buf = self._bufs.get(name)
+        if buf is None or buf.size < nbytes:
+            buf = self.cl.Buffer(self.context, self.cl.mem_flags.READ_WRITE, size=max(nbytes, 4))
+            self._bufs[name] = buf
+        return buf
+
+    def _prefill(self, *bufs_and_sizes):
+        if self.prefill_outputs:
+            for buf, nbytes, is_int in bufs_and_sizes:
+                pattern = np.int32(-1) if is_int else np.float32(np.nan)
+                self.cl.enqueue_fill_buffer(self.queue, buf, pattern, 0, nbytes)
+
+    def _record(self, label, event):
+        if self.profile:
+            self.events.append((label, event))
+
+    def profile_times(self) -> dict:
+        """Seconds per kernel label from the recorded events (profiling must be on)."""
+        out: dict = {}
+        for label, ev in self.events:
+            ev.wait()
+            out.setdefault(label, []).append(1e-9 * (ev.profile.end - ev.profile.start))
+        self.events.clear()
+        return out
+
+    def _upload_shapes(self, shapes):
+        s = np.ascontiguousarray(shapes, dtype=np.float32)
+        if s.ndim != 3 or s.shape[1:] != (self.tables.n_points, 2):
+            raise ValueError(f"shapes must have shape (N, {self.tables.n_points}, 2), got {s.shape}")
+        buf = self._buffer("shapes", s.nbytes)
+        self.cl.enqueue_copy(self.queue, buf, s)
+        return s.shape[0], buf
+
+    # -- operations ----------------------------------------------------------------------------------
+    def sample(self, frame, shapes) -> SampleResult:
+        cl = self.cl
+        n, sbuf = self._upload_shapes(shapes)
+        m = self.tables.n_pixels
+        if n == 0:
+            return SampleResult(np.zeros((0, m)), np.zeros(0, np.int32))
+        tex = np.empty((n, m), dtype=np.float32)
+        nout = np.empty(n, dtype=np.int32)
+        tbuf = self._buffer("textures", tex.nbytes)
+        obuf = self._buffer("n_outside", nout.nbytes)
+        self._prefill((tbuf, tex.nbytes, False), (obuf, nout.nbytes, True))
+        ev = self.kernels.sample(self.queue, (self.local_size, n), (self.local_size, 1), frame.buf, np.int32(frame.w),
+                                 np.int32(frame.h), sbuf, np.int32(n), self.pix_vert, self.pix_w, tbuf, obuf)
+        self._record("sample", ev)
+        cl.enqueue_copy(self.queue, tex, tbuf)
+        cl.enqueue_copy(self.queue, nout, obuf)
+        return SampleResult(tex, nout)
+
+    def score(self, frame, shapes, c, sigma_s) -> ScoreResult:
+        cl = self.cl
+        n, sbuf = self._upload_shapes(shapes)
+        k = self.tables.n_modes
+        cc = np.ascontiguousarray(np.asarray(c, dtype=np.float32).reshape(n, k))
+        if n == 0:
+            z = np.zeros(0, np.float32)
+            return ScoreResult(z, z, np.zeros(0, np.int32))
+        cbuf = self._buffer("c", cc.nbytes)
+        cl.enqueue_copy(self.queue, cbuf, cc)
+        E = np.empty(n, dtype=np.float32)
+        rho = np.empty(n, dtype=np.float32)
+        nout = np.empty(n, dtype=np.int32)
+        ebuf, rbuf, obuf = self._buffer("E", E.nbytes), self._buffer("rho", rho.nbytes), self._buffer("n_outside", nout.nbytes)
+        self._prefill((ebuf, E.nbytes, False), (rbuf, rho.nbytes, False), (obuf, nout.nbytes, True))
+        inv = np.float32(1.0 / (2.0 * float(sigma_s) ** 2))
+        args = (frame.buf, np.int32(frame.w), np.int32(frame.h), sbuf, cbuf, np.int32(n), self.pix_vert, self.pix_w,
+                self.mean_tex, self.basis, inv, ebuf, rbuf, obuf)
+        if self.variant == "vec":
+            ls = 8
+            gs = ((n + ls - 1) // ls) * ls
+            ev = self.kernels.score_vec(self.queue, (gs,), (ls,), *args)
+        else:
+            ev = self.kernels.score_group(self.queue, (self.local_size, n), (self.local_size, 1), *args)
+        self._record("score", ev)
+        cl.enqueue_copy(self.queue, E, ebuf)
+        cl.enqueue_copy(self.queue, rho, rbuf)
+        cl.enqueue_copy(self.queue, nout, obuf)
+        return ScoreResult(E, rho, nout)
+
+
+@dataclass(frozen=True)
+class _Frame:
+    buf: object
+    w: int
+    h: int

@@ -1,0 +1,188 @@
+"""The OpenCL kernels against the NumPy reference on every OpenCL device found (PoCL in CI)."""
+
+import os
+
+import numpy as np
+import pytest
+
+from aamtrack.backends import NumpyBackend
+from aamtrack.backends.base import ModelTables
+from aamtrack.mesh import build_texture_table, delaunay
+
+from tolerances import E_RTOL, OUTSIDE_ATOL, RHO_RTOL, SAMPLE_ATOL
+
+cl = pytest.importorskip("pyopencl")
+from aamtrack.backends.opencl import KERNEL_FILES, OpenCLBackend, build_options, build_program, list_devices  # noqa: E402
+
+DEVICES = [f"{pi}:{di}" for pi, di, _, _ in list_devices()]
+
+
+def random_tables(rng, n_points=14, target_pixels=997, n_modes=5, sliver=False):
+    """A random mesh (awkward sizes) with a random mean texture and basis."""
+    pts = rng.uniform(0, 1, size=(n_points, 2))
+    if sliver:  # a nearly collinear triple: sliver triangles in the mesh
+        pts[2] = 0.5 * (pts[0] + pts[1]) + [1e-3, -1e-3]
+    area = max(np.ptp(pts[:, 0]) * np.ptp(pts[:, 1]), 1e-6)
+    pts *= np.sqrt(target_pixels / (0.6 * area))
+    table = build_texture_table(pts, delaunay(pts))
+    m = table.n_pixels
+    mean = rng.normal(size=m)
+    basis = rng.normal(size=(m, n_modes)) / np.sqrt(m) * 3
+    return pts, ModelTables(table.pixel_vertices, table.pixel_weights, mean, basis, n_points)
+
+
+def random_shapes(rng, ref, n, w, h, off_fraction=0.2):
+    """Shapes placed by random similarities; some partly, some wholly off the image."""
+    c = ref.mean(axis=0)
+    out = np.empty((n, len(ref), 2))
+    for i in range(n):
+        a = rng.uniform(-0.5, 0.5)
+        s = rng.uniform(0.5, 1.5) * min(w, h) / (2 * np.ptp(ref))
+        R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) * s
+        t = rng.uniform([0, 0], [w, h])
+        u = rng.uniform()
+        if u < off_fraction / 2:
+            t += rng.choice([-1, 1], 2) * [w, h] * 3  # wholly off
+        elif u < off_fraction:
+            t = rng.choice([0.0, w - 1.0]), rng.uniform(0, h)  # straddling a border
+        out[i] = (ref - c) @ R.T + t + rng.normal(0, 0.5, size=ref.shape)
+    return out
+
+
+def frame_of(rng, w, h):
+    return (rng.uniform(0, 255, size=(h, w)) * 0.5 + 60 * np.sin(np.arange(w) / 7.0)[None, :] + 60).astype(np.float32)
+
+
+def check_close(name, got, ref, rtol):
+    got = np.asarray(got, dtype=np.float64)
+    assert np.all(np.isfinite(got)), f"{name}: non-finite outputs at {np.flatnonzero(~np.isfinite(got))[:10]}"
+    rel = np.abs(got - ref) / np.maximum(np.abs(ref), 1e-30)
+    i = int(np.argmax(rel))
+    assert rel[i] < rtol, f"{name}: max relative error {rel[i]:.3g} at particle {i} (got {got[i]}, reference {ref[i]})"
+
+
+@pytest.fixture(scope="module", params=DEVICES)
+def device(request):
+    return request.param
+
+
+@pytest.mark.parametrize("fname", KERNEL_FILES)
+def test_every_kernel_file_builds(device, fname):
+    be = OpenCLBackend(device=device)
+    rng = np.random.default_rng(0)
+    _, tables = random_tables(rng)
+    build_program(be.context, be.device, fname, build_options(tables, be.device))
+
+
+@pytest.mark.parametrize("variant", ["vec", "group"])
+@pytest.mark.parametrize("n_particles", [1, 7, 63, 64, 65, 1000])
+def test_score_matches_reference(device, variant, n_particles):
+    rng = np.random.default_rng(1000 + n_particles)
+    ref_pts, tables = random_tables(rng, target_pixels=int(rng.integers(300, 2500)), n_modes=int(rng.integers(1, 16)))
+    w, h = int(rng.integers(40, 160)), int(rng.integers(30, 120))
+    frame = frame_of(rng, w, h)
+    shapes = random_shapes(rng, ref_pts, n_particles, w, h).astype(np.float32)
+    c = rng.normal(size=(n_particles, tables.n_modes)).astype(np.float32)
+    be = OpenCLBackend(device=device, variant=variant)
+    if variant == "vec" and not be.device.type & cl.device_type.CPU:
+        pytest.skip("the vector variant is built for CPU devices")
+    be.prefill_outputs = True
+    be.prepare(tables)
+    ref = NumpyBackend()
+    ref.prepare(tables)
+    sigma_s = float(rng.uniform(1, 30))
+    got = be.score(be.upload(frame), shapes, c, sigma_s)
+    exp = ref.score(ref.upload(frame), shapes.astype(np.float64), c.astype(np.float64), sigma_s)
+    check_close("E", got.E, exp.E, E_RTOL)
+    check_close("rho", got.rho, exp.rho, RHO_RTOL)
+    assert np.all(got.n_outside >= 0)
+    assert np.max(np.abs(got.n_outside - exp.n_outside)) <= OUTSIDE_ATOL
+
+
+def test_score_on_good_fits_and_flat_textures(device):
+    """Near-perfect fits (E much smaller than 2m: the cancelling case) and flat textures."""
+    rng = np.random.default_rng(7)
+    ref_pts, tables = random_tables(rng, target_pixels=3001, n_modes=4)
+    w, h = 90, 70
+    frame = frame_of(rng, w, h)
+    ref = NumpyBackend()
+    ref.prepare(tables)
+    shapes = random_shapes(rng, ref_pts, 20, w, h, off_fraction=0.0)
+    tex = ref.sample(ref.upload(frame), shapes).textures
+    from aamtrack.backends.base import standardise
+    good = ModelTables(tables.pixel_vertices, tables.pixel_weights, standardise(tex[0]) + rng.normal(0, 0.02, tables.n_pixels),
+                       tables.texture_basis * 1e-3, tables.n_points)
+    for variant in ("vec", "group"):
+        be = OpenCLBackend(device=device, variant=variant)
+        be.prefill_outputs = True
+        be.prepare(good)
+        ref.prepare(good)
+        c = np.zeros((1, good.n_modes), np.float32)
+        s1 = shapes[:1].astype(np.float32)
+        got = be.score(be.upload(frame), s1, c, 5.0)
+        exp = ref.score(ref.upload(frame), s1.astype(np.float64), c.astype(np.float64), 5.0)
+        assert exp.E[0] < 0.01 * good.n_pixels
+        check_close(f"E ({variant}, good fit)", got.E, exp.E, 10 * E_RTOL)  # cancellation: E/(2m) ~ 1e-3
+        flat = np.full((h, w), 77.0, np.float32)
+        got = be.score(be.upload(flat), s1, c, 5.0)
+        exp = ref.score(ref.upload(flat), s1.astype(np.float64), c.astype(np.float64), 5.0)
+        check_close(f"E ({variant}, flat)", got.E, exp.E, E_RTOL)
+
+
+@pytest.mark.parametrize("sliver", [False, True])
+@pytest.mark.parametrize("n_shapes", [1, 19, 65])
+def test_sample_matches_reference(device, n_shapes, sliver):
+    rng = np.random.default_rng(n_shapes + 10 * sliver)
+    ref_pts, tables = random_tables(rng, target_pixels=1237, sliver=sliver)
+    w, h = 131, 77
+    frame = frame_of(rng, w, h)
+    shapes = random_shapes(rng, ref_pts, n_shapes, w, h, off_fraction=0.4).astype(np.float32)
+    be = OpenCLBackend(device=device)
+    be.prefill_outputs = True
+    be.prepare(tables)
+    ref = NumpyBackend()
+    ref.prepare(tables)
+    got = be.sample(be.upload(frame), shapes)
+    exp = ref.sample(ref.upload(frame), shapes.astype(np.float64))
+    assert np.all(np.isfinite(got.textures))
+    err = np.abs(got.textures - exp.textures)
+    i, j = np.unravel_index(np.argmax(err), err.shape)
+    assert err[i, j] < SAMPLE_ATOL, f"max sample error {err[i, j]:.3g} at shape {i}, pixel {j}"
+    assert np.max(np.abs(got.n_outside - exp.n_outside)) <= OUTSIDE_ATOL
+
+
+def test_wholly_off_and_nan_shapes_stay_finite(device):
+    rng = np.random.default_rng(3)
+    ref_pts, tables = random_tables(rng)
+    frame = frame_of(rng, 64, 48)
+    shapes = np.stack([ref_pts + 1e4, ref_pts - 1e6, np.full_like(ref_pts, np.nan), ref_pts * 1e-6]).astype(np.float32)
+    be = OpenCLBackend(device=device)
+    be.prefill_outputs = True
+    be.prepare(tables)
+    ref = NumpyBackend()
+    ref.prepare(tables)
+    c = np.zeros((4, tables.n_modes), np.float32)
+    got = be.score(be.upload(frame), shapes, c, 3.0)
+    exp = ref.score(ref.upload(frame), shapes.astype(np.float64), c.astype(np.float64), 3.0)
+    assert np.all(np.isfinite(got.E)) and np.all(np.isfinite(got.rho))
+    np.testing.assert_array_equal(got.n_outside[:3], tables.n_pixels)
+    check_close("E", got.E, exp.E, E_RTOL)
+
+
+def test_no_device_error_names_the_fix(monkeypatch):
+    from aamtrack.backends import opencl
+    from aamtrack.errors import BackendUnavailable
+
+    def none():
+        raise cl.LogicError("clGetPlatformIDs failed: PLATFORM_NOT_FOUND_KHR")
+    monkeypatch.setattr(cl, "get_platforms", none)
+    with pytest.raises(BackendUnavailable, match=r'pip install "pyopencl\[pocl\]"'):
+        opencl.choose_device(None)
+
+
+def test_device_selection_syntax():
+    from aamtrack.backends.opencl import choose_device
+    from aamtrack.errors import BackendUnavailable
+    assert choose_device("0:0").int_ptr == list_devices()[0][3].int_ptr
+    with pytest.raises(BackendUnavailable, match="no OpenCL device 9:9"):
+        choose_device("9:9")

@@ -1,0 +1,21 @@
+"""Named tolerances of the kernel tests, each with its reason.
+
+The kernels run in float32 and take float32 inputs; the reference runs in float64 on the same
+(float32-rounded) inputs, so the differences below are float32 arithmetic only.
+"""
+
+#: Relative error of E (eq. 4) against float64. E is assembled from five sums over m pixels,
+#: accumulated lane-wise (8 partial sums) or pairwise (work-group tree) in float32; the final
+#: S_mm - 2 S_mh / sd + m cancels by up to E/(2m) (a good fit), which the bound must cover.
+E_RTOL = 1e-4
+
+#: Relative error of rho = log1p(E / 2 sigma_s^2): d rho <= d E / E, so the same bound.
+RHO_RTOL = 1e-4
+
+#: Absolute error of a sampled grey level (0..255): float32 barycentric positions (error about
+#: 1e-7 of the coordinate, times a gradient of up to 255 per pixel) plus float32 interpolation.
+SAMPLE_ATOL = 2e-2
+
+#: Out-of-image counts may differ by this per particle: a position within float32 rounding
+#: (~1e-5 pixels) of the image border can fall on either side of it.
+OUTSIDE_ATOL = 2
