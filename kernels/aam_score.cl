@@ -23,10 +23,17 @@
  *   pix_w    [3][N_PIXELS] float, barycentric coordinate k of each pixel
  *   mean_tex [N_PIXELS] float, g_bar (standardised texture space)
  *   basis    [N_MODES][N_PIXELS] float, Phi_g Phi_c,g transposed
+ *   pix_dense [N_POINTS][N_PIXELS] float, the warp as a dense matrix: pixel j's position is
+ *            sum_i pix_dense[i][j] * shape[i] (three non-zeros per column); read by
+ *            aam_score_vec only when AAM_DENSE_WARP is 1, else any buffer
  *   E, rho   [n] float, out;  n_outside [n] int, out
  * inv_two_s2 = 1 / (2 sigma_s^2).
  */
 #include "aam_common.h"
+
+#ifndef AAM_DENSE_WARP
+#define AAM_DENSE_WARP 0   /* 1: aam_score_vec warps with pix_dense (no gathers; for few points) */
+#endif
 
 #if AAM_VEC == 8
 typedef float8 aam_floatv;
@@ -34,6 +41,7 @@ typedef int8 aam_intv;
 #define AAM_VLOADF vload8
 #define AAM_VLOADI vload8
 #define AAM_LANES(F) (F(0), F(1), F(2), F(3), F(4), F(5), F(6), F(7))
+#define AAM_EACH(F) F(0) F(1) F(2) F(3) F(4) F(5) F(6) F(7)
 #define AAM_CONVERT_INT convert_int8
 #define AAM_CONVERT_FLOAT convert_float8
 inline float aam_hsum(const float8 v) { const float4 a = v.lo + v.hi; const float2 b = a.lo + a.hi; return b.x + b.y; }
@@ -44,6 +52,7 @@ typedef int4 aam_intv;
 #define AAM_VLOADF vload4
 #define AAM_VLOADI vload4
 #define AAM_LANES(F) (F(0), F(1), F(2), F(3))
+#define AAM_EACH(F) F(0) F(1) F(2) F(3)
 #define AAM_CONVERT_INT convert_int4
 #define AAM_CONVERT_FLOAT convert_float4
 inline float aam_hsum(const float4 v) { const float2 b = v.lo + v.hi; return b.x + b.y; }
@@ -91,7 +100,7 @@ __kernel void aam_score_vec(__global const float *frame, const int w, const int 
                             __global const float *shapes, __global const float *c, const int n,
                             __global const int *pix_vert, __global const float *pix_w,
                             __global const float *mean_tex, __global const float *basis,
-                            const float inv_two_s2,
+                            __global const float *pix_dense, const float inv_two_s2,
                             __global float *E_out, __global float *rho_out, __global int *n_outside)
 {
     const int pid = get_global_id(0);
@@ -101,12 +110,28 @@ __kernel void aam_score_vec(__global const float *frame, const int w, const int 
     float cc[N_MODES];
     for (int k = 0; k < N_MODES; ++k)
         cc[k] = c[(size_t)pid * N_MODES + k];
+#if AAM_DENSE_WARP
+    float sx[N_POINTS], sy[N_POINTS];
+    for (int i = 0; i < N_POINTS; ++i) {
+        sx[i] = shape[2 * i];
+        sy[i] = shape[2 * i + 1];
+    }
+#endif
     const float shift = aam_first_sample(frame, w, h, shape, pix_vert, pix_w);
     const float wm = (float)(w - 1), hm = (float)(h - 1);
     aam_floatv s_h = 0.0f, s_hh = 0.0f, s_m = 0.0f, s_mm = 0.0f, s_mh = 0.0f;
     aam_intv n_in = 0;
     int j = 0;
     for (; j + AAM_VEC <= N_PIXELS; j += AAM_VEC) {
+#if AAM_DENSE_WARP
+        /* pixel positions as a dense product with the particle's points: no gathers */
+        aam_floatv x = 0.0f, y = 0.0f;
+        for (int i = 0; i < N_POINTS; ++i) {
+            const aam_floatv a = AAM_VLOADF(0, pix_dense + i * N_PIXELS + j);
+            x = mad(a, (aam_floatv)sx[i], x);
+            y = mad(a, (aam_floatv)sy[i], y);
+        }
+#else
         const aam_intv v0 = 2 * AAM_VLOADI(0, pix_vert + j);
         const aam_intv v1 = 2 * AAM_VLOADI(0, pix_vert + N_PIXELS + j);
         const aam_intv v2 = 2 * AAM_VLOADI(0, pix_vert + 2 * N_PIXELS + j);
@@ -121,6 +146,7 @@ __kernel void aam_score_vec(__global const float *frame, const int w, const int 
 #define AAM_Y2(i) shape[v2.s##i + 1]
         const aam_floatv x = w0 * (aam_floatv)AAM_LANES(AAM_X0) + w1 * (aam_floatv)AAM_LANES(AAM_X1) + w2 * (aam_floatv)AAM_LANES(AAM_X2);
         const aam_floatv y = w0 * (aam_floatv)AAM_LANES(AAM_Y0) + w1 * (aam_floatv)AAM_LANES(AAM_Y1) + w2 * (aam_floatv)AAM_LANES(AAM_Y2);
+#endif
         /* the out-of-image rule of aam_bilinear, lane-wise */
         n_in -= isgreaterequal(x, 0.0f) & islessequal(x, wm) & isgreaterequal(y, 0.0f) & islessequal(y, hm);
         const aam_floatv xc = select(clamp(x, 0.0f, wm), (aam_floatv)0.0f, isnan(x));
@@ -129,10 +155,13 @@ __kernel void aam_score_vec(__global const float *frame, const int w, const int 
         const aam_intv y0 = min(AAM_CONVERT_INT(floor(yc)), h - 2);
         const aam_floatv fx = xc - AAM_CONVERT_FLOAT(x0), fy = yc - AAM_CONVERT_FLOAT(y0);
         const aam_intv o = y0 * w + x0;
-#define AAM_TL(i) frame[o.s##i]
-#define AAM_TR(i) frame[o.s##i + 1]
-#define AAM_BL(i) frame[o.s##i + w]
-#define AAM_BR(i) frame[o.s##i + w + 1]
+        /* each pixel with its right neighbour: one 8-byte load per row and lane */
+#define AAM_PAIRS(i) const float2 pt##i = vload2(0, frame + o.s##i); const float2 pb##i = vload2(0, frame + o.s##i + w);
+        AAM_EACH(AAM_PAIRS)
+#define AAM_TL(i) pt##i.x
+#define AAM_TR(i) pt##i.y
+#define AAM_BL(i) pb##i.x
+#define AAM_BR(i) pb##i.y
         const aam_floatv tl = (aam_floatv)AAM_LANES(AAM_TL), tr = (aam_floatv)AAM_LANES(AAM_TR);
         const aam_floatv bl = (aam_floatv)AAM_LANES(AAM_BL), br = (aam_floatv)AAM_LANES(AAM_BR);
         const aam_floatv t = mad(fx, tr - tl, tl), b = mad(fx, br - bl, bl);
@@ -168,7 +197,7 @@ void aam_score_group(__global const float *frame, const int w, const int h,
                      __global const float *shapes, __global const float *c, const int n,
                      __global const int *pix_vert, __global const float *pix_w,
                      __global const float *mean_tex, __global const float *basis,
-                     const float inv_two_s2,
+                     __global const float *pix_dense, const float inv_two_s2,
                      __global float *E_out, __global float *rho_out, __global int *n_outside)
 {
     const int lid = get_local_id(0);

@@ -74,7 +74,7 @@ def test_every_kernel_file_builds(device, fname):
     build_program(be.context, be.device, fname, build_options(tables, be.device))
 
 
-@pytest.mark.parametrize("variant", ["vec", "group"])
+@pytest.mark.parametrize("variant", ["vec", "vec-dense", "group"])
 @pytest.mark.parametrize("n_particles", [1, 7, 63, 64, 65, 1000])
 def test_score_matches_reference(device, variant, n_particles):
     rng = np.random.default_rng(1000 + n_particles)
@@ -83,11 +83,12 @@ def test_score_matches_reference(device, variant, n_particles):
     frame = frame_of(rng, w, h)
     shapes = random_shapes(rng, ref_pts, n_particles, w, h).astype(np.float32)
     c = rng.normal(size=(n_particles, tables.n_modes)).astype(np.float32)
-    be = OpenCLBackend(device=device, variant=variant)
-    if variant == "vec" and not be.device.type & cl.device_type.CPU:
+    be = OpenCLBackend(device=device, variant=variant.split("-")[0], dense_warp=variant == "vec-dense")
+    if variant.startswith("vec") and not be.device.type & cl.device_type.CPU:
         pytest.skip("the vector variant is built for CPU devices")
     be.prefill_outputs = True
     be.prepare(tables)
+    assert be.dense_warp == (variant == "vec-dense")
     ref = NumpyBackend()
     ref.prepare(tables)
     sigma_s = float(rng.uniform(1, 30))

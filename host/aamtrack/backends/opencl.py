@@ -99,14 +99,34 @@ def vector_width(device) -> int:
     return 8 if device.type & cl.device_type.CPU else 1
 
 
-def build_options(tables: ModelTables, device, local_size: int = 64) -> list[str]:
+#: With the dense warp, aam_score_vec warps through a dense (points x pixels) matrix (two vector
+#: FMAs per point and pixel instead of six gathers per pixel), for models of at most this many
+#: points. bench/kernels.py measured it 1.15x faster on PoCL 3.1 and 1.1x slower on the PoCL 3.0
+#: that PyPI ships, so by default it is on except on PoCL older than 3.1.
+DENSE_WARP_MAX_POINTS = 24
+
+
+def pocl_version(device) -> tuple[int, int] | None:
+    """``(major, minor)`` of a PoCL platform, else ``None``."""
+    import re
+
+    m = re.search(r"PoCL (\d+)\.(\d+)", device.platform.version)
+    return (int(m.group(1)), int(m.group(2))) if m else None
+
+
+def default_dense_warp(device) -> bool:
+    v = pocl_version(device)
+    return v is None or v >= (3, 1)
+
+
+def build_options(tables: ModelTables, device, local_size: int = 64, dense_warp: bool = False) -> list[str]:
     """The ``-D`` list of a model on a device; it is the program cache key (with the sources)."""
     d = kernel_dir()
     # The header's hash among the options: a changed header is a new cache key for every cache
     # (ours, pyopencl's and PoCL's), so no stale build of it is ever reused.
     header_hash = hashlib.sha256((d / "aam_common.h").read_bytes()).hexdigest()[:16]
     return [f"-DN_POINTS={tables.n_points}", f"-DN_PIXELS={tables.n_pixels}", f"-DN_MODES={tables.n_modes}",
-            f"-DLOCAL_SIZE={local_size}", f"-DAAM_VEC={vector_width(device)}", f"-DAAM_HEADER_HASH=0x{header_hash}",
+            f"-DLOCAL_SIZE={local_size}", f"-DAAM_VEC={vector_width(device)}", f"-DAAM_HEADER_HASH=0x{header_hash}", f"-DAAM_DENSE_WARP={int(bool(dense_warp))}",
             f"-I{d}"]
 
 
@@ -143,7 +163,7 @@ class OpenCLBackend(Backend):
     name = "opencl"
 
     def __init__(self, device: str | None = None, profile: bool = False, local_size: int = 64,
-                 variant: str | None = None):
+                 variant: str | None = None, dense_warp: bool | None = None):
         cl = _cl()
         self.cl = cl
         self.device = choose_device(device)
@@ -157,6 +177,7 @@ class OpenCLBackend(Backend):
         self.local_size = min(local_size, self.device.max_work_group_size)
         is_cpu = bool(self.device.type & cl.device_type.CPU)
         self.variant = variant or ("vec" if is_cpu else "group")
+        self.dense_warp_option = dense_warp
         self.tables = None
         self._bufs: dict = {}
         #: Tests set this: outputs are pre-filled with NaN (ints with -1) so an unwritten one shows.
@@ -170,7 +191,11 @@ class OpenCLBackend(Backend):
         if self.tables is tables:
             return
         cl = self.cl
-        opts = build_options(tables, self.device, self.local_size)
+        dense = self.dense_warp_option
+        if dense is None:
+            dense = default_dense_warp(self.device)
+        self.dense_warp = bool(dense) and self.variant == "vec" and tables.n_points <= DENSE_WARP_MAX_POINTS
+        opts = build_options(tables, self.device, self.local_size, self.dense_warp)
         self.options = opts
         psample = build_program(self.context, self.device, "aam_sample.cl", opts)
         pscore = build_program(self.context, self.device, "aam_score.cl", opts)
@@ -192,6 +217,14 @@ class OpenCLBackend(Backend):
         self.pix_w = const(tables.pixel_weights.T, np.float32)  # [3][m]
         self.mean_tex = const(tables.mean_texture, np.float32)
         self.basis = const(tables.texture_basis.T, np.float32)  # [k][m]
+        if self.dense_warp:
+            dense_w = np.zeros((tables.n_points, tables.n_pixels), dtype=np.float32)
+            cols = np.arange(tables.n_pixels)
+            for kk in range(3):
+                np.add.at(dense_w, (tables.pixel_vertices[:, kk], cols), tables.pixel_weights[:, kk])
+            self.pix_dense = const(dense_w, np.float32)  # [n][m]
+        else:
+            self.pix_dense = self.mean_tex  # not read
         self.tables = tables
 
     def upload(self, frame: np.ndarray):
@@ -272,7 +305,7 @@ class OpenCLBackend(Backend):
         self._prefill((ebuf, E.nbytes, False), (rbuf, rho.nbytes, False), (obuf, nout.nbytes, True))
         inv = np.float32(1.0 / (2.0 * float(sigma_s) ** 2))
         args = (frame.buf, np.int32(frame.w), np.int32(frame.h), sbuf, cbuf, np.int32(n), self.pix_vert, self.pix_w,
-                self.mean_tex, self.basis, inv, ebuf, rbuf, obuf)
+                self.mean_tex, self.basis, self.pix_dense, inv, ebuf, rbuf, obuf)
         if self.variant == "vec":
             ls = 8
             gs = ((n + ls - 1) // ls) * ls

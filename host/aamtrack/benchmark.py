@@ -1,0 +1,203 @@
+"""The kernel benchmark behind ``bench/kernels.py`` and ``aamtrack bench``.
+
+Times the fused ``score`` per frame after warm-up (median of repeats) side by side, in one run,
+with (a) the vectorised NumPy reference in float32, chunked over particles, and (b) what an
+OpenCV user would write: a per-particle loop of ``cv2.remap`` with maps built from the
+barycentric table, plus NumPy for the rest. It also measures the machine's ceiling for the same
+work, bilinear samples per second from a cache-resident frame (a gather-only kernel), and the
+fraction of it that ``score`` reaches. Not a test: nothing here asserts.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .backends.base import ModelTables
+from .mesh import build_texture_table, delaunay, drop_outside
+from .synthetic import TEMPLATE
+
+CEILING_SOURCE = r"""
+/* Gather ceiling: bilinear samples (two 8-byte loads each) at pseudo-random positions of a
+ * cache-resident frame, 8 lanes per work-item, summed so that nothing is optimised away. */
+__kernel void aam_gather_ceiling(__global const float *frame, const int w, const int h,
+                                 const int n_samples, __global float *out)
+{
+    const int gid = get_global_id(0);
+    uint8 s = (uint8)(gid * 8 + 1, gid * 8 + 2, gid * 8 + 3, gid * 8 + 4, gid * 8 + 5, gid * 8 + 6, gid * 8 + 7, gid * 8 + 8) * 2654435761u;
+    const float sx = (float)(w - 2) / 4294967296.0f, sy = (float)(h - 2) / 4294967296.0f;
+    float8 acc = 0.0f;
+    for (int j = 0; j < n_samples; j += 8) {
+        s = s * 1664525u + 1013904223u;
+        const float8 x = convert_float8(s) * sx;
+        const float8 y = convert_float8(s ^ (s >> 13)) * sy;
+        const int8 x0 = convert_int8(x), y0 = convert_int8(y);
+        const float8 fx = x - convert_float8(x0), fy = y - convert_float8(y0);
+        const int8 o = y0 * w + x0;
+#define P(i) const float2 t##i = vload2(0, frame + o.s##i), b##i = vload2(0, frame + o.s##i + w);
+        P(0) P(1) P(2) P(3) P(4) P(5) P(6) P(7)
+        const float8 tl = (float8)(t0.x, t1.x, t2.x, t3.x, t4.x, t5.x, t6.x, t7.x);
+        const float8 tr = (float8)(t0.y, t1.y, t2.y, t3.y, t4.y, t5.y, t6.y, t7.y);
+        const float8 bl = (float8)(b0.x, b1.x, b2.x, b3.x, b4.x, b5.x, b6.x, b7.x);
+        const float8 br = (float8)(b0.y, b1.y, b2.y, b3.y, b4.y, b5.y, b6.y, b7.y);
+        const float8 t = mad(fx, tr - tl, tl), b = mad(fx, br - bl, bl);
+        acc += mad(fy, b - t, t);
+    }
+    out[gid] = acc.s0 + acc.s1 + acc.s2 + acc.s3 + acc.s4 + acc.s5 + acc.s6 + acc.s7;
+}
+"""
+
+
+def make_tables(n_pixels: int, n_modes: int, rng: np.random.Generator):
+    """A head-and-shoulders mesh with about ``n_pixels`` texture pixels and random modes."""
+    tris = drop_outside(TEMPLATE, delaunay(TEMPLATE), np.arange(len(TEMPLATE)))
+    t1 = build_texture_table(TEMPLATE, tris)
+    ref = TEMPLATE * np.sqrt(n_pixels / t1.n_pixels)
+    table = build_texture_table(ref, tris)
+    m = table.n_pixels
+    q, _ = np.linalg.qr(rng.normal(size=(m, n_modes)))
+    tables = ModelTables(table.pixel_vertices, table.pixel_weights, rng.normal(size=m), q * np.sqrt(m) * 0.3, len(ref))
+    return ref, tables
+
+
+def make_particles(ref, n, w, h, n_modes, rng):
+    centre = np.array([w / 2, h / 2])
+    shapes = ref[None] - ref.mean(axis=0) + centre + rng.normal(0, 3, size=(n, 1, 2)) + rng.normal(0, 1, size=(n, len(ref), 2))
+    return shapes.astype(np.float32), rng.normal(size=(n, n_modes)).astype(np.float32)
+
+
+def make_frame(w, h, rng):
+    img = rng.uniform(0, 255, size=(h, w)).astype(np.float32)
+    return cv2.GaussianBlur(img, (0, 0), 2.0)
+
+
+def numpy_score_float32(frame, shapes, c, tables: ModelTables, sigma_s, chunk=64):
+    """What a NumPy user would write: the reference, vectorised, in float32, chunked."""
+    f = frame.astype(np.float32)
+    h, w = f.shape
+    V = tables.pixel_vertices
+    W = tables.pixel_weights.astype(np.float32)
+    g_bar = tables.mean_texture.astype(np.float32)
+    G = tables.texture_basis.astype(np.float32)
+    E = np.empty(len(shapes), np.float32)
+    for s in range(0, len(shapes), chunk):
+        sh = shapes[s:s + chunk]
+        pos = np.einsum("nmkd,mk->nmd", sh[:, V, :], W)
+        x = np.clip(pos[..., 0], 0, w - 1)
+        y = np.clip(pos[..., 1], 0, h - 1)
+        x0 = np.minimum(x.astype(np.int32), w - 2)
+        y0 = np.minimum(y.astype(np.int32), h - 2)
+        fx, fy = x - x0, y - y0
+        t = f[y0, x0] * (1 - fx) + f[y0, x0 + 1] * fx
+        b = f[y0 + 1, x0] * (1 - fx) + f[y0 + 1, x0 + 1] * fx
+        g = t * (1 - fy) + b * fy
+        g = (g - g.mean(axis=1, keepdims=True)) / np.maximum(g.std(axis=1, keepdims=True), 1e-3)
+        gm = g_bar + c[s:s + chunk] @ G.T
+        E[s:s + chunk] = np.sum((gm - g) ** 2, axis=1)
+    return E, np.log1p(E / (2 * sigma_s**2))
+
+
+def remap_score_loop(frame, shapes, c, tables: ModelTables, sigma_s):
+    """What an OpenCV user would write: one ``cv2.remap`` per particle, NumPy for the rest."""
+    f = frame.astype(np.float32)
+    V = tables.pixel_vertices
+    W = tables.pixel_weights.astype(np.float32)
+    g_bar = tables.mean_texture.astype(np.float32)
+    G = tables.texture_basis.astype(np.float32)
+    E = np.empty(len(shapes), np.float32)
+    for i, sh in enumerate(shapes):
+        pos = np.einsum("mkd,mk->md", sh[V], W)
+        g = cv2.remap(f, pos[None, :, 0], pos[None, :, 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[0]
+        g = (g - g.mean()) / max(float(g.std()), 1e-3)
+        gm = g_bar + G @ c[i]
+        E[i] = np.dot(gm - g, gm - g)
+    return E, np.log1p(E / (2 * sigma_s**2))
+
+
+def median_time(fn, repeats=5, warmup=1, budget_s=20.0):
+    for _ in range(warmup):
+        fn()
+    times = []
+    t_start = time.perf_counter()
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+        if time.perf_counter() - t_start > budget_s:
+            break
+    return float(np.median(times))
+
+
+def gather_ceiling(backend, w=320, h=240, n_items=2048, n_samples=8192, repeats=5) -> float:
+    """Bilinear samples per second from a cache-resident ``w x h`` frame on the backend's device."""
+    import pyopencl as cl
+
+    prg = cl.Program(backend.context, CEILING_SOURCE).build()
+    knl = prg.aam_gather_ceiling
+    rng = np.random.default_rng(0)
+    fh = backend.upload(make_frame(w, h, rng))
+    out = cl.Buffer(backend.context, cl.mem_flags.WRITE_ONLY, size=4 * n_items)
+
+    def run():
+        knl(backend.queue, (n_items,), (8,), fh.buf, np.int32(w), np.int32(h), np.int32(n_samples), out)
+        backend.queue.finish()
+
+    t = median_time(run, repeats)
+    return n_items * n_samples / t
+
+
+@dataclass
+class Row:
+    N: int
+    m: int
+    k: int
+    method: str
+    ms: float
+    samples_per_s: float
+    note: str = ""
+
+
+def run(sizes=((1000, 5000, 15), (10000, 5000, 15), (1000, 20000, 30), (100000, 2000, 10)), devices=None,
+        variants=("vec", "vec-dense", "group"), baseline_particles=1000, repeats=5, frame_size=(640, 480), log=print):
+    """Run the benchmark; returns a dict with rows, ceilings and ratios (see the module docstring)."""
+    from .backends.opencl import OpenCLBackend, list_devices
+
+    rng = np.random.default_rng(0)
+    w, h = frame_size
+    frame = make_frame(w, h, rng)
+    devs = devices if devices is not None else [f"{pi}:{di}" for pi, di, _, _ in list_devices()]
+    rows: list[Row] = []
+    info = {}
+    for spec in devs:
+        be0 = OpenCLBackend(device=spec)
+        info[spec] = {"device": be0.device.name, "platform": be0.device.platform.version,
+                      "ceiling_samples_per_s": gather_ceiling(be0)}
+        log(f"device {spec}: {be0.device.name} ({be0.device.platform.version}); gather ceiling "
+            f"{info[spec]['ceiling_samples_per_s'] / 1e9:.2f} G samples/s")
+    for N, m, k in sizes:
+        ref_pts, tables = make_tables(m, k, rng)
+        shapes, c = make_particles(ref_pts, N, w, h, tables.n_modes, rng)
+        mm = tables.n_pixels
+        nb = min(N, baseline_particles)
+        scale = N / nb
+        t_np = median_time(lambda: numpy_score_float32(frame, shapes[:nb], c[:nb], tables, 10.0), repeats=3) * scale
+        t_cv = median_time(lambda: remap_score_loop(frame, shapes[:nb], c[:nb], tables, 10.0), repeats=3) * scale
+        note = f"timed on {nb} particles, scaled x{scale:g}" if scale != 1 else ""
+        rows.append(Row(N, mm, k, "numpy float32", 1e3 * t_np, N * mm / t_np, note))
+        rows.append(Row(N, mm, k, "cv2.remap loop", 1e3 * t_cv, N * mm / t_cv, note))
+        for spec in devs:
+            for variant in variants:
+                be = OpenCLBackend(device=spec, variant=variant.split("-")[0], dense_warp=variant == "vec-dense")
+                if variant.startswith("vec") and be.variant != "vec":
+                    continue
+                be.prepare(tables)
+                fh = be.upload(frame)
+                t = median_time(lambda: be.score(fh, shapes, c, 10.0), repeats=repeats)
+                rows.append(Row(N, mm, k, f"opencl {spec} {variant}", 1e3 * t, N * mm / t))
+        for r in rows[-(2 + len(devs) * len(variants)):]:
+            if r.N == N and r.m == mm:
+                log(f"  N={N:6d} m={mm:5d} k={k:2d} {r.method:28s} {r.ms:10.2f} ms  {r.samples_per_s / 1e6:8.1f} M samples/s {r.note}")
+    return {"rows": [r.__dict__ for r in rows], "devices": info}
