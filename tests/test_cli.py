@@ -85,3 +85,17 @@ def test_existing_output_needs_force(trained, sequence_files, tmp_path):
     out.write_text("keep me")
     rc = main(["track", sequence_files["video"], "-m", str(trained), "--init", sequence_files["init"], "-o", str(out), "--backend", "numpy", "-q"])
     assert rc == 2 and out.read_text() == "keep me"
+
+
+def test_particle_filter_from_the_command_line_is_reproducible(trained, sequence_files, sequence, tmp_path):
+    outs = []
+    for name in ("a.csv", "b.csv"):
+        out = tmp_path / name
+        rc = main(["track", sequence_files["video"], "-m", str(trained), "--init", sequence_files["init"], "--tracker", "aam-pf",
+                   "--particles", "300", "--seed", "7", "--resampler", "residual", "-o", str(out), "-q"])
+        assert rc == 0
+        outs.append(out.read_text())
+    assert outs[0] == outs[1]
+    frames, occ, shapes = read_track(tmp_path / "a.csv")
+    assert len(frames) == sequence.n_frames and np.all(np.isfinite(shapes))
+    assert occ[sequence.occluded_fraction > 0.9].all() and not occ[:40].any()

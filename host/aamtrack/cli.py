@@ -26,6 +26,7 @@ each IMAGE's landmarks are in a file beside it with the same stem and suffix .pt
 EXAMPLES_TRACK = """examples:
   aamtrack track video.avi -m model.npz --init init.pts --tracker aam -o track.csv
   aamtrack track frames/ -m model.npz --init init.pts --tracker aam -o track.csv --backend numpy
+  aamtrack track video.avi -m model.npz --init init.pts --tracker aam-pf --particles 2000 --seed 1 -o track.csv
 TRACK.csv: header frame,occluded,x0,y0,...; one row per frame from 0; 0-based pixel coordinates,
 empty on frames without an estimate."""
 
@@ -79,11 +80,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("video", metavar="VIDEO", help="a video file OpenCV can read, or a directory of frames (sorted by name)")
     p.add_argument("-m", "--model", required=True, metavar="MODEL.npz")
     p.add_argument("--init", required=True, metavar="INIT.pts", help="the object's landmarks on the first frame (.pts)")
-    p.add_argument("--tracker", default="aam", help="aam (deterministic AAM tracker); default aam")
+    p.add_argument("--tracker", default="aam", choices=("aam", "aam-pf"),
+                   help="aam: the deterministic AAM tracker; aam-pf: the AAM-based particle filter with "
+                        "occlusion detection; default aam")
     p.add_argument("-o", "--output", required=True, metavar="TRACK.csv")
     p.add_argument("--max-iter", type=int, default=30, help="AAM search iterations per frame (default 30)")
     p.add_argument("--seed", type=int, default=0, help="random seed (particle trackers); default 0")
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
+    g = p.add_argument_group("particle filter (--tracker aam-pf); defaults derived from the model")
+    g.add_argument("--particles", type=int, default=1000, help="particles per frame (default 1000)")
+    g.add_argument("--resampler", default="systematic", choices=("systematic", "stratified", "residual", "multinomial"),
+                   help="resampling scheme (default systematic)")
+    g.add_argument("--translation-noise", type=float, default=None, metavar="PX",
+                   help="process noise std of the translation, image pixels (default 2%% of the object size)")
+    g.add_argument("--scale-noise", type=float, default=None, metavar="REL", help="process noise std of the scale, relative (default 0.01)")
+    g.add_argument("--rotation-noise", type=float, default=None, metavar="RAD", help="process noise std of the rotation, radians (default 0.01)")
+    g.add_argument("--appearance-noise", type=float, default=None, metavar="SD",
+                   help="process noise std of each appearance parameter, in its training std (default 0.1)")
+    g.add_argument("--sigma-s", type=float, default=None, help="Lorentzian scale sigma_s of eq. 16 (default from the training residuals)")
+    g.add_argument("--sigma", type=float, default=None, help="weight temperature sigma of eq. 17 (default 0.2)")
+    g.add_argument("--occlusion-threshold", type=float, default=None, metavar="RHO",
+                   help="rho above which a particle fits badly; occlusion when more than half do (default: rho at E = 0.8 m)")
+    g.add_argument("--estimate", choices=("mean", "best"), default="mean", help="weighted mean or best particle (default mean)")
+    g.add_argument("--refine", type=int, default=0, metavar="ITER",
+                   help="refine the estimate with this many AAM search iterations when not occluded (default 0: off)")
+    g.add_argument("--recovery-updates", type=int, default=20, metavar="K",
+                   help="while occluded, the K best particles take an AAM update step (default 20; 0: the paper's pure random walk)")
     _add_backend(p)
     _add_common(p)
 
@@ -173,6 +195,14 @@ def cmd_track(args) -> int:
     init = _read_init(args.init, model.n_points)
     source = FrameSource.open(args.video)
     options = {"max_iter": args.max_iter}
+    if args.tracker == "aam-pf":
+        from .trackers import PFOptions
+
+        options["options"] = PFOptions(
+            n_particles=args.particles, resampler=args.resampler, translation_noise=args.translation_noise,
+            scale_noise=args.scale_noise, rotation_noise=args.rotation_noise, appearance_noise=args.appearance_noise,
+            sigma_s=args.sigma_s, sigma=args.sigma, occlusion_threshold=args.occlusion_threshold, estimate=args.estimate,
+            refine_iterations=args.refine, recovery_updates=args.recovery_updates, seed=args.seed)
     tracker = make_tracker(args.tracker, model, _backend(args), **options)
     writer = TrackWriter(args.output, model.n_points, force=args.force)
     bar = Progress("tracking", source.reported_count, enabled=_show_progress(args))

@@ -24,7 +24,7 @@ from .trackers import TRACKERS, make_tracker
 from .training import train
 from .video import FrameSource, read_image
 
-DEMO_TRACKERS = ("aam",)
+DEMO_TRACKERS = ("aam", "aam-pf")
 
 
 def format_table(rows: dict) -> str:
@@ -55,7 +55,12 @@ def run_demo(out="aamtrack-demo", quick: bool = False, seed: int = 0, backend: s
     be = get_backend(backend, device=device)
     results = {}
     for name in trackers:
-        tracker = make_tracker(name, model, be)
+        opts = {}
+        if name == "aam-pf":
+            from .trackers import PFOptions
+
+            opts["options"] = PFOptions(n_particles=300 if quick else 1000, seed=seed)
+        tracker = make_tracker(name, model, be, **opts)
         source = FrameSource.open(files["video"])
         csv = out / f"track_{name}.csv"
         writer = TrackWriter(csv, model.n_points)

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from .aam import AAMTracker
+from .aam_pf import AAMParticleFilter, PFOptions
 from .base import FrameResult, Tracker
 
-TRACKERS = {"aam": AAMTracker}
+TRACKERS = {"aam": AAMTracker, "aam-pf": AAMParticleFilter}
 
 
 def make_tracker(name: str, model, backend=None, **options) -> Tracker:
@@ -19,4 +20,4 @@ def make_tracker(name: str, model, backend=None, **options) -> Tracker:
     return cls(model, backend, **options)
 
 
-__all__ = ["AAMTracker", "FrameResult", "Tracker", "TRACKERS", "make_tracker"]
+__all__ = ["AAMParticleFilter", "PFOptions", "AAMTracker", "FrameResult", "Tracker", "TRACKERS", "make_tracker"]

@@ -1,0 +1,62 @@
+import numpy as np
+import pytest
+
+from aamtrack.backends import NumpyBackend, get_backend
+from aamtrack.evaluation import score_track
+from aamtrack.trackers import AAMParticleFilter, AAMTracker, PFOptions
+
+
+def run(tracker, seq, n=None):
+    frames = seq.frames[:n] if n else seq.frames
+    res = list(tracker.track(frames.astype(np.float32), seq.landmarks[0]))
+    shapes = np.array([r.shape for r in res])
+    occ = np.array([r.occluded for r in res])
+    return res, shapes, occ
+
+
+def test_particle_filter_tracks_through_the_occlusion(model, sequence):
+    tracker = AAMParticleFilter(model, get_backend("opencl"), PFOptions(n_particles=1000, seed=3))
+    res, shapes, occ = run(tracker, sequence)
+    assert len(res) == sequence.n_frames and np.all(np.isfinite(shapes))  # an estimate on every frame
+    s = score_track(shapes, occ, sequence.landmarks, sequence.occluded(0.25))
+    assert s.tracked_outside >= 0.95
+    assert s.tracked_after == 1.0
+    assert s.precision >= 0.8 and s.recall >= 0.8
+    # the deterministic tracker beside it on the same sequence does not recover
+    det = AAMTracker(model, get_backend("opencl"))
+    _, dshapes, docc = run(det, sequence)
+    assert score_track(dshapes, docc, sequence.landmarks, sequence.occluded(0.25)).tracked_after < 0.2
+
+
+def test_same_seed_same_track(model, sequence):
+    a = run(AAMParticleFilter(model, get_backend("opencl"), PFOptions(n_particles=200, seed=5)), sequence, 25)[1]
+    b = run(AAMParticleFilter(model, get_backend("opencl"), PFOptions(n_particles=200, seed=5)), sequence, 25)[1]
+    np.testing.assert_array_equal(a, b)
+
+
+def test_opencl_and_numpy_backends_give_the_same_track(model, sequence):
+    """Float32 kernels vs the float64 reference: the weights differ by ~1e-5 relative, which can
+    flip a resampled copy now and then; the estimates stay within 0.2% of the object size."""
+    from aamtrack.shapes import normalised_error
+    a = run(AAMParticleFilter(model, get_backend("opencl"), PFOptions(n_particles=150, seed=2)), sequence, 20)[1]
+    b = run(AAMParticleFilter(model, NumpyBackend(), PFOptions(n_particles=150, seed=2)), sequence, 20)[1]
+    assert np.max(normalised_error(a, b)) < 2e-3
+
+
+def test_all_particles_off_the_image_is_flagged_and_finite(model, sequence):
+    tracker = AAMParticleFilter(model, get_backend("opencl"), PFOptions(n_particles=100, seed=0))
+    tracker.start(sequence.frames[0].astype(np.float32), sequence.landmarks[0])
+    tracker.p_est = tracker.p_est + [0, 0, 5000, 5000]  # move everything far off the image
+    tracker.P = tracker.P + [0, 0, 5000, 5000]
+    r = tracker.step(sequence.frames[1].astype(np.float32))
+    assert r.occluded and r.info["degenerate"] and np.all(np.isfinite(r.shape))
+
+
+def test_options_are_checked(model):
+    from aamtrack.errors import InputError
+    with pytest.raises(InputError):
+        AAMParticleFilter(model, NumpyBackend(), PFOptions(n_particles=0))
+    with pytest.raises(InputError):
+        AAMParticleFilter(model, NumpyBackend(), PFOptions(resampler="nope"))
+    with pytest.raises(InputError):
+        AAMParticleFilter(model, NumpyBackend(), PFOptions(sigma=-1.0))
