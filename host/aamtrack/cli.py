@@ -102,8 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--occlusion-threshold", type=float, default=None, metavar="RHO",
                    help="rho above which a particle fits badly; occlusion when more than half do (default: rho at E = 0.8 m)")
     g.add_argument("--estimate", choices=("mean", "best"), default="mean", help="weighted mean or best particle (default mean)")
-    g.add_argument("--refine", type=int, default=0, metavar="ITER",
-                   help="refine the estimate with this many AAM search iterations when not occluded (default 0: off)")
+    g.add_argument("--refine", type=int, default=3, metavar="ITER",
+                   help="refine the estimate with this many AAM search iterations when not occluded (default 3; 0: off)")
     g.add_argument("--recovery-updates", type=int, default=20, metavar="K",
                    help="while occluded, the K best particles take an AAM update step (default 20; 0: the paper's pure random walk)")
     _add_backend(p)

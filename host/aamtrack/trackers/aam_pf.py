@@ -52,7 +52,9 @@ class PFOptions:
     occlusion_threshold : the ``rho`` above which a particle fits badly (default: ``rho`` at
         ``E = 0.8 m``, i.e. a normalised correlation of about 0.6 with the model texture).
     estimate : ``"mean"`` (weighted mean) or ``"best"`` (largest weight).
-    refine_iterations : AAM search iterations refining the estimate when not occluded (0: off).
+    refine_iterations : AAM search iterations refining the estimate when not occluded (default 3;
+        0: the paper's plain filter). bench/tracking.py: it cuts the median error about 3x for
+        about 20% of the frame rate.
     occlusion_spread : while occluded, the process noise grows by this much per occluded frame
         (factor ``1 + occlusion_spread * frames``, at most ``max_spread``), so that the cloud
         keeps covering where a hidden object may have moved (0: the paper's fixed eq. 15 noise).
@@ -73,7 +75,7 @@ class PFOptions:
     sigma: float | None = None
     occlusion_threshold: float | None = None
     estimate: str = "mean"
-    refine_iterations: int = 0
+    refine_iterations: int = 3
     occlusion_spread: float = 0.25
     max_spread: float = 4.0
     recovery_updates: int = 20
