@@ -85,6 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "occlusion detection; default aam")
     p.add_argument("-o", "--output", required=True, metavar="TRACK.csv")
     p.add_argument("--max-iter", type=int, default=30, help="AAM search iterations per frame (default 30)")
+    p.add_argument("--overlay", default=None, metavar="OUT.mp4", help="also write the frames with the estimate drawn (.mp4 or .avi)")
+    p.add_argument("--plot", default=None, metavar="OUT.png", help="also write a plot of the track (centroid per frame, occlusion shaded)")
     p.add_argument("--seed", type=int, default=0, help="random seed (particle trackers); default 0")
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
     g = p.add_argument_group("particle filter (--tracker aam-pf); defaults derived from the model")
@@ -115,10 +117,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-m", "--model", required=True, metavar="MODEL.npz")
     p.add_argument("--init", required=True, metavar="INIT.pts")
     p.add_argument("-o", "--output", required=True, metavar="OUT.pts")
+    p.add_argument("--overlay", default=None, metavar="OUT.png", help="also write the image with the start and the fit drawn")
     p.add_argument("--max-iter", type=int, default=30)
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
     _add_backend(p)
     _add_common(p)
+
+    p = sub.add_parser("devices", help="list the OpenCL platforms and devices, and which one would be used")
+    p.add_argument("--device", default=None, help="the --device value to check (PYOPENCL_CTX syntax)")
+
+    p = sub.add_parser("bench", help="the kernel benchmark at a quick size", epilog="examples:\n  aamtrack bench\n  aamtrack bench --particles 5000 --pixels 5000 --modes 15",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--particles", type=int, default=1000)
+    p.add_argument("--pixels", type=int, default=5000)
+    p.add_argument("--modes", type=int, default=15)
+    p.add_argument("--device", action="append", default=None, help="device(s) to time (default: every device found)")
 
     p = sub.add_parser("demo", help="the paper's experiment on the built-in synthetic sequence", epilog=EXAMPLES_DEMO,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -190,7 +203,9 @@ def cmd_track(args) -> int:
     from .trackers import make_tracker
     from .video import FrameSource
 
-    check_writable(args.output, force=args.force)
+    for out in (args.output, args.overlay, args.plot):
+        if out is not None:
+            check_writable(out, force=args.force)
     model = load_model(args.model)
     init = _read_init(args.init, model.n_points)
     source = FrameSource.open(args.video)
@@ -204,15 +219,32 @@ def cmd_track(args) -> int:
             sigma_s=args.sigma_s, sigma=args.sigma, occlusion_threshold=args.occlusion_threshold, estimate=args.estimate,
             refine_iterations=args.refine, recovery_updates=args.recovery_updates, seed=args.seed)
     tracker = make_tracker(args.tracker, model, _backend(args), **options)
+    from . import render
+
     writer = TrackWriter(args.output, model.n_points, force=args.force)
+    overlay = render.OverlayWriter(args.overlay, fps=source.fps, force=args.force) if args.overlay else None
     bar = Progress("tracking", source.reported_count, enabled=_show_progress(args))
+    current, shapes, flags = {}, [], []
+
+    def frames_once():  # decode each frame once, for the tracker and the overlay
+        for item in source:
+            current["frame"] = item[1]
+            yield item
+
     try:
-        for res in tracker.track(iter(source), init):
+        for res in tracker.track(frames_once(), init):
             writer.write(res.index, res.occluded, res.shape)
+            if overlay is not None:
+                overlay.write(render.annotate(current["frame"], res.index, res.shape, res.occluded, closed=model.contour.closed,
+                                              title=args.tracker))
+            shapes.append(res.shape)
+            flags.append(res.occluded)
             bar.update(res.index + 1)
             log.debug("frame %d: occluded=%d E=%s %s", res.index, res.occluded, res.error, res.info)
     except BaseException as e:
         bar.close()
+        if overlay is not None:
+            overlay.abandon()
         kept = writer.abandon()
         if isinstance(e, KeyboardInterrupt):
             print(f"aamtrack: interrupted after {writer.rows} frames; the rows so far are in {kept}", file=sys.stderr)
@@ -222,6 +254,10 @@ def cmd_track(args) -> int:
         raise
     bar.close()
     writer.commit()
+    if overlay is not None:
+        overlay.commit()
+    if args.plot:
+        render.write_image(args.plot, render.track_plot(shapes, np.array(flags)), force=args.force)
     if source.stopped_early:
         print(f"aamtrack: {args.video}: reading stopped after {source.n_read} of {source.reported_count} frames "
               f"(corrupt or truncated file); {args.output} has {writer.rows} rows", file=sys.stderr)
@@ -237,13 +273,23 @@ def cmd_fit(args) -> int:
     from .output import check_writable
     from .video import read_image
 
-    check_writable(args.output, force=args.force)
+    for out in (args.output, args.overlay):
+        if out is not None:
+            check_writable(out, force=args.force)
     model = load_model(args.model)
     init = _read_init(args.init, model.n_points)
     frame = read_image(args.image)
     fitter = Fitter(model, _backend(args), max_iter=args.max_iter)
     res = fitter.fit_from_shape(fitter.backend.upload(frame), init)
     write_pts(args.output, res.shape)
+    if args.overlay:
+        from . import render
+
+        img = render.to_bgr(frame)
+        render.draw_shape(img, init, render.YELLOW, model.contour.closed, points=False)
+        render.draw_shape(img, res.shape, render.GREEN, model.contour.closed)
+        render.label(img, f"start (yellow), fit (green): error {res.error:.4g}")
+        render.write_image(args.overlay, img, force=args.force)
     print(f"{args.output}: error {res.error:.4g} after {res.iterations} iterations"
           f"{'' if res.converged else ' (not converged)'}; {res.n_outside} samples off the image")
     return 0
@@ -257,7 +303,55 @@ def cmd_demo(args) -> int:
     return 0
 
 
-COMMANDS = {"train": cmd_train, "track": cmd_track, "fit": cmd_fit, "demo": cmd_demo}
+def cmd_devices(args) -> int:
+    import os
+
+    from .backends.opencl import choose_device, default_dense_warp, list_devices, vector_width
+    from .errors import BackendUnavailable
+
+    try:
+        devices = list_devices()
+    except BackendUnavailable as e:
+        print(f"no OpenCL device: {e}")
+        print("the NumPy reference backend still runs: --backend numpy")
+        return 0
+    chosen = choose_device(args.device)
+    for pi, di, p, d in devices:
+        mark = "*" if d.int_ptr == chosen.int_ptr else " "
+        import pyopencl as cl
+
+        kind = cl.device_type.to_string(d.type)
+        print(f"{mark} {pi}:{di}  {d.name}  [{kind}, {d.max_compute_units} compute units, {d.global_mem_size // 2**20} MiB]")
+        print(f"        platform: {p.name} ({p.version})")
+        if d.type & cl.device_type.CPU:
+            print(f"        kernel: aam_score_vec, {vector_width(d)}-wide vectors, dense warp {'on' if default_dense_warp(d) else 'off'}")
+        else:
+            print("        kernel: aam_score_group (one work-group per particle)")
+    why = ("--device " + args.device) if args.device else ("PYOPENCL_CTX=" + os.environ["PYOPENCL_CTX"]) if os.environ.get("PYOPENCL_CTX") else "the first device found"
+    print(f"* would be used ({why}).")
+    print("choose another with --device P:D or PYOPENCL_CTX=P:D (platform:device as listed), e.g. --device 0:0")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .benchmark import run
+
+    res = run(sizes=((args.particles, args.pixels, args.modes),), devices=args.device, repeats=3,
+              log=lambda s: print(s))
+    rows = res["rows"]
+    base = {r["method"]: r["ms"] for r in rows}
+    print()
+    print(f"{'method':28s} {'ms/frame':>10s} {'vs numpy':>9s} {'vs remap':>9s} {'of ceiling':>10s}")
+    for r in rows:
+        extra = ""
+        if r["method"].startswith("opencl"):
+            ceil = res["devices"][r["method"].split()[1]]["ceiling_samples_per_s"]
+            extra = f"{base['numpy float32'] / r['ms']:8.1f}x {base['cv2.remap loop'] / r['ms']:8.1f}x {r['samples_per_s'] / ceil:9.0%}"
+        print(f"{r['method']:28s} {r['ms']:10.2f} {extra}")
+    return 0
+
+
+COMMANDS = {"train": cmd_train, "track": cmd_track, "fit": cmd_fit, "demo": cmd_demo, "devices": cmd_devices, "bench": cmd_bench}
 
 
 def main(argv=None) -> int:

@@ -1,8 +1,10 @@
 """``aamtrack demo``: the paper's experiment on the built-in synthetic sequence.
 
-Makes the sequence, writes it to disk as real files, trains the AAM on 6 of its frames, runs the
-trackers through the same code path as ``aamtrack track`` and prints a table of errors, tracked
-fractions and occlusion precision/recall.
+Makes the sequence and writes it to disk as real files, trains the AAM on 6 of its frames, runs
+the trackers through the same code path as ``aamtrack track`` (video decoded from disk, CSV
+written row by row), and writes into the output folder: each tracker's CSV and overlay video, a
+figure in the layout of the paper's Figs. 1, 3 and 4, a plot of the per-frame normalised error
+with the occluded frames shaded, ``report.md`` and ``summary.json``. Prints the table and paths.
 """
 
 from __future__ import annotations
@@ -13,29 +15,35 @@ from pathlib import Path
 
 import numpy as np
 
-from . import synthetic
+from . import render, synthetic
 from .backends import get_backend
 from .evaluation import score_track
 from .landmarks import read_pts
 from .modelfile import load_model, save_model
 from .output import TrackWriter, read_track
 from .progress import Progress
-from .trackers import TRACKERS, make_tracker
+from .trackers import make_tracker
 from .training import train
 from .video import FrameSource, read_image
 
 DEMO_TRACKERS = ("aam", "aam-pf")
+#: The frames the paper's Figs. 1, 3 and 4 show (1-based, as printed there).
+FIGURE_FRAMES = (1, 23, 54, 62, 67, 115)
+COLUMNS = [("median_error", "median error"), ("tracked_before", "ok before occlusion"), ("tracked_outside", "ok outside occlusion"),
+           ("tracked_after", "ok from 5 after"), ("estimated_fraction", "frames with estimate"),
+           ("occlusion_precision", "occlusion precision"), ("occlusion_recall", "occlusion recall"), ("fps", "fps")]
 
 
 def format_table(rows: dict) -> str:
-    cols = [("median_error", "median err"), ("tracked_before", "ok before"), ("tracked_outside", "ok outside"),
-            ("tracked_after", "ok after"), ("estimated_fraction", "estimated"), ("occlusion_precision", "occ prec"),
-            ("occlusion_recall", "occ recall"), ("fps", "fps")]
-    head = "| tracker | " + " | ".join(c[1] for c in cols) + " |"
-    sep = "|---" * (len(cols) + 1) + "|"
+    head = "| tracker | " + " | ".join(c[1] for c in COLUMNS) + " |"
+    sep = "|---" * (len(COLUMNS) + 1) + "|"
     lines = [head, sep]
     for name, r in rows.items():
-        lines.append(f"| {name} | " + " | ".join("-" if np.isnan(r[k]) else f"{r[k]:.3f}" if k != "fps" else f"{r[k]:.1f}" for k, _ in cols) + " |")
+        cells = []
+        for k, _ in COLUMNS:
+            v = r[k]
+            cells.append("-" if v is None or (isinstance(v, float) and np.isnan(v)) else f"{v:.1f}" if k == "fps" else f"{v:.3f}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -53,7 +61,8 @@ def run_demo(out="aamtrack-demo", quick: bool = False, seed: int = 0, backend: s
     model = load_model(out / "model.npz")
     init = read_pts(files["init"])
     be = get_backend(backend, device=device)
-    results = {}
+    results, shapes_by, occ_by, errors_by = {}, {}, {}, {}
+    paths = {"model": str(out / "model.npz"), "sequence": files["video"]}
     for name in trackers:
         opts = {}
         if name == "aam-pf":
@@ -64,24 +73,60 @@ def run_demo(out="aamtrack-demo", quick: bool = False, seed: int = 0, backend: s
         source = FrameSource.open(files["video"])
         csv = out / f"track_{name}.csv"
         writer = TrackWriter(csv, model.n_points)
+        video = render.OverlayWriter(out / f"overlay_{name}.mp4", fps=source.fps)
         bar = Progress(f"{name:>7}", source.reported_count, enabled=False if quiet else show_progress)
         t0 = time.perf_counter()
-        for res in tracker.track(iter(source), init):
+        current = {}
+
+        def frames_once():  # decode each frame once, for the tracker and the overlay
+            for item in source:
+                current["frame"] = item[1]
+                yield item
+
+        for res in tracker.track(frames_once(), init):
+            frame = current["frame"]
             writer.write(res.index, res.occluded, res.shape)
+            video.write(render.annotate(frame, res.index, res.shape, res.occluded, render.COLOURS.get(name, render.GREEN),
+                                        model.contour.closed, title=name))
             bar.update(res.index + 1)
         dt = time.perf_counter() - t0
         bar.close()
         writer.commit()
+        video.commit()
         _, occ, shapes = read_track(csv)
-        s = score_track(shapes, occ, seq.landmarks, seq.occluded()).summary()
+        sc = score_track(shapes, occ, seq.landmarks, seq.occluded())
+        s = sc.summary()
         s["fps"] = len(shapes) / dt
-        s["csv"] = str(csv)
         results[name] = s
+        shapes_by[name] = [None if not np.all(np.isfinite(x)) else x for x in shapes]
+        occ_by[name] = occ
+        errors_by[name] = sc.errors
+        paths[f"track_{name}"] = str(csv)
+        paths[f"overlay_{name}"] = str(video.path)
+    idx = [f - 1 for f in FIGURE_FRAMES]
+    fig = render.figure_grid(list(trackers), seq.frames, idx, shapes_by, occ_by, model.contour.closed)
+    paths["figure"] = str(render.write_image(out / "figure.png", fig))
+    plot = render.error_plot(errors_by, seq.occluded())
+    paths["error_plot"] = str(render.write_image(out / "errors.png", plot))
     table = format_table(results)
-    (out / "summary.json").write_text(json.dumps(results, indent=2))
+    occ_frames = np.flatnonzero(seq.occluded())
+    report = [
+        "# aamtrack demo", "",
+        f"Built-in synthetic head-and-shoulders sequence: {seq.n_frames} frames, 14 outline points, an occluder crossing it; "
+        f"truly occluded (fraction > 0.25): frames {occ_frames[0] + 1}-{occ_frames[-1] + 1} (1-based). "
+        f"AAM trained on 6 frames ({', '.join(str(t + 1) for t in seq.training_frames)}): {model.n_pixels} texture pixels, "
+        f"{model.n_modes} modes. Backend: {be.name}.", "",
+        "Normalised error: RMS point error over the square root of the ground-truth bounding-box area; "
+        "a frame is tracked ('ok') when it is below 0.05.", "",
+        table, "",
+        "![figure](figure.png)", "", "![errors](errors.png)", "",
+    ]
+    (out / "report.md").write_text("\n".join(report))
+    paths["report"] = str(out / "report.md")
+    (out / "summary.json").write_text(json.dumps({"trackers": results, "paths": paths}, indent=2, default=float))
     if not quiet:
-        print(f"backend: {be.name}; sequence: {seq.n_frames} frames, occluded (fraction > 0.25): "
-              f"frames {np.flatnonzero(seq.occluded())[0]}-{np.flatnonzero(seq.occluded())[-1]}")
+        print(f"backend: {be.name}; {seq.n_frames} frames, truly occluded frames {occ_frames[0] + 1}-{occ_frames[-1] + 1}")
         print(table)
-        print(f"outputs in {out}/")
+        for k, v in paths.items():
+            print(f"  {k:16s} {v}")
     return results
