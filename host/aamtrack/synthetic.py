@@ -125,15 +125,22 @@ def _background(h: int, w: int, rng: np.random.Generator) -> np.ndarray:
     return cv2.GaussianBlur(bg, (3, 3), 0.8)
 
 
-def _occluder_texture(h: int, w: int, rng: np.random.Generator) -> np.ndarray:
+def _occluder_texture(h: int, w: int, rng: np.random.Generator, kind: str = "plain") -> np.ndarray:
+    """``"plain"``: a softly shaded board (a person in a plain coat walking past), no strong
+    edges inside it; ``"checker"``: a 12-pixel checkerboard, edges everywhere."""
     yy, xx = np.mgrid[0:h, 0:w]
-    board = 150 + 50 * (((xx // 12) + (yy // 12)) % 2) - 0.2 * yy
-    return (board + rng.normal(0, 4, size=(h, w))).astype(np.float32)
+    if kind == "checker":
+        board = 150 + 50 * (((xx // 12) + (yy // 12)) % 2) - 0.2 * yy
+        return (board + rng.normal(0, 4, size=(h, w))).astype(np.float32)
+    if kind != "plain":
+        raise ValueError(f"occluder must be 'plain' or 'checker', got {kind!r}")
+    board = 165 - 0.25 * yy + 12 * np.sin(xx / 23.0 + 0.7) * np.cos(yy / 31.0)
+    return (board + rng.normal(0, 2, size=(h, w))).astype(np.float32)
 
 
 def make_sequence(seed: int = 0, n_frames: int = 115, size: tuple[int, int] = (320, 240), *,
                   occlusion: tuple[int, int] = (54, 67), speed: float = 1.0, brightness_change: float = 0.0,
-                  noise: float = 3.0) -> SyntheticSequence:
+                  noise: float = 3.0, occluder: str = "plain") -> SyntheticSequence:
     """Make the sequence.
 
     Parameters
@@ -146,6 +153,7 @@ def make_sequence(seed: int = 0, n_frames: int = 115, size: tuple[int, int] = (3
     brightness_change : relative change of the whole frame's brightness over the sequence
         (e.g. 0.3 brightens it by 30% by the last frame).
     noise : standard deviation of the per-frame Gaussian noise (grey levels).
+    occluder : ``"plain"`` (a softly shaded board) or ``"checker"`` (a checkerboard).
     """
     rng = np.random.default_rng(seed)
     w, h = size
@@ -172,7 +180,7 @@ def make_sequence(seed: int = 0, n_frames: int = 115, size: tuple[int, int] = (3
     frames = np.empty((n_frames, h, w), dtype=np.uint8)
     landmarks = np.empty((n_frames, len(TEMPLATE), 2))
     occ_frac = np.zeros(n_frames)
-    occluder = _occluder_texture(h, occ_w, rng)
+    occluder_img = _occluder_texture(h, occ_w, rng, occluder)
     neck = np.array([0.0, 0.0])
     for i in range(n_frames):
         local = TEMPLATE.copy()
@@ -214,7 +222,7 @@ def make_sequence(seed: int = 0, n_frames: int = 115, size: tuple[int, int] = (3
         left_edge = int(round(right_edge - occ_w))
         x0, x1 = max(left_edge, 0), min(left_edge + occ_w, w)
         if x1 > x0:
-            img[:, x0:x1] = occluder[:, x0 - left_edge:x1 - left_edge]
+            img[:, x0:x1] = occluder_img[:, x0 - left_edge:x1 - left_edge]
             covered = mask[:, x0:x1].sum()
             occ_frac[i] = covered / max(mask.sum(), 1)
         img *= 1.0 + brightness_change * tau[i]
@@ -224,5 +232,6 @@ def make_sequence(seed: int = 0, n_frames: int = 115, size: tuple[int, int] = (3
 
 
 def make_hard_sequence(seed: int = 1) -> SyntheticSequence:
-    """A harder sequence: faster motion, a longer occlusion (frames 50-72), a 35% brightness change."""
-    return make_sequence(seed=seed, speed=1.8, occlusion=(50, 72), brightness_change=0.35, noise=5.0)
+    """A harder sequence: faster motion, a longer occlusion (frames 50-72) by a checkerboard, a
+    35% brightness change and more noise."""
+    return make_sequence(seed=seed, speed=1.8, occlusion=(50, 72), brightness_change=0.35, noise=5.0, occluder="checker")

@@ -11,6 +11,8 @@ State ``x = [p, c]`` (pose and appearance). Each frame:
   ``rho = log(1 + E / 2 sigma_s^2)`` (eq. 16) of every particle; log-weights ``-rho / sigma^2``
   (eq. 17); a particle with more than half its samples off the image is implausible (-inf);
 - occlusion: declared when more than half of the particles have ``rho`` above the threshold;
+  when all of them do, the frame carries no information about the object and the weights are
+  uniform;
 - estimate: the weighted mean (or the best particle), optionally refined by a short AAM search
   when not occluded; then resampling.
 
@@ -192,15 +194,27 @@ class AAMParticleFilter(Tracker):
         best, worst = order[:K], order[-K:]
         Pu, Cu = self._damped_update(fh, P[best], C[best])
         Cu, rho_u, logw_u, bad_u, res_u = self._measure(fh, Pu, Cu)
+        # Only updates that reach a good fit replace particles: on an occluder the update steps
+        # follow its texture, and letting them in would drag the cloud along with it.
+        good = ~bad_u
+        if not np.any(good):
+            return P, C, rho, logw, bad, res
+        Pu, Cu, rho_u, logw_u, bad_u = Pu[good], Cu[good], rho_u[good], logw_u[good], bad_u[good]
+        worst = worst[: int(good.sum())]
         P, C, rho, logw, bad = P.copy(), C.copy(), rho.copy(), logw.copy(), bad.copy()
         P[worst], C[worst], rho[worst], logw[worst], bad[worst] = Pu, Cu, rho_u, logw_u, bad_u
         n_out = np.asarray(res.n_outside).copy()
-        n_out[worst] = res_u.n_outside
+        n_out[worst] = res_u.n_outside[good]
         return P, C, rho, logw, bad, type(res)(res.E, rho, n_out)
 
     def _finish(self, fh, P, C, rho, logw, bad, res) -> FrameResult:
         if self.occluded:
             P, C, rho, logw, bad, res = self._recover(fh, P, C, rho, logw, bad, res)
+        if np.all(bad):
+            # Every particle is an outlier: the frame says nothing about where the object is
+            # (the differences in rho are the occluder's texture), so the weights stay uniform
+            # and the cloud keeps random-walking around where the object was last seen.
+            logw = np.where(np.isfinite(logw), 0.0, logw)
         weights = pf.normalise(logw)
         n_bad = int(np.sum(bad))
         self.occluded = n_bad > self.opt.n_particles / 2
