@@ -187,3 +187,37 @@ def test_device_selection_syntax():
     assert choose_device("0:0").int_ptr == list_devices()[0][3].int_ptr
     with pytest.raises(BackendUnavailable, match="no OpenCL device 9:9"):
         choose_device("9:9")
+
+
+@pytest.mark.parametrize("n_particles,n_points", [(1, 1), (7, 28), (65, 13), (1000, 29)])
+def test_edge_search_matches_reference(device, n_particles, n_points):
+    from aamtrack.backends.numpy_backend import edge_search
+    rng = np.random.default_rng(n_particles * 31 + n_points)
+    w, h = int(rng.integers(30, 140)), int(rng.integers(20, 100))
+    edges = rng.uniform(size=(h, w)) < 0.03
+    pts = rng.uniform([-20, -20], [w + 20, h + 20], size=(n_particles, n_points, 2)).astype(np.float32)
+    ang = rng.uniform(0, 2 * np.pi, size=(n_particles, n_points))
+    nrm = np.stack([np.cos(ang), np.sin(ang)], axis=-1).astype(np.float32)
+    pts[0, 0] = np.nan  # a NaN point finds nothing
+    length = int(rng.integers(1, 15))
+    be = OpenCLBackend(device=device)
+    be.prefill_outputs = True
+    got = be.edge_search(be.upload_edges(edges), pts, nrm, length)
+    exp = edge_search(edges, pts, nrm, length)
+    # Integer-valued outputs from identical float32 operations: no tolerance.
+    np.testing.assert_array_equal(got.found, exp.found)
+    np.testing.assert_array_equal(got.dist, exp.dist)
+    assert not exp.found[0, 0] and exp.dist[0, 0] == length
+    assert np.all(got.dist[~got.found] == length) and np.all(got.dist <= length)
+
+
+def test_edge_search_finds_a_known_line(device):
+    from aamtrack.backends.numpy_backend import edge_search
+    edges = np.zeros((50, 60), np.uint8)
+    edges[:, 30] = 255  # a vertical edge at x = 30
+    pts = np.array([[[25.2, 10.0], [33.0, 20.0], [10.0, 5.0]]], np.float32)
+    nrm = np.array([[[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]]], np.float32)
+    be = OpenCLBackend(device=device)
+    for res in (edge_search(edges, pts, nrm, 8), be.edge_search(be.upload_edges(edges), pts, nrm, 8)):
+        np.testing.assert_array_equal(res.dist[0], [5.0, 3.0, 8.0])
+        np.testing.assert_array_equal(res.found[0], [True, True, False])

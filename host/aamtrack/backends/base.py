@@ -40,6 +40,15 @@ class ScoreResult:
 
 
 @dataclass(frozen=True)
+class EdgeResult:
+    """Per particle and point: ``dist (N, M) float32`` (steps to the nearest edge, ``length``
+    where none) and ``found (N, M) bool``."""
+
+    dist: np.ndarray
+    found: np.ndarray
+
+
+@dataclass(frozen=True)
 class ModelTables:
     """What a backend needs of a model, in the layouts the kernels read.
 
@@ -87,6 +96,15 @@ class Backend(ABC):
     @abstractmethod
     def score(self, frame, shapes: np.ndarray, c: np.ndarray, sigma_s: float) -> ScoreResult:
         """Fused per-particle score of ``(N, n, 2)`` shapes with appearance ``c (N, k)``."""
+
+    @abstractmethod
+    def upload_edges(self, edges: np.ndarray):
+        """Take one binary edge map ``(rows, cols)`` (non-zero: edge); returns a handle."""
+
+    @abstractmethod
+    def edge_search(self, edges, points: np.ndarray, normals: np.ndarray, length: int) -> "EdgeResult":
+        """For ``(N, M, 2)`` points and unit normals (x, y), the nearest edge along each normal,
+        both ways, within ``length`` one-pixel steps."""
 
 
 def standardise(textures: np.ndarray) -> np.ndarray:

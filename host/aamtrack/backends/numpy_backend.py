@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import Backend, ModelTables, SampleResult, ScoreResult, lorentzian, standardise
+from .base import Backend, EdgeResult, ModelTables, SampleResult, ScoreResult, lorentzian, standardise
 
 #: Particles per chunk: bounds the ``(chunk, m, 3, 2)`` float64 temporaries to ~100 MB at m = 20000.
 _CHUNK_ELEMENTS = 4_000_000
@@ -87,3 +87,39 @@ class NumpyBackend(Backend):
             g_model = t.mean_texture[None, :] + c[sl] @ t.texture_basis.T
             E[sl] = np.sum((g_model - standardise(values)) ** 2, axis=1)
         return ScoreResult(E, lorentzian(E, sigma_s), nout)
+
+    def upload_edges(self, edges: np.ndarray):
+        e = np.asarray(edges)
+        if e.ndim != 2:
+            raise ValueError(f"edges must be a (rows, cols) map, got shape {e.shape}")
+        return e != 0
+
+    def edge_search(self, edges, points, normals, length) -> EdgeResult:
+        return edge_search(edges, points, normals, length)
+
+
+def edge_search(edges: np.ndarray, points: np.ndarray, normals: np.ndarray, length: int) -> EdgeResult:
+    """Reference of ``aam_edge_search`` (kernels/aam_edges.cl): for every point, step k = 0..L
+    visits p + k n then p - k n, rounded to the nearest pixel; the first edge pixel found gives
+    the distance k, else L. Positions are computed with the kernel's float32 operations so that
+    the rounding to pixels is the same."""
+    e = np.asarray(edges) != 0
+    h, w = e.shape
+    p = np.asarray(points, dtype=np.float32)
+    n = np.asarray(normals, dtype=np.float32)
+    shape = p.shape[:-1]
+    dist = np.full(shape, np.float32(length), dtype=np.float32)
+    found = np.zeros(shape, dtype=bool)
+    half = np.float32(0.5)
+    for k in range(int(length) + 1):
+        for sk in ((np.float32(k),) if k == 0 else (np.float32(k), np.float32(-k))):
+            with np.errstate(invalid="ignore"):
+                x = (p[..., 0] + sk * n[..., 0]) + half
+                y = (p[..., 1] + sk * n[..., 1]) + half
+                inside = (x >= 0) & (x < np.float32(w)) & (y >= 0) & (y < np.float32(h))
+            ix = np.where(inside, np.floor(np.where(inside, x, 0)), 0).astype(np.intp)
+            iy = np.where(inside, np.floor(np.where(inside, y, 0)), 0).astype(np.intp)
+            hit = inside & e[iy, ix] & ~found
+            dist[hit] = k
+            found |= hit
+    return EdgeResult(dist, found)

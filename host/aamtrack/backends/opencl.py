@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import BackendUnavailable
-from .base import Backend, ModelTables, SampleResult, ScoreResult
+from .base import Backend, EdgeResult, ModelTables, SampleResult, ScoreResult
 
 log = logging.getLogger(__name__)
 
@@ -29,7 +29,7 @@ NO_PLATFORM_HELP = ('install an OpenCL platform: pip install "pyopencl[pocl]" gi
                     "choose a device with --device or PYOPENCL_CTX (e.g. PYOPENCL_CTX=0:0), "
                     "or run the NumPy reference with --backend numpy")
 
-KERNEL_FILES = ("aam_sample.cl", "aam_score.cl")
+KERNEL_FILES = ("aam_sample.cl", "aam_score.cl", "aam_edges.cl")
 
 
 def kernel_dir() -> Path:
@@ -182,6 +182,7 @@ class OpenCLBackend(Backend):
         self._bufs: dict = {}
         #: Tests set this: outputs are pre-filled with NaN (ints with -1) so an unwritten one shows.
         self.prefill_outputs = False
+        self._edge_knl = None
 
     def __repr__(self):
         return f"OpenCLBackend({self.device.name!r}, {self.device.platform.name!r}, variant={self.variant!r})"
@@ -319,8 +320,47 @@ class OpenCLBackend(Backend):
         return ScoreResult(E, rho, nout)
 
 
+    # -- the active-contour measurement ----------------------------------------------------------
+    def upload_edges(self, edges):
+        e = np.ascontiguousarray(np.asarray(edges) != 0, dtype=np.uint8)
+        if e.ndim != 2:
+            raise ValueError(f"edges must be a (rows, cols) map, got shape {e.shape}")
+        buf = self.cl.Buffer(self.context, self.cl.mem_flags.READ_ONLY | self.cl.mem_flags.COPY_HOST_PTR, hostbuf=e)
+        return _Frame(buf, e.shape[1], e.shape[0])
+
+    def edge_search(self, edges, points, normals, length) -> EdgeResult:
+        cl = self.cl
+        if self._edge_knl is None:  # needs no model sizes: built on first use
+            prg = build_program(self.context, self.device, "aam_edges.cl", [f"-I{kernel_dir()}"])
+            self._edge_knl = prg.aam_edge_search
+        p = np.ascontiguousarray(points, dtype=np.float32)
+        nrm = np.ascontiguousarray(normals, dtype=np.float32)
+        if p.shape != nrm.shape or p.shape[-1] != 2:
+            raise ValueError(f"points and normals must both be (..., 2), got {p.shape} and {nrm.shape}")
+        shape = p.shape[:-1]
+        total = int(np.prod(shape))
+        dist = np.empty(shape, np.float32)
+        found = np.empty(shape, np.int32)
+        if total == 0:
+            return EdgeResult(dist, found.astype(bool))
+        pb, nb = self._buffer("edge_points", p.nbytes), self._buffer("edge_normals", nrm.nbytes)
+        cl.enqueue_copy(self.queue, pb, p)
+        cl.enqueue_copy(self.queue, nb, nrm)
+        db, fb = self._buffer("edge_dist", dist.nbytes), self._buffer("edge_found", found.nbytes)
+        self._prefill((db, dist.nbytes, False), (fb, found.nbytes, True))
+        ls = 64
+        gs = ((total + ls - 1) // ls) * ls
+        ev = self._edge_knl(self.queue, (gs,), (ls,), edges.buf, np.int32(edges.w), np.int32(edges.h), pb, nb,
+                            np.int32(total), np.int32(length), db, fb)
+        self._record("edge_search", ev)
+        cl.enqueue_copy(self.queue, dist, db)
+        cl.enqueue_copy(self.queue, found, fb)
+        return EdgeResult(dist, found.astype(bool))
+
+
 @dataclass(frozen=True)
 class _Frame:
     buf: object
     w: int
     h: int
+
