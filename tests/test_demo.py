@@ -20,7 +20,7 @@ def test_demo_writes_every_output(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--quick", "-q"]) == 0
     summary = json.loads((out / "summary.json").read_text())
-    for name in ("aam", "aam-pf"):
+    for name in ("aam", "ac-aam", "aam-pf"):
         frames, occ, shapes = read_track(out / f"track_{name}.csv")
         assert len(frames) == 115
         assert frame_count(out / f"overlay_{name}.mp4") == 115
@@ -28,7 +28,7 @@ def test_demo_writes_every_output(tmp_path, capsys):
         img = cv2.imread(str(out / png))
         assert img is not None and img.size > 0
     fig = cv2.imread(str(out / "figure.png"))
-    assert fig.shape[0] == 2 * 240 and fig.shape[1] == 6 * 320  # two trackers x the paper's six frames
+    assert fig.shape[0] == 3 * 240 and fig.shape[1] == 6 * 320  # three trackers x the paper's six frames
     report = (out / "report.md").read_text()
     assert "| aam-pf |" in report and "figure.png" in report
     t = summary["trackers"]

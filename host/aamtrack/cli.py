@@ -80,17 +80,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("video", metavar="VIDEO", help="a video file OpenCV can read, or a directory of frames (sorted by name)")
     p.add_argument("-m", "--model", required=True, metavar="MODEL.npz")
     p.add_argument("--init", required=True, metavar="INIT.pts", help="the object's landmarks on the first frame (.pts)")
-    p.add_argument("--tracker", default="aam", choices=("aam", "aam-pf"),
-                   help="aam: the deterministic AAM tracker; aam-pf: the AAM-based particle filter with "
-                        "occlusion detection; default aam")
+    p.add_argument("--tracker", default="aam", choices=("aam", "ac", "ac-aam", "aam-pf"),
+                   help="aam: the deterministic AAM tracker; ac: the active-contour particle filter alone; "
+                        "ac-aam: the contour tracker initialising the AAM, switched off under occlusion; "
+                        "aam-pf: the AAM-based particle filter with occlusion detection; default aam")
     p.add_argument("-o", "--output", required=True, metavar="TRACK.csv")
     p.add_argument("--max-iter", type=int, default=30, help="AAM search iterations per frame (default 30)")
     p.add_argument("--overlay", default=None, metavar="OUT.mp4", help="also write the frames with the estimate drawn (.mp4 or .avi)")
     p.add_argument("--plot", default=None, metavar="OUT.png", help="also write a plot of the track (centroid per frame, occlusion shaded)")
     p.add_argument("--seed", type=int, default=0, help="random seed (particle trackers); default 0")
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
-    g = p.add_argument_group("particle filter (--tracker aam-pf); defaults derived from the model")
-    g.add_argument("--particles", type=int, default=1000, help="particles per frame (default 1000)")
+    g = p.add_argument_group("particle trackers (ac, ac-aam, aam-pf); defaults derived from the model")
+    g.add_argument("--particles", type=int, default=None, help="particles per frame (default 1000 for aam-pf, 500 for ac and ac-aam)")
     g.add_argument("--resampler", default="systematic", choices=("systematic", "stratified", "residual", "multinomial"),
                    help="resampling scheme (default systematic)")
     g.add_argument("--translation-noise", type=float, default=None, metavar="PX",
@@ -107,7 +108,23 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--refine", type=int, default=3, metavar="ITER",
                    help="refine the estimate with this many AAM search iterations when not occluded (default 3; 0: off)")
     g.add_argument("--recovery-updates", type=int, default=20, metavar="K",
-                   help="while occluded, the K best particles take an AAM update step (default 20; 0: the paper's pure random walk)")
+                   help="aam-pf: while occluded, the K best particles take an AAM update step (default 20; 0: the paper's pure random walk)")
+    g = p.add_argument_group("active contours (--tracker ac, ac-aam); the noise options above apply too")
+    g.add_argument("--shape-space", choices=("similarity", "affine"), default="similarity",
+                   help="contour shape space (default similarity, 4 dimensions; affine: 6)")
+    g.add_argument("--spline-degree", type=int, choices=(2, 3), default=3, help="B-spline degree (default 3, cubic)")
+    g.add_argument("--samples-per-span", type=int, default=2, help="measurement points per B-spline span (default 2)")
+    g.add_argument("--normal-length", type=float, default=None, metavar="PX",
+                   help="edge search length along each normal, pixels (default 8%% of the object size)")
+    g.add_argument("--contour-sigma", type=float, default=None, metavar="PX",
+                   help="sigma of eq. 12, pixels (default: the number of measurement points)")
+    g.add_argument("--occlusion-fraction", type=float, default=0.5,
+                   help="occlusion when the normals that find no edge exceed this fraction of all (default 0.5)")
+    g.add_argument("--dynamics", choices=("random-walk", "constant-velocity"), default="random-walk",
+                   help="contour process model (default random-walk, eq. 11)")
+    g.add_argument("--canny-low", type=float, default=None, help="Canny low threshold (default: half the high one)")
+    g.add_argument("--canny-high", type=float, default=None,
+                   help="Canny high threshold (default: 4x the frame's median gradient magnitude)")
     _add_backend(p)
     _add_common(p)
 
@@ -210,11 +227,23 @@ def cmd_track(args) -> int:
     init = _read_init(args.init, model.n_points)
     source = FrameSource.open(args.video)
     options = {"max_iter": args.max_iter}
+    if args.tracker in ("ac", "ac-aam"):
+        from .trackers import ACOptions
+
+        kw = dict(n_particles=args.particles or 500, shape_space=args.shape_space, degree=args.spline_degree,
+                  samples_per_span=args.samples_per_span, normal_length=args.normal_length,
+                  translation_noise=args.translation_noise, sigma=args.contour_sigma,
+                  occlusion_fraction=args.occlusion_fraction, dynamics=args.dynamics, canny_low=args.canny_low,
+                  canny_high=args.canny_high, resampler=args.resampler, seed=args.seed)
+        for name in ("scale_noise", "rotation_noise"):
+            if getattr(args, name) is not None:
+                kw[name] = getattr(args, name)
+        options = {"options": ACOptions(**kw)} if args.tracker == "ac" else {"options": ACOptions(**kw), "max_iter": args.max_iter}
     if args.tracker == "aam-pf":
         from .trackers import PFOptions
 
         options["options"] = PFOptions(
-            n_particles=args.particles, resampler=args.resampler, translation_noise=args.translation_noise,
+            n_particles=args.particles or 1000, resampler=args.resampler, translation_noise=args.translation_noise,
             scale_noise=args.scale_noise, rotation_noise=args.rotation_noise, appearance_noise=args.appearance_noise,
             sigma_s=args.sigma_s, sigma=args.sigma, occlusion_threshold=args.occlusion_threshold, estimate=args.estimate,
             refine_iterations=args.refine, recovery_updates=args.recovery_updates, seed=args.seed)
@@ -235,8 +264,9 @@ def cmd_track(args) -> int:
         for res in tracker.track(frames_once(), init):
             writer.write(res.index, res.occluded, res.shape)
             if overlay is not None:
+                contour = res.info.get("contour")
                 overlay.write(render.annotate(current["frame"], res.index, res.shape, res.occluded, closed=model.contour.closed,
-                                              title=args.tracker))
+                                              contour=contour, title=args.tracker))
             shapes.append(res.shape)
             flags.append(res.occluded)
             bar.update(res.index + 1)

@@ -26,7 +26,7 @@ from .trackers import make_tracker
 from .training import train
 from .video import FrameSource, read_image
 
-DEMO_TRACKERS = ("aam", "aam-pf")
+DEMO_TRACKERS = ("aam", "ac-aam", "aam-pf")
 #: The frames the paper's Figs. 1, 3 and 4 show (1-based, as printed there).
 FIGURE_FRAMES = (1, 23, 54, 62, 67, 115)
 COLUMNS = [("median_error", "median error"), ("tracked_before", "ok before occlusion"), ("tracked_outside", "ok outside occlusion"),
@@ -61,7 +61,7 @@ def run_demo(out="aamtrack-demo", quick: bool = False, seed: int = 0, backend: s
     model = load_model(out / "model.npz")
     init = read_pts(files["init"])
     be = get_backend(backend, device=device)
-    results, shapes_by, occ_by, errors_by = {}, {}, {}, {}
+    results, shapes_by, occ_by, errors_by, contours_by = {}, {}, {}, {}, {}
     paths = {"model": str(out / "model.npz"), "sequence": files["video"]}
     for name in trackers:
         opts = {}
@@ -69,6 +69,10 @@ def run_demo(out="aamtrack-demo", quick: bool = False, seed: int = 0, backend: s
             from .trackers import PFOptions
 
             opts["options"] = PFOptions(n_particles=300 if quick else 1000, seed=seed)
+        elif name == "ac-aam":
+            from .trackers import ACOptions
+
+            opts["options"] = ACOptions(n_particles=200 if quick else 500, seed=seed)
         tracker = make_tracker(name, model, be, **opts)
         source = FrameSource.open(files["video"])
         csv = out / f"track_{name}.csv"
@@ -76,7 +80,7 @@ def run_demo(out="aamtrack-demo", quick: bool = False, seed: int = 0, backend: s
         video = render.OverlayWriter(out / f"overlay_{name}.mp4", fps=source.fps)
         bar = Progress(f"{name:>7}", source.reported_count, enabled=False if quiet else show_progress)
         t0 = time.perf_counter()
-        current = {}
+        current, contours = {}, []
 
         def frames_once():  # decode each frame once, for the tracker and the overlay
             for item in source:
@@ -86,8 +90,9 @@ def run_demo(out="aamtrack-demo", quick: bool = False, seed: int = 0, backend: s
         for res in tracker.track(frames_once(), init):
             frame = current["frame"]
             writer.write(res.index, res.occluded, res.shape)
+            contours.append(res.info.get("contour"))
             video.write(render.annotate(frame, res.index, res.shape, res.occluded, render.COLOURS.get(name, render.GREEN),
-                                        model.contour.closed, title=name))
+                                        model.contour.closed, contours[-1], title=name))
             bar.update(res.index + 1)
         dt = time.perf_counter() - t0
         bar.close()
@@ -101,10 +106,11 @@ def run_demo(out="aamtrack-demo", quick: bool = False, seed: int = 0, backend: s
         shapes_by[name] = [None if not np.all(np.isfinite(x)) else x for x in shapes]
         occ_by[name] = occ
         errors_by[name] = sc.errors
+        contours_by[name] = contours if any(c is not None for c in contours) else None
         paths[f"track_{name}"] = str(csv)
         paths[f"overlay_{name}"] = str(video.path)
     idx = [f - 1 for f in FIGURE_FRAMES]
-    fig = render.figure_grid(list(trackers), seq.frames, idx, shapes_by, occ_by, model.contour.closed)
+    fig = render.figure_grid(list(trackers), seq.frames, idx, shapes_by, occ_by, model.contour.closed, contours_by)
     paths["figure"] = str(render.write_image(out / "figure.png", fig))
     plot = render.error_plot(errors_by, seq.occluded())
     paths["error_plot"] = str(render.write_image(out / "errors.png", plot))

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 from .aam import AAMTracker
+from .ac import ACOptions, ACTracker
+from .ac_aam import ACAAMTracker
 from .aam_pf import AAMParticleFilter, PFOptions
 from .base import FrameResult, Tracker
 
-TRACKERS = {"aam": AAMTracker, "aam-pf": AAMParticleFilter}
+TRACKERS = {"aam": AAMTracker, "ac": ACTracker, "ac-aam": ACAAMTracker, "aam-pf": AAMParticleFilter}
 
 
 def make_tracker(name: str, model, backend=None, **options) -> Tracker:
@@ -17,7 +19,9 @@ def make_tracker(name: str, model, backend=None, **options) -> Tracker:
         cls = TRACKERS[name]
     except KeyError:
         raise InputError(f"unknown tracker {name!r}; choose one of {', '.join(TRACKERS)}") from None
+    if cls is ACTracker:
+        options.pop("max_iter", None)
     return cls(model, backend, **options)
 
 
-__all__ = ["AAMParticleFilter", "PFOptions", "AAMTracker", "FrameResult", "Tracker", "TRACKERS", "make_tracker"]
+__all__ = ["ACAAMTracker", "ACOptions", "ACTracker", "AAMParticleFilter", "PFOptions", "AAMTracker", "FrameResult", "Tracker", "TRACKERS", "make_tracker"]
