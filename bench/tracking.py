@@ -23,7 +23,7 @@ from aamtrack import synthetic  # noqa: E402
 from aamtrack.backends import get_backend  # noqa: E402
 from aamtrack.evaluation import score_track  # noqa: E402
 from aamtrack.output import TrackWriter  # noqa: E402
-from aamtrack.trackers import AAMParticleFilter, AAMTracker, PFOptions  # noqa: E402
+from aamtrack.trackers import AAMParticleFilter, AAMTracker, ACAAMTracker, ACOptions, ACTracker, PFOptions  # noqa: E402
 from aamtrack.training import train  # noqa: E402
 from aamtrack.video import FrameSource  # noqa: E402
 
@@ -48,6 +48,15 @@ class Timed:
     def sample(self, *a):
         return self.b.sample(*a)
 
+    def upload_edges(self, e):
+        return self.b.upload_edges(e)
+
+    def edge_search(self, *a):
+        t = time.perf_counter()
+        r = self.b.edge_search(*a)
+        self.score_s += time.perf_counter() - t
+        return r
+
     def score(self, *a):
         t = time.perf_counter()
         r = self.b.score(*a)
@@ -58,17 +67,21 @@ class Timed:
 def make_tracker(kind, model, backend, n, seed=0, **kw):
     if kind == "aam":
         return AAMTracker(model, backend)
+    if kind == "ac":
+        return ACTracker(model, backend, ACOptions(n_particles=n, seed=seed, **kw))
+    if kind == "ac-aam":
+        return ACAAMTracker(model, backend, ACOptions(n_particles=n, seed=seed, **kw))
     return AAMParticleFilter(model, backend, PFOptions(n_particles=n, seed=seed, **kw))
 
 
 def quality(seq, model, label, seeds=(0, 1, 2)):
     rows, data = [], []
-    configs = [("aam", {}), ("aam-pf", {}), ("aam-pf", {"refine_iterations": 0}),
+    configs = [("aam", {}), ("ac-aam", {}), ("aam-pf", {}), ("aam-pf", {"refine_iterations": 0}),
                ("aam-pf", {"refine_iterations": 0, "recovery_updates": 0, "occlusion_spread": 0.0})]
     for kind, kw in configs:
-        for seed in (seeds if kind == "aam-pf" else (0,)):
+        for seed in (seeds if kind != "aam" else (0,)):
             be = get_backend("opencl")
-            tr = make_tracker(kind, model, be, 1000, seed, **kw)
+            tr = make_tracker(kind, model, be, 500 if kind == "ac-aam" else 1000, seed, **kw)
             t = time.perf_counter()
             res = list(tr.track(seq.frames.astype(np.float32), seq.landmarks[0]))
             dt = time.perf_counter() - t
@@ -81,12 +94,13 @@ def quality(seq, model, label, seeds=(0, 1, 2)):
     return rows, data
 
 
-def speed(files, model, particles, seconds, backends=("opencl", "numpy")):
+def speed(files, model, particles, seconds, backends=("opencl", "numpy"), kinds=("aam-pf", "ac", "ac-aam")):
     rows, data = [], []
-    for n in particles:
+    for kind in kinds:
+      for n in particles:
         for bname in backends:
             be = Timed(get_backend(bname))
-            tr = make_tracker("aam-pf", model, be, n)
+            tr = make_tracker(kind, model, be, n)
             src = FrameSource.open(files["video"])
             with tempfile.TemporaryDirectory() as d:
                 writer = TrackWriter(Path(d) / "t.csv", model.n_points)
@@ -102,12 +116,11 @@ def speed(files, model, particles, seconds, backends=("opencl", "numpy")):
                 dt = time.perf_counter() - t0
                 writer.commit()
             fps = frames / dt
-            data.append({"particles": n, "backend": bname, "frames": frames, "fps": fps, "score_share": be.score_s / dt})
-            rows.append([n, bname, frames, f"{fps:.2f}", f"{100 * be.score_s / dt:.0f}%"])
-    for n in particles:
-        f = {d["backend"]: d["fps"] for d in data if d["particles"] == n}
+            data.append({"tracker": kind, "particles": n, "backend": bname, "frames": frames, "fps": fps, "kernel_share": be.score_s / dt})
+            rows.append([kind, n, bname, frames, f"{fps:.2f}", f"{100 * be.score_s / dt:.0f}%"])
+        f = {d["backend"]: d["fps"] for d in data if d["particles"] == n and d["tracker"] == kind}
         if "opencl" in f and "numpy" in f:
-            rows.append([n, "opencl / numpy", "", f"{f['opencl'] / f['numpy']:.1f}x", ""])
+            rows.append([kind, n, "opencl / numpy", "", f"{f['opencl'] / f['numpy']:.1f}x", ""])
     return rows, data
 
 
@@ -133,8 +146,9 @@ def main():
         files = seq.write(d)
         rows, data = speed(files, model, (100, 1000) if args.quick else (100, 1000, 10000), args.seconds)
     print()
-    print(f"whole tracker (aam-pf), frame decode to CSV row; texture {model.n_pixels} pixels, {model.n_modes} modes")
-    print(table(["particles", "backend", "frames", "fps", "time in score"], rows))
+    print(f"whole tracker, frame decode to CSV row; texture {model.n_pixels} pixels, {model.n_modes} modes; "
+          f"kernel time: score (aam-pf) or edge_search (ac, ac-aam)")
+    print(table(["tracker", "particles", "backend", "frames", "fps", "time in kernel"], rows))
     out["speed"] = data
     print("written:", write_json("tracking", out))
 

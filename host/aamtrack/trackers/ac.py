@@ -111,6 +111,9 @@ class ACTracker(Tracker):
         self.backend = backend or NumpyBackend()
         self.spline = BSpline(len(model.contour.indices), opt.degree, model.contour.closed)
         self.params = self.spline.sample_parameters(max(1, int(opt.samples_per_span)))
+        # The measurement points' basis rows, computed once: points = B Q, tangents = dB Q.
+        self.B = self.spline.basis(self.params)
+        self.dB = self.spline.basis_derivative(self.params)
         self.rng = np.random.default_rng(opt.seed)
         self.index = -1
 
@@ -129,6 +132,12 @@ class ACTracker(Tracker):
                 self.noise = np.array([t, t, o.scale_noise, o.rotation_noise])
             else:
                 self.noise = np.array([t, t, o.scale_noise, o.scale_noise, o.affine_noise, o.affine_noise])
+            # Measurement points and tangents are linear in the state: [px; py] = P0 + G X.
+            blk_B = np.kron(np.eye(2), self.B)
+            blk_dB = np.kron(np.eye(2), self.dB)
+            q0 = np.concatenate([self.space.template[:, 0], self.space.template[:, 1]])
+            self._P0, self._G = blk_B @ q0, blk_B @ self.space.W
+            self._T0, self._H = blk_dB @ q0, blk_dB @ self.space.W
         X = self.space.from_control_points(Q)
         self.X = np.broadcast_to(X, (self.opt.n_particles, self.space.dim)).copy()
         self.estimate = X
@@ -145,9 +154,12 @@ class ACTracker(Tracker):
 
     def measure(self, frame, X):
         """Distances summed per particle ``(N,)``, misses per particle ``(N,)`` and the points."""
-        Q = self.space.to_control_points(X)
-        pts = self.spline.points(Q, self.params)
-        nrm = self.spline.normals(Q, self.params)
+        M = len(self.params)
+        pv = self._P0 + X @ self._G.T  # (N, 2M): [x..., y...]
+        tv = self._T0 + X @ self._H.T
+        pts = np.stack([pv[:, :M], pv[:, M:]], axis=-1)
+        nrm = np.stack([-tv[:, M:], tv[:, :M]], axis=-1)
+        nrm /= np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
         edges = edge_map(frame, self.opt.canny_low, self.opt.canny_high)
         res = self.backend.edge_search(self.backend.upload_edges(edges), pts, nrm, self.length)
         return res.dist.sum(axis=1, dtype=np.float64), (~res.found).sum(axis=1)
