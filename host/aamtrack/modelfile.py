@@ -73,7 +73,10 @@ def load_model(path) -> AppearanceModel:
     if p.is_dir():
         raise ModelFormatError(f"{p}: is a directory, not a model file")
     try:
-        with np.load(p, allow_pickle=False) as z:
+        loaded = np.load(p, allow_pickle=False)
+        if not isinstance(loaded, np.lib.npyio.NpzFile):
+            raise ModelFormatError(f"{p}: a single .npy array, not an aamtrack model (.npz)")
+        with loaded as z:
             names = set(z.files)
             if "header" not in names:
                 raise ModelFormatError(f"{p}: not an aamtrack model (no header array)")
