@@ -33,13 +33,23 @@ def summarise(result):
             spec = r["method"].split()[1]
             ceil = result["devices"][spec]["ceiling_samples_per_s"]
             out.append([N, m, k, r["method"], f"{r['ms']:.2f}", f"{r['samples_per_s'] / 1e6:.0f}", f"{np_ms:.1f}",
-                        f"{cv_ms:.1f}", f"{np_ms / r['ms']:.1f}x", f"{cv_ms / r['ms']:.1f}x", f"{r['samples_per_s'] / ceil:.0%}"])
-    return table(["N", "m", "k", "method", "ms/frame", "M px/s", "numpy ms", "remap ms", "vs numpy", "vs remap", "of ceiling"], out)
+                        f"{cv_ms:.1f}", f"{np_ms / r['ms']:.1f}x", f"{cv_ms / r['ms']:.1f}x", f"{r['samples_per_s'] / ceil:.0%}",
+                        r["note"].replace("kernel events ", "")])
+    return table(["N", "m", "k", "method", "ms/frame", "M px/s", "numpy ms", "remap ms", "vs numpy", "vs remap", "of ceiling", "events"], out)
 
 
 def linearity(result):
-    rows = [r for r in result["rows"] if r["method"].startswith("opencl") and r["m"] == min(x["m"] for x in result["rows"] if x["N"] == 1000)]
-    return rows
+    """Time per particle at every N relative to N = 1000, for the texture size of (1000, ~5000, 15)."""
+    rows = [r for r in result["rows"] if r["method"].startswith("opencl") and r["k"] == 15]
+    out = []
+    for method in sorted({r["method"] for r in rows}):
+        rs = sorted((r for r in rows if r["method"] == method), key=lambda r: r["N"])
+        base = next((r for r in rs if r["N"] == 1000), None)
+        if base is None or len(rs) < 2:
+            continue
+        per = base["ms"] / base["N"]
+        out.append([method] + [f"N={r['N']}: {r['ms'] / r['N'] / per:.2f}" for r in rs])
+    return out
 
 
 def main():
@@ -54,6 +64,12 @@ def main():
     res = run(sizes=sizes, devices=args.device)
     print()
     print(summarise(res))
+    lin = linearity(res)
+    if lin and args.linearity:
+        print()
+        print("time per particle relative to N = 1000 (1.00 = linear):")
+        for row in lin:
+            print("  " + "  ".join(row))
     print("written:", write_json("kernels", res))
 
 

@@ -190,13 +190,14 @@ def run(sizes=((1000, 5000, 15), (10000, 5000, 15), (1000, 20000, 30), (100000, 
         rows.append(Row(N, mm, k, "cv2.remap loop", 1e3 * t_cv, N * mm / t_cv, note))
         for spec in devs:
             for variant in variants:
-                be = OpenCLBackend(device=spec, variant=variant.split("-")[0], dense_warp=variant == "vec-dense")
+                be = OpenCLBackend(device=spec, variant=variant.split("-")[0], dense_warp=variant == "vec-dense", profile=True)
                 if variant.startswith("vec") and be.variant != "vec":
                     continue
                 be.prepare(tables)
                 fh = be.upload(frame)
                 t = median_time(lambda: be.score(fh, shapes, c, 10.0), repeats=repeats)
-                rows.append(Row(N, mm, k, f"opencl {spec} {variant}", 1e3 * t, N * mm / t))
+                ev = float(np.median(be.profile_times().get("score", [np.nan])))
+                rows.append(Row(N, mm, k, f"opencl {spec} {variant}", 1e3 * t, N * mm / t, f"kernel events {1e3 * ev:.2f} ms"))
         for r in rows[-(2 + len(devs) * len(variants)):]:
             if r.N == N and r.m == mm:
                 log(f"  N={N:6d} m={mm:5d} k={k:2d} {r.method:28s} {r.ms:10.2f} ms  {r.samples_per_s / 1e6:8.1f} M samples/s {r.note}")

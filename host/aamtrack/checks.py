@@ -24,16 +24,6 @@ def as_points(points, name: str = "points", n_points: int | None = None) -> np.n
     return arr
 
 
-def as_shapes(shapes, n_points: int, name: str = "shapes") -> np.ndarray:
-    """Return ``shapes`` as an ``(N, n_points, 2)`` array (float64), accepting one ``(n, 2)`` shape."""
-    arr = np.asarray(shapes, dtype=np.float64)
-    if arr.ndim == 2:
-        arr = arr[None]
-    if arr.ndim != 3 or arr.shape[1:] != (n_points, 2):
-        raise InputError(f"{name} must have shape (N, {n_points}, 2), got {arr.shape}")
-    return arr
-
-
 def as_frame(image, name: str = "frame") -> np.ndarray:
     """Return a 2-D grey frame as C-contiguous ``(rows, cols) float32``.
 
@@ -65,16 +55,3 @@ def as_frame(image, name: str = "frame") -> np.ndarray:
         raise InputError(f"{name} has non-finite pixel values")
     return np.ascontiguousarray(out)
 
-
-def positive_int(value, name: str) -> int:
-    v = int(value)
-    if v < 1 or v != value:
-        raise InputError(f"{name} must be a positive integer, got {value!r}")
-    return v
-
-
-def fraction(value, name: str, *, open_low: bool = True) -> float:
-    v = float(value)
-    if not (0.0 < v <= 1.0) if open_low else not (0.0 <= v <= 1.0):
-        raise InputError(f"{name} must lie in (0, 1], got {value!r}")
-    return v

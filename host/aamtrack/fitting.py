@@ -82,8 +82,9 @@ class Fitter:
         tex = self.backend.sample(frame, m.image_shape(p, c0)[None]).textures[0]
         return p, m.appearance_from(b_s, tex)
 
-    def fit(self, frame, p: np.ndarray, c: np.ndarray) -> FitResult:
-        """Search from pose ``p (4,)`` and appearance ``c (k,)`` on an uploaded frame."""
+    def fit(self, frame, p: np.ndarray, c: np.ndarray, max_iter: int | None = None) -> FitResult:
+        """Search from pose ``p (4,)`` and appearance ``c (k,)`` on an uploaded frame
+        (``max_iter`` overrides the fitter's for this search)."""
         m = self.model
         p = np.asarray(p, dtype=np.float64).copy()
         c = m.clip_appearance(np.asarray(c, dtype=np.float64).copy())
@@ -92,7 +93,7 @@ class Fitter:
         history = [E]
         converged = False
         it = 0
-        for it in range(1, self.max_iter + 1):
+        for it in range(1, (self.max_iter if max_iter is None else int(max_iter)) + 1):
             delta = self.R @ r
             P, C = apply_update(p[None], c[None], self.damping[:, None] * delta[None])
             C = m.clip_appearance(C)

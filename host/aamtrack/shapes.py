@@ -17,9 +17,6 @@ from __future__ import annotations
 
 import numpy as np
 
-IDENTITY_POSE = np.zeros(4)
-
-
 def to_vector(points: np.ndarray) -> np.ndarray:
     """``(..., n, 2)`` points -> ``(..., 2n)`` vectors ``[x1..xn, y1..yn]``."""
     points = np.asarray(points)

@@ -224,8 +224,7 @@ class AAMParticleFilter(Tracker):
         p_est, c_est = self._estimate(P, C, weights.w)
         error = None
         if self.opt.refine_iterations > 0 and not self.occluded:
-            self.fitter.max_iter = self.opt.refine_iterations
-            fit = self.fitter.fit(fh, p_est, c_est)
+            fit = self.fitter.fit(fh, p_est, c_est, max_iter=self.opt.refine_iterations)
             p_est, c_est, error = fit.pose, fit.appearance, fit.error
         scale, _ = sh.pose_scale_angle(p_est)
         if not (np.all(np.isfinite(p_est)) and np.all(np.isfinite(c_est)) and scale > 1e-6):
