@@ -99,3 +99,11 @@ def test_particle_filter_from_the_command_line_is_reproducible(trained, sequence
     frames, occ, shapes = read_track(tmp_path / "a.csv")
     assert len(frames) == sequence.n_frames and np.all(np.isfinite(shapes))
     assert occ[sequence.occluded_fraction > 0.9].all() and not occ[:40].any()
+
+
+def test_option_errors_are_one_line_exit_2():
+    for argv in (["track", "x.avi", "-m", "m.npz", "--init", "i.pts", "--tracker", "nope", "-o", "t.csv"], ["track", "x.avi"],
+                 ["train", "a.png", "-o", "m.npz", "--variance", "lots"]):
+        p = subprocess.run([sys.executable, "-m", "aamtrack", *argv], capture_output=True, text=True)
+        lines = [l for l in p.stderr.splitlines() if l.strip()]
+        assert p.returncode == 2 and len(lines) == 1 and lines[0].startswith("aamtrack: error:"), p.stderr

@@ -53,11 +53,18 @@ def _add_backend(p: argparse.ArgumentParser) -> None:
                         "default: $PYOPENCL_CTX, else the first device")
 
 
+class _Parser(argparse.ArgumentParser):
+    """Option errors as one line on standard error and exit status 2, like every bad input."""
+
+    def error(self, message):
+        self.exit(2, f"aamtrack: error: {message} (see '{self.prog} --help')\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="aamtrack", description="Occlusion-robust Active Appearance Model tracking "
+    parser = _Parser(prog="aamtrack", description="Occlusion-robust Active Appearance Model tracking "
                                      "(Hoffmann, Herbst and Hunter, VISAPP 2007).")
     parser.add_argument("--version", action="version", version=f"aamtrack {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
     p = sub.add_parser("train", help="train an AAM from annotated images", epilog=EXAMPLES_TRAIN,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
