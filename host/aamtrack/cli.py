@@ -328,7 +328,7 @@ def cmd_fit(args) -> int:
         render.label(img, f"start (yellow), fit (green): error {res.error:.4g}")
         render.write_image(args.overlay, img, force=args.force)
     print(f"{args.output}: error {res.error:.4g} after {res.iterations} iterations"
-          f"{'' if res.converged else ' (not converged)'}; {res.n_outside} samples off the image")
+          f"{'' if res.converged else ' (stopped at the iteration limit)'}; {res.n_outside} samples off the image")
     return 0
 
 
