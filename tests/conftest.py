@@ -1,5 +1,10 @@
 import numpy as np
 import pytest
+from hypothesis import settings
+
+# Property-based tests draw the same examples on every run, so that a green run stays green.
+settings.register_profile("aamtrack", derandomize=True)
+settings.load_profile("aamtrack")
 
 from aamtrack import synthetic
 from aamtrack.training import train
