@@ -263,3 +263,19 @@ def test_model_loader_raises_only_model_format_errors(model_file, tmp_path, blob
         load_model(p)
     except ModelFormatError:
         pass
+
+
+def test_corrupt_frame_in_the_middle(model_file, sequence_files, tmp_path):
+    data = bytearray(Path(sequence_files["video"]).read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + 3000] = np.random.default_rng(0).integers(0, 256, 3000, dtype=np.uint8).tobytes()
+    bad = tmp_path / "corrupt.avi"
+    bad.write_bytes(bytes(data))
+    out = tmp_path / "t.csv"
+    p = cli("track", bad, "-m", model_file, "--init", sequence_files["init"], "--tracker", "aam-pf", "--particles", "200",
+            "-o", out, "-q")
+    assert p.returncode == 0 and "Traceback" not in p.stderr
+    frames, _, shapes = read_track(out)
+    # the decoder either returns the damaged frame (every row is there) or stops, and then says where
+    assert len(frames) == 115 or f"after {len(frames)} of 115" in p.stderr
+    assert np.all(np.isfinite(shapes))
