@@ -31,6 +31,9 @@
  */
 #include "aam_common.h"
 
+#ifndef AAM_MARGIN
+#define AAM_MARGIN 0.01f   /* pixels: keeps the interior test clear of float32 rounding */
+#endif
 #ifndef AAM_DENSE_WARP
 #define AAM_DENSE_WARP 0   /* 1: aam_score_vec warps with pix_dense (no gathers; for few points) */
 #endif
@@ -119,6 +122,15 @@ __kernel void aam_score_vec(__global const float *frame, const int w, const int 
 #endif
     const float shift = aam_first_sample(frame, w, h, shape, pix_vert, pix_w);
     const float wm = (float)(w - 1), hm = (float)(h - 1);
+    /* Every texture position is a convex combination of three of the particle's points, so a
+     * particle whose points all lie inside the image, clear of its last row and column (the
+     * margin covers float32 rounding), samples only inside: its loop needs no clamp, no NaN
+     * test, no neighbour guard and no out-of-image count, and computes the same values. */
+    bool interior = true;
+    for (int i = 0; i < N_POINTS; ++i) {
+        const float px = shape[2 * i], py = shape[2 * i + 1];
+        interior = interior && px >= AAM_MARGIN && px <= wm - AAM_MARGIN && py >= AAM_MARGIN && py <= hm - AAM_MARGIN;
+    }
     aam_floatv s_h = 0.0f, s_hh = 0.0f, s_m = 0.0f, s_mm = 0.0f, s_mh = 0.0f;
     aam_intv n_in = 0;
     int j = 0;
@@ -147,12 +159,21 @@ __kernel void aam_score_vec(__global const float *frame, const int w, const int 
         const aam_floatv x = w0 * (aam_floatv)AAM_LANES(AAM_X0) + w1 * (aam_floatv)AAM_LANES(AAM_X1) + w2 * (aam_floatv)AAM_LANES(AAM_X2);
         const aam_floatv y = w0 * (aam_floatv)AAM_LANES(AAM_Y0) + w1 * (aam_floatv)AAM_LANES(AAM_Y1) + w2 * (aam_floatv)AAM_LANES(AAM_Y2);
 #endif
-        /* the out-of-image rule of aam_bilinear, lane-wise */
-        n_in -= isgreaterequal(x, 0.0f) & islessequal(x, wm) & isgreaterequal(y, 0.0f) & islessequal(y, hm);
-        const aam_floatv xc = select(clamp(x, 0.0f, wm), (aam_floatv)0.0f, isnan(x));
-        const aam_floatv yc = select(clamp(y, 0.0f, hm), (aam_floatv)0.0f, isnan(y));
-        const aam_intv x0 = min(AAM_CONVERT_INT(floor(xc)), w - 2);
-        const aam_intv y0 = min(AAM_CONVERT_INT(floor(yc)), h - 2);
+        aam_floatv xc, yc;
+        aam_intv x0, y0;
+        if (interior) {
+            xc = x;
+            yc = y;
+            x0 = AAM_CONVERT_INT(x);  /* truncation is floor for x >= 0 */
+            y0 = AAM_CONVERT_INT(y);
+        } else {
+            /* the out-of-image rule of aam_bilinear, lane-wise */
+            n_in -= isgreaterequal(x, 0.0f) & islessequal(x, wm) & isgreaterequal(y, 0.0f) & islessequal(y, hm);
+            xc = select(clamp(x, 0.0f, wm), (aam_floatv)0.0f, isnan(x));
+            yc = select(clamp(y, 0.0f, hm), (aam_floatv)0.0f, isnan(y));
+            x0 = min(AAM_CONVERT_INT(floor(xc)), w - 2);
+            y0 = min(AAM_CONVERT_INT(floor(yc)), h - 2);
+        }
         const aam_floatv fx = xc - AAM_CONVERT_FLOAT(x0), fy = yc - AAM_CONVERT_FLOAT(y0);
         const aam_intv o = y0 * w + x0;
         /* each pixel with its right neighbour: one 8-byte load per row and lane */
@@ -176,7 +197,7 @@ __kernel void aam_score_vec(__global const float *frame, const int w, const int 
         s_mh = mad(gm, hv, s_mh);
     }
     float acc[5] = {aam_hsum(s_h), aam_hsum(s_hh), aam_hsum(s_m), aam_hsum(s_mm), aam_hsum(s_mh)};
-    int outside = j - aam_hsumi(n_in);
+    int outside = interior ? 0 : j - aam_hsumi(n_in);
     for (; j < N_PIXELS; ++j)
         aam_accumulate_pixel(frame, w, h, shape, pix_vert, pix_w, mean_tex, basis, cc, j, shift, acc, &outside);
     const float E = aam_finish_E(acc[0], acc[1], acc[2], acc[3], acc[4]);

@@ -221,3 +221,42 @@ def test_edge_search_finds_a_known_line(device):
     for res in (edge_search(edges, pts, nrm, 8), be.edge_search(be.upload_edges(edges), pts, nrm, 8)):
         np.testing.assert_array_equal(res.dist[0], [5.0, 3.0, 8.0])
         np.testing.assert_array_equal(res.found[0], [True, True, False])
+
+
+@pytest.mark.parametrize("variant", ["vec", "vec-dense", "group"])
+def test_score_interior_and_border_particles(device, variant):
+    """Particles wholly inside the image take the vector kernel's fast path (no clamping or
+    counting); particles that touch the border within the margin, or sit exactly on it, take
+    the general one. Both must agree with the reference."""
+    rng = np.random.default_rng(77)
+    ref_pts, tables = random_tables(rng, target_pixels=1501, n_modes=6)
+    w, h = 120, 90
+    frame = frame_of(rng, w, h)
+    base = (ref_pts - ref_pts.min(axis=0)) / np.ptp(ref_pts, axis=0).max() * 40
+    shapes = []
+    for i in range(40):
+        s = base + rng.uniform(5, 40, size=2)  # well inside
+        shapes.append(s)
+    for gap in (0.02, 0.005, 0.0, -0.003):  # right and bottom edges at W-1-gap, H-1-gap
+        s = base + rng.uniform(5, 40, size=2)
+        s = s + [w - 1 - gap - s[:, 0].max(), 0]
+        shapes.append(s)
+        s2 = base + rng.uniform(5, 40, size=2)
+        s2 = s2 + [0, h - 1 - gap - s2[:, 1].max()]
+        shapes.append(s2)
+        s3 = base + [gap + 0.0, 10.0] - [base[:, 0].min(), 0]
+        shapes.append(s3)
+    shapes = np.array(shapes, dtype=np.float32)
+    c = rng.normal(size=(len(shapes), tables.n_modes)).astype(np.float32)
+    be = OpenCLBackend(device=device, variant=variant.split("-")[0], dense_warp=variant == "vec-dense")
+    if variant.startswith("vec") and not be.device.type & cl.device_type.CPU:
+        pytest.skip("the vector variant is built for CPU devices")
+    be.prefill_outputs = True
+    be.prepare(tables)
+    ref = NumpyBackend()
+    ref.prepare(tables)
+    got = be.score(be.upload(frame), shapes, c, 4.0)
+    exp = ref.score(ref.upload(frame), shapes.astype(np.float64), c.astype(np.float64), 4.0)
+    check_close("E", got.E, exp.E, E_RTOL)
+    assert np.all(got.n_outside[:40] == 0) and np.all(exp.n_outside[:40] == 0)
+    assert np.max(np.abs(got.n_outside - exp.n_outside)) <= OUTSIDE_ATOL
