@@ -1,7 +1,6 @@
 import json
 
 import cv2
-import numpy as np
 
 from aamtrack.cli import main
 from aamtrack.output import read_track

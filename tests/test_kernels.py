@@ -1,7 +1,5 @@
 """The OpenCL kernels against the NumPy reference on every OpenCL device found (PoCL in CI)."""
 
-import os
-
 import numpy as np
 import pytest
 

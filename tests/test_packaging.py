@@ -8,7 +8,6 @@ from pathlib import Path
 
 import pytest
 
-import aamtrack
 from aamtrack.backends.opencl import KERNEL_FILES, kernel_dir
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from pathlib import Path
 
 import numpy as np
 
@@ -260,20 +259,13 @@ def cmd_track(args) -> int:
     writer = TrackWriter(args.output, model.n_points, force=args.force)
     overlay = render.OverlayWriter(args.overlay, fps=source.fps, force=args.force) if args.overlay else None
     bar = Progress("tracking", source.reported_count, enabled=_show_progress(args))
-    current, shapes, flags = {}, [], []
-
-    def frames_once():  # decode each frame once, for the tracker and the overlay
-        for item in source:
-            current["frame"] = item[1]
-            yield item
-
+    shapes, flags = [], []
     try:
-        for res in tracker.track(frames_once(), init):
+        for frame, res in tracker.track_with_frames(source, init):
             writer.write(res.index, res.occluded, res.shape)
             if overlay is not None:
-                contour = res.info.get("contour")
-                overlay.write(render.annotate(current["frame"], res.index, res.shape, res.occluded, closed=model.contour.closed,
-                                              contour=contour, title=args.tracker))
+                overlay.write(render.annotate(frame, res.index, res.shape, res.occluded, closed=model.contour.closed,
+                                              contour=res.info.get("contour"), title=args.tracker))
             shapes.append(res.shape)
             flags.append(res.occluded)
             bar.update(res.index + 1)

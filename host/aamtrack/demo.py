@@ -80,15 +80,8 @@ def run_demo(out="aamtrack-demo", quick: bool = False, seed: int = 0, backend: s
         video = render.OverlayWriter(out / f"overlay_{name}.mp4", fps=source.fps)
         bar = Progress(f"{name:>7}", source.reported_count, enabled=False if quiet else show_progress)
         t0 = time.perf_counter()
-        current, contours = {}, []
-
-        def frames_once():  # decode each frame once, for the tracker and the overlay
-            for item in source:
-                current["frame"] = item[1]
-                yield item
-
-        for res in tracker.track(frames_once(), init):
-            frame = current["frame"]
+        contours = []
+        for frame, res in tracker.track_with_frames(source, init):
             writer.write(res.index, res.occluded, res.shape)
             contours.append(res.info.get("contour"))
             video.write(render.annotate(frame, res.index, res.shape, res.occluded, render.COLOURS.get(name, render.GREEN),

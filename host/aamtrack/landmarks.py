@@ -13,7 +13,6 @@ In memory, landmarks are ``(n, 2) float64`` (x, y), 0-based pixel centres (OpenC
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 

@@ -13,8 +13,6 @@ object's pixels that the occluder hides in frame ``t``.
 
 from __future__ import annotations
 
-import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -195,7 +193,6 @@ def make_sequence(seed: int = 0, n_frames: int = 115, size: tuple[int, int] = (3
         mask = np.zeros((h, w), dtype=bool)
         # Inverse piecewise-affine map: image pixel -> template coordinates, triangle by triangle.
         for tri in tris:
-            src = TEMPLATE[tri].astype(np.float32)
             dst = pts[tri].astype(np.float32)
             lo = np.floor(dst.min(axis=0)).astype(int)
             hi = np.ceil(dst.max(axis=0)).astype(int)

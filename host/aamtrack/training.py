@@ -128,7 +128,7 @@ def _ridge_dual_cv(A: np.ndarray, X: np.ndarray, groups: np.ndarray, grid=(1e-4,
     xs = X.std(axis=0) + 1e-12
     G = A @ A.T
     scale = np.trace(G) / len(G)
-    best, best_err = grid[0], np.inf
+    best = grid[0]
     uniq = np.unique(groups)
     if len(uniq) >= 2:
         errs = np.zeros(len(grid))
@@ -141,7 +141,7 @@ def _ridge_dual_cv(A: np.ndarray, X: np.ndarray, groups: np.ndarray, grid=(1e-4,
                 pred = cross @ (vx / (d + lam * scale)[:, None])
                 errs[gi] += np.sum(((pred - X[va]) / xs) ** 2)
         gi = int(np.argmin(errs))
-        best, best_err = grid[gi], errs[gi]
+        best = grid[gi]
     coef = np.linalg.solve(G + best * scale * np.eye(len(G)), X)  # (M, K)
     return coef.T @ A, best
 

@@ -4,8 +4,6 @@ previous frame's result. No occlusion detection: it is the baseline that fails u
 
 from __future__ import annotations
 
-import numpy as np
-
 from ..backends import Backend
 from ..fitting import Fitter
 from ..model import AppearanceModel

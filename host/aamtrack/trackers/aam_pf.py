@@ -30,7 +30,6 @@ import numpy as np
 from .. import particles as pf
 from .. import shapes as sh
 from ..backends import Backend
-from ..backends.base import standardise
 from ..errors import InputError
 from ..fitting import Fitter
 from ..model import AppearanceModel, apply_update

@@ -12,7 +12,7 @@ weights are uniform (the edges found are the occluder's) and the contour only ra
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 

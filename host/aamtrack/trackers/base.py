@@ -45,6 +45,12 @@ class Tracker(ABC):
 
     def track(self, frames: Iterable, init_shape: np.ndarray) -> Iterator[FrameResult]:
         """Track over ``frames`` (arrays, or ``(index, array)`` pairs) from ``init_shape`` on the first."""
+        for _, res in self.track_with_frames(frames, init_shape):
+            yield res
+
+    def track_with_frames(self, frames: Iterable, init_shape: np.ndarray) -> Iterator[tuple[np.ndarray, FrameResult]]:
+        """Like :meth:`track`, yielding ``(frame, result)`` so that callers that draw the frame
+        (overlays) decode it only once."""
         first = True
         for item in frames:
             frame = item[1] if isinstance(item, tuple) else item
@@ -53,4 +59,4 @@ class Tracker(ABC):
                 first = False
             else:
                 res = self.step(frame)
-            yield res
+            yield frame, res
