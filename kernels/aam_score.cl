@@ -8,63 +8,21 @@
  *     rho = log(1 + E / (2 sigma_s^2))                         (eq. 16)
  * and the number of samples whose position was off the image. One pass: the N x m texture
  * matrix never goes to memory; only five sums per particle are kept (of the samples shifted by
- * the particle's first sample, so that float32 does not cancel):
+ * one sample of the particle, so that float32 does not cancel):
  *     S_h = sum h, S_hh = sum h^2, S_m = sum g_model, S_mm = sum g_model^2, S_mh = sum g_model h.
  *
- * Two variants compute the same function: aam_score_vec (one work-item per particle looping
- * over the pixels in AAM_VEC-wide vectors: the shape that wins on CPU devices) and
- * aam_score_group (one work-group per particle with a local-memory reduction: GPUs).
- *
- * Buffers (all global):
- *   frame    [h][w] float, row-major, grey levels
- *   shapes   [n][N_POINTS][2] float, (x, y) image pixels
- *   c        [n][N_MODES] float, appearance parameters
- *   pix_vert [3][N_PIXELS] int, vertex k of each pixel's triangle
- *   pix_w    [3][N_PIXELS] float, barycentric coordinate k of each pixel
- *   mean_tex [N_PIXELS] float, g_bar (standardised texture space)
- *   basis    [N_MODES][N_PIXELS] float, Phi_g Phi_c,g transposed
- *   pix_dense [N_POINTS][N_PIXELS] float, the warp as a dense matrix: pixel j's position is
- *            sum_i pix_dense[i][j] * shape[i] (three non-zeros per column); read by
- *            aam_score_vec only when AAM_DENSE_WARP is 1, else any buffer
- *   E, rho   [n] float, out;  n_outside [n] int, out
- * inv_two_s2 = 1 / (2 sigma_s^2).
+ * Two variants compute the same function: aam_score_runs (one work-item per particle looping
+ * over the pixels triangle by triangle in AAM_VEC-wide vectors: the shape that wins on CPU
+ * devices) and aam_score_group (one work-group per particle with a local-memory reduction:
+ * GPUs).
  */
 #include "aam_common.h"
 
 #ifndef AAM_MARGIN
 #define AAM_MARGIN 0.01f   /* pixels: keeps the interior test clear of float32 rounding */
 #endif
-#ifndef AAM_DENSE_WARP
-#define AAM_DENSE_WARP 0   /* 1: aam_score_vec warps with pix_dense (no gathers; for few points) */
-#endif
 
-#if AAM_VEC == 8
-typedef float8 aam_floatv;
-typedef int8 aam_intv;
-#define AAM_VLOADF vload8
-#define AAM_VLOADI vload8
-#define AAM_LANES(F) (F(0), F(1), F(2), F(3), F(4), F(5), F(6), F(7))
-#define AAM_EACH(F) F(0) F(1) F(2) F(3) F(4) F(5) F(6) F(7)
-#define AAM_CONVERT_INT convert_int8
-#define AAM_CONVERT_FLOAT convert_float8
-inline float aam_hsum(const float8 v) { const float4 a = v.lo + v.hi; const float2 b = a.lo + a.hi; return b.x + b.y; }
-inline int aam_hsumi(const int8 v) { const int4 a = v.lo + v.hi; const int2 b = a.lo + a.hi; return b.x + b.y; }
-#elif AAM_VEC == 4
-typedef float4 aam_floatv;
-typedef int4 aam_intv;
-#define AAM_VLOADF vload4
-#define AAM_VLOADI vload4
-#define AAM_LANES(F) (F(0), F(1), F(2), F(3))
-#define AAM_EACH(F) F(0) F(1) F(2) F(3)
-#define AAM_CONVERT_INT convert_int4
-#define AAM_CONVERT_FLOAT convert_float4
-inline float aam_hsum(const float4 v) { const float2 b = v.lo + v.hi; return b.x + b.y; }
-inline int aam_hsumi(const int4 v) { const int2 b = v.lo + v.hi; return b.x + b.y; }
-#elif AAM_VEC != 1
-#error "AAM_VEC must be 1, 4 or 8"
-#endif
-
-/* Accumulate one scalar pixel j into the five sums (shared by the tail loop and the group kernel). */
+/* Accumulate one scalar pixel j into the five sums (the group kernel). */
 inline void aam_accumulate_pixel(__global const float *frame, const int w, const int h,
                                  __global const float *shape, __global const int *pix_vert,
                                  __global const float *pix_w, __global const float *mean_tex,
@@ -75,36 +33,207 @@ inline void aam_accumulate_pixel(__global const float *frame, const int w, const
     const float hv = aam_bilinear(frame, w, h, pos.x, pos.y, outside) - shift;
     float gm = mean_tex[j];
     for (int k = 0; k < N_MODES; ++k)
-        gm = mad(cc[k], basis[k * N_PIXELS + j], gm);
+        gm = cc[k] * basis[k * N_PIXELS + j] + gm;
     acc[0] += hv;
-    acc[1] = mad(hv, hv, acc[1]);
+    acc[1] = hv * hv + acc[1];
     acc[2] += gm;
-    acc[3] = mad(gm, gm, acc[3]);
-    acc[4] = mad(gm, hv, acc[4]);
+    acc[3] = gm * gm + acc[3];
+    acc[4] = gm * hv + acc[4];
 }
 
-inline float aam_first_sample(__global const float *frame, const int w, const int h,
-                              __global const float *shape, __global const int *pix_vert,
-                              __global const float *pix_w)
-{
-    int ignored = 0;
-    const float2 pos = aam_warp(shape, pix_vert, pix_w, 0);
-    return aam_bilinear(frame, w, h, pos.x, pos.y, &ignored);
-}
+#if AAM_VEC == 8
+#ifndef N_TRIS
+#define N_TRIS 1             /* triangles with at least one texture pixel */
+#endif
+#ifndef N_RUN_PIXELS
+#define N_RUN_PIXELS AAM_VEC /* texture pixels in triangle runs, each run padded to AAM_VEC */
+#endif
+#define AAM_RUN_VECTORS (N_RUN_PIXELS / AAM_VEC)
 
-#if AAM_VEC != 1
+typedef float8 aam_floatv;
+typedef int8 aam_intv;
+#define AAM_LANES(F) (F(0), F(1), F(2), F(3), F(4), F(5), F(6), F(7))
+#define AAM_EACH(F) F(0) F(1) F(2) F(3) F(4) F(5) F(6) F(7)
+#define AAM_LANE_IDS ((int8)(0, 1, 2, 3, 4, 5, 6, 7))
+inline float aam_hsum(const float8 v) { const float4 a = v.lo + v.hi; const float2 b = a.lo + a.hi; return b.x + b.y; }
+inline int aam_hsumi(const int8 v) { const int4 a = v.lo + v.hi; const int2 b = a.lo + a.hi; return b.x + b.y; }
+
+/* The sums of a particle (AAM_VEC lanes each) over its residuals q = sd_est g_model - h, where
+ * h = g - mean_est (see aam_finish_E_est), and its count of samples off the image (negative:
+ * vector compares give -1 for true). */
+typedef struct {
+    aam_floatv q, qq, m, mm, qm;
+    aam_intv minus_outside;
+} aam_sums;
+
 /*
- * \brief Score, one work-item per particle (CPU devices).
+ * The samples of one vector of a triangle run, minus `shift`: AAM_VEC pixels at barycentric
+ * (alpha, beta) of the triangle whose first vertex is at (ox, oy) and whose edge vectors are
+ * (ux, uy) and (vx, vy). Lanes at or past `valid` are padding: they are 0 and not counted.
+ * interior: the triangle lies inside the image, clear of its last row and column, so its
+ * samples need no out-of-image rule; otherwise samples off the image are subtracted from
+ * *minus_outside.
+ *
+ * Operators only, no builtins (mad, vload, select, clamp, isnan, floor): PoCL 3.0 calls each
+ * builtin as a function here rather than inlining it, which made this loop 3-4 times slower.
+ */
+__attribute__((always_inline))
+inline aam_floatv aam_run_samples(__global const float *frame, const int w, const int h,
+                                  __global const aam_floatv *run_a, __global const aam_floatv *run_b,
+                                  const int jv, const float ox, const float oy, const float ux,
+                                  const float uy, const float vx, const float vy, const float shift,
+                                  const bool interior, const bool masked, const int valid,
+                                  aam_intv *minus_outside)
+{
+    const aam_floatv alpha = run_a[jv], beta = run_b[jv];
+    const aam_floatv x = beta * vx + (alpha * ux + ox);
+    const aam_floatv y = beta * vy + (alpha * uy + oy);
+    const aam_intv keep = masked ? (AAM_LANE_IDS < valid) : (aam_intv)(-1);
+    aam_floatv xc = x, yc = y;
+    aam_intv x0, y0;
+    if (interior) {
+        x0 = convert_int8(x);  /* truncation is floor for x >= 0 */
+        y0 = convert_int8(y);
+    } else {
+        /* the out-of-image rule of aam_bilinear, lane-wise */
+        const float wm = (float)(w - 1), hm = (float)(h - 1);
+        *minus_outside += ~((x >= 0.0f) & (x <= wm) & (y >= 0.0f) & (y <= hm)) & keep;
+        /* clamp to the image; NaN fails both compares and lands at 0 */
+        xc = (x > 0.0f) ? ((x < wm) ? x : (aam_floatv)wm) : (aam_floatv)0.0f;
+        yc = (y > 0.0f) ? ((y < hm) ? y : (aam_floatv)hm) : (aam_floatv)0.0f;
+        x0 = convert_int8(xc);
+        y0 = convert_int8(yc);
+        x0 = (x0 > w - 2) ? (aam_intv)(w - 2) : x0;
+        y0 = (y0 > h - 2) ? (aam_intv)(h - 2) : y0;
+    }
+    const aam_floatv fx = xc - convert_float8(x0), fy = yc - convert_float8(y0);
+    const aam_intv o = y0 * w + x0;
+    /* each pixel with its right neighbour: one 8-byte load per row and lane */
+#define AAM_GATHER(i) const aam_pair t##i = *(__global const aam_pair *)(frame + o.s##i), b##i = *(__global const aam_pair *)(frame + o.s##i + w);
+    AAM_EACH(AAM_GATHER)
+#define AAM_TL(i) t##i.x
+#define AAM_TR(i) t##i.y
+#define AAM_BL(i) b##i.x
+#define AAM_BR(i) b##i.y
+    const aam_floatv tl = (aam_floatv)AAM_LANES(AAM_TL), tr = (aam_floatv)AAM_LANES(AAM_TR);
+    const aam_floatv bl = (aam_floatv)AAM_LANES(AAM_BL), br = (aam_floatv)AAM_LANES(AAM_BR);
+    const aam_floatv t = fx * (tr - tl) + tl, b = fx * (br - bl) + bl;
+    const aam_floatv hv = fy * (b - t) + t - shift;
+    return masked ? (keep ? hv : (aam_floatv)0.0f) : hv;
+}
+
+/* One vector of a run into the sums: its samples, its model texture g_bar + basis c (0 in the
+ * padding) and the residual q = sd_est g_model - (g - mean_est). */
+__attribute__((always_inline))
+inline void aam_run_vector(__global const float *frame, const int w, const int h,
+                           __global const aam_floatv *run_a, __global const aam_floatv *run_b,
+                           __global const aam_floatv *run_mean, __global const aam_floatv *run_basis,
+                           const float *cc, const int jv, const float ox, const float oy,
+                           const float ux, const float uy, const float vx, const float vy,
+                           const float mean_est, const float sd_est, const bool interior,
+                           const bool masked, const int valid, aam_sums *s)
+{
+    const aam_floatv hv = aam_run_samples(frame, w, h, run_a, run_b, jv, ox, oy, ux, uy, vx, vy, mean_est,
+                                          interior, masked, valid, &s->minus_outside);
+    aam_floatv gm = run_mean[jv];
+    /* unrolled: otherwise the loop's own bookkeeping outweighs its one FMA */
+#pragma unroll
+    for (int k = 0; k < N_MODES; ++k)
+        gm = cc[k] * run_basis[k * AAM_RUN_VECTORS + jv] + gm;
+    const aam_floatv q = sd_est * gm - hv;
+    s->q += q;
+    s->qq = q * q + s->qq;
+    s->m += gm;
+    s->mm = gm * gm + s->mm;
+    s->qm = q * gm + s->qm;
+}
+
+/* The affine map of triangle t of a shape (first vertex, edge vectors) and whether its three
+ * vertices lie inside the image, clear of its last row and column: every position in the
+ * triangle is a convex combination of them, so then every sample is inside (the margin covers
+ * float32 rounding). */
+__attribute__((always_inline))
+inline bool aam_run_triangle(__global const float *shape, __global const int *tri_vert, const int t,
+                             const float wm, const float hm, float *ox, float *oy, float *ux,
+                             float *uy, float *vx, float *vy)
+{
+    const int a = 2 * tri_vert[3 * t], b = 2 * tri_vert[3 * t + 1], d = 2 * tri_vert[3 * t + 2];
+    *ox = shape[a];
+    *oy = shape[a + 1];
+    *ux = shape[b] - *ox;
+    *uy = shape[b + 1] - *oy;
+    *vx = shape[d] - *ox;
+    *vy = shape[d + 1] - *oy;
+    bool interior = true;
+    for (int q = 0; q < 3; ++q) {
+        const float px = shape[2 * tri_vert[3 * t + q]], py = shape[2 * tri_vert[3 * t + q] + 1];
+        interior = interior && px >= AAM_MARGIN && px <= wm - AAM_MARGIN && py >= AAM_MARGIN && py <= hm - AAM_MARGIN;
+    }
+    return interior;
+}
+
+#ifndef AAM_EST_RUNS
+#define AAM_EST_RUNS 16  /* runs whose first vector estimates a particle's mean and sd */
+#endif
+#define AAM_EST_STRIDE ((N_TRIS + AAM_EST_RUNS - 1) / AAM_EST_RUNS)
+
+/*
+ * E from the sums over the residuals q_j = sd_est gm_j - (g_j - mean_est), with
+ * mean = mean_est + delta and sd the texture's exact moments (gn = (g - mean) / sd):
+ *   delta = (sd_est S_m - S_q) / m
+ *   sd^2  = (sd_est^2 S_mm - 2 sd_est S_qm + S_qq) / m - delta^2
+ *   E     = sum (gm - gn)^2 = (1 - r)^2 S_mm + 2 (1 - r)(S_qm + delta S_m) / sd
+ *           + (S_qq + 2 delta S_q + m delta^2) / sd^2,   r = sd_est / sd
+ * An identity for any estimates; with good ones q is small, so a good fit's E comes from small
+ * terms instead of cancelling ones (S_mm - 2 S_mgn + m, each about m). Flat texture: E = S_mm.
+ */
+inline float aam_finish_E_est(const float s_q, const float s_qq, const float s_m, const float s_mm,
+                              const float s_qm, const float sd_est)
+{
+    const aam_real m = (aam_real)N_PIXELS, se = (aam_real)sd_est;
+    const aam_real delta = (se * s_m - s_q) / m;
+    const aam_real var_raw = (se * se * s_mm - 2 * se * s_qm + s_qq) / m - delta * delta;
+    const aam_real sd = sqrt(var_raw > 0 ? var_raw : 0);
+    if (!(sd > (aam_real)AAM_FLAT_STD))
+        return s_mm;
+    const aam_real one_r = 1 - se / sd;
+    const aam_real E = one_r * one_r * s_mm + 2 * one_r * (s_qm + delta * s_m) / sd
+                       + (s_qq + 2 * delta * s_q + m * delta * delta) / (sd * sd);
+    return E > 0 ? (float)E : 0.0f;
+}
+
+/*
+ * \brief Score, one work-item per particle, pixels in triangle runs (CPU devices).
+ *
+ * The texture pixels are grouped by triangle, each group (run) padded to a multiple of
+ * AAM_VEC, so that every vector of pixels lies in one triangle: its positions are
+ * origin + alpha * edge1 + beta * edge2 with the triangle's affine map broadcast (four vector
+ * FMAs for AAM_VEC pixels, no gathers). A triangle whose three vertices lie inside the image
+ * takes the fast path (no clamp, no NaN test, no out-of-image count); its samples are the
+ * same. The sums run over the same pixels as the reference's, in another order.
  *
  * Global size: n rounded up to a multiple of the local size; any local size. Work-items with
  * pid >= n return at once.
+ *
+ * Buffers (all global):
+ *   frame     [h][w] float, row-major, grey levels
+ *   shapes    [n][N_POINTS][2] float, (x, y) image pixels
+ *   c         [n][N_MODES] float, appearance parameters
+ *   tri_vert  [N_TRIS][3] int, the vertices of each run's triangle
+ *   tri_run   [N_TRIS][2] int, (first pixel, pixel count) of each run; first is a multiple of AAM_VEC
+ *   run_ab    [2][N_RUN_PIXELS] float, (alpha, beta): barycentric coordinates 1 and 2 (0 in padding)
+ *   run_mean  [N_RUN_PIXELS] float, g_bar per run pixel (standardised texture space; 0 in padding)
+ *   run_basis [N_MODES][N_RUN_PIXELS] float, Phi_g Phi_c,g per run pixel (0 in padding)
+ *   E, rho    [n] float, out;  n_outside [n] int, out
+ * run_ab, run_mean and run_basis are read as float8: their rows must be 32-byte aligned.
+ * inv_two_s2 = 1 / (2 sigma_s^2).
  */
-__kernel void aam_score_vec(__global const float *frame, const int w, const int h,
-                            __global const float *shapes, __global const float *c, const int n,
-                            __global const int *pix_vert, __global const float *pix_w,
-                            __global const float *mean_tex, __global const float *basis,
-                            __global const float *pix_dense, const float inv_two_s2,
-                            __global float *E_out, __global float *rho_out, __global int *n_outside)
+__kernel void aam_score_runs(__global const float *frame, const int w, const int h,
+                             __global const float *shapes, __global const float *c, const int n,
+                             __global const int *tri_vert, __global const int *tri_run,
+                             __global const float *run_ab, __global const float *run_mean,
+                             __global const float *run_basis, const float inv_two_s2,
+                             __global float *E_out, __global float *rho_out, __global int *n_outside)
 {
     const int pid = get_global_id(0);
     if (pid >= n)
@@ -113,97 +242,63 @@ __kernel void aam_score_vec(__global const float *frame, const int w, const int 
     float cc[N_MODES];
     for (int k = 0; k < N_MODES; ++k)
         cc[k] = c[(size_t)pid * N_MODES + k];
-#if AAM_DENSE_WARP
-    float sx[N_POINTS], sy[N_POINTS];
-    for (int i = 0; i < N_POINTS; ++i) {
-        sx[i] = shape[2 * i];
-        sy[i] = shape[2 * i + 1];
-    }
-#endif
-    const float shift = aam_first_sample(frame, w, h, shape, pix_vert, pix_w);
     const float wm = (float)(w - 1), hm = (float)(h - 1);
-    /* Every texture position is a convex combination of three of the particle's points, so a
-     * particle whose points all lie inside the image, clear of its last row and column (the
-     * margin covers float32 rounding), samples only inside: its loop needs no clamp, no NaN
-     * test, no neighbour guard and no out-of-image count, and computes the same values. */
-    bool interior = true;
-    for (int i = 0; i < N_POINTS; ++i) {
-        const float px = shape[2 * i], py = shape[2 * i + 1];
-        interior = interior && px >= AAM_MARGIN && px <= wm - AAM_MARGIN && py >= AAM_MARGIN && py <= hm - AAM_MARGIN;
+    __global const aam_floatv *ra = (__global const aam_floatv *)run_ab;
+    __global const aam_floatv *rb = ra + AAM_RUN_VECTORS;
+    __global const aam_floatv *rm = (__global const aam_floatv *)run_mean;
+    __global const aam_floatv *rB = (__global const aam_floatv *)run_basis;
+    float ox, oy, ux, uy, vx, vy;
+    /* Pass 1: the texture's mean and sd estimated from the first vector of up to AAM_EST_RUNS
+     * runs (samples shifted by one of them against cancellation). */
+    int ignored = 0;
+    const float shift = aam_bilinear(frame, w, h, shape[2 * tri_vert[0]], shape[2 * tri_vert[0] + 1], &ignored);
+    aam_floatv e1 = 0.0f, e2 = 0.0f;
+    aam_intv no_count = 0;
+    int n_est = 0;
+    for (int t = 0; t < N_TRIS; t += AAM_EST_STRIDE) {
+        const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, &ox, &oy, &ux, &uy, &vx, &vy);
+        const int count = tri_run[2 * t + 1];
+        const aam_floatv hv = aam_run_samples(frame, w, h, ra, rb, tri_run[2 * t] / AAM_VEC, ox, oy, ux, uy, vx, vy,
+                                              shift, interior, true, count, &no_count);
+        e1 += hv;
+        e2 = hv * hv + e2;
+        n_est += count < AAM_VEC ? count : AAM_VEC;
     }
-    aam_floatv s_h = 0.0f, s_hh = 0.0f, s_m = 0.0f, s_mm = 0.0f, s_mh = 0.0f;
-    aam_intv n_in = 0;
-    int j = 0;
-    for (; j + AAM_VEC <= N_PIXELS; j += AAM_VEC) {
-#if AAM_DENSE_WARP
-        /* pixel positions as a dense product with the particle's points: no gathers */
-        aam_floatv x = 0.0f, y = 0.0f;
-        for (int i = 0; i < N_POINTS; ++i) {
-            const aam_floatv a = AAM_VLOADF(0, pix_dense + i * N_PIXELS + j);
-            x = mad(a, (aam_floatv)sx[i], x);
-            y = mad(a, (aam_floatv)sy[i], y);
-        }
-#else
-        const aam_intv v0 = 2 * AAM_VLOADI(0, pix_vert + j);
-        const aam_intv v1 = 2 * AAM_VLOADI(0, pix_vert + N_PIXELS + j);
-        const aam_intv v2 = 2 * AAM_VLOADI(0, pix_vert + 2 * N_PIXELS + j);
-        const aam_floatv w0 = AAM_VLOADF(0, pix_w + j);
-        const aam_floatv w1 = AAM_VLOADF(0, pix_w + N_PIXELS + j);
-        const aam_floatv w2 = AAM_VLOADF(0, pix_w + 2 * N_PIXELS + j);
-#define AAM_X0(i) shape[v0.s##i]
-#define AAM_X1(i) shape[v1.s##i]
-#define AAM_X2(i) shape[v2.s##i]
-#define AAM_Y0(i) shape[v0.s##i + 1]
-#define AAM_Y1(i) shape[v1.s##i + 1]
-#define AAM_Y2(i) shape[v2.s##i + 1]
-        const aam_floatv x = w0 * (aam_floatv)AAM_LANES(AAM_X0) + w1 * (aam_floatv)AAM_LANES(AAM_X1) + w2 * (aam_floatv)AAM_LANES(AAM_X2);
-        const aam_floatv y = w0 * (aam_floatv)AAM_LANES(AAM_Y0) + w1 * (aam_floatv)AAM_LANES(AAM_Y1) + w2 * (aam_floatv)AAM_LANES(AAM_Y2);
-#endif
-        aam_floatv xc, yc;
-        aam_intv x0, y0;
+    const float m1 = aam_hsum(e1) / (float)n_est;
+    const float var_est = aam_hsum(e2) / (float)n_est - m1 * m1;
+    const float mean_est = shift + m1, sd_est = var_est > 0.0f ? sqrt(var_est) : 0.0f;
+    /* Pass 2: every pixel. Each run sums on its own, then into the totals (two-level
+     * summation keeps float32 rounding over thousands of pixels small). */
+    aam_sums s;
+    s.q = s.qq = s.m = s.mm = s.qm = 0.0f;
+    s.minus_outside = 0;
+    for (int t = 0; t < N_TRIS; ++t) {
+        const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, &ox, &oy, &ux, &uy, &vx, &vy);
+        const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
+        const int full_end = first + count / AAM_VEC, rest = count % AAM_VEC;
+        aam_sums r;
+        r.q = r.qq = r.m = r.mm = r.qm = 0.0f;
+        r.minus_outside = 0;
         if (interior) {
-            xc = x;
-            yc = y;
-            x0 = AAM_CONVERT_INT(x);  /* truncation is floor for x >= 0 */
-            y0 = AAM_CONVERT_INT(y);
+            for (int jv = first; jv < full_end; ++jv)
+                aam_run_vector(frame, w, h, ra, rb, rm, rB, cc, jv, ox, oy, ux, uy, vx, vy, mean_est, sd_est, true, false, AAM_VEC, &r);
+            if (rest)
+                aam_run_vector(frame, w, h, ra, rb, rm, rB, cc, full_end, ox, oy, ux, uy, vx, vy, mean_est, sd_est, true, true, rest, &r);
         } else {
-            /* the out-of-image rule of aam_bilinear, lane-wise */
-            n_in -= isgreaterequal(x, 0.0f) & islessequal(x, wm) & isgreaterequal(y, 0.0f) & islessequal(y, hm);
-            xc = select(clamp(x, 0.0f, wm), (aam_floatv)0.0f, isnan(x));
-            yc = select(clamp(y, 0.0f, hm), (aam_floatv)0.0f, isnan(y));
-            x0 = min(AAM_CONVERT_INT(floor(xc)), w - 2);
-            y0 = min(AAM_CONVERT_INT(floor(yc)), h - 2);
+            for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC)
+                aam_run_vector(frame, w, h, ra, rb, rm, rB, cc, jv, ox, oy, ux, uy, vx, vy, mean_est, sd_est, false, true, left, &r);
         }
-        const aam_floatv fx = xc - AAM_CONVERT_FLOAT(x0), fy = yc - AAM_CONVERT_FLOAT(y0);
-        const aam_intv o = y0 * w + x0;
-        /* each pixel with its right neighbour: one 8-byte load per row and lane */
-#define AAM_PAIRS(i) const float2 pt##i = vload2(0, frame + o.s##i); const float2 pb##i = vload2(0, frame + o.s##i + w);
-        AAM_EACH(AAM_PAIRS)
-#define AAM_TL(i) pt##i.x
-#define AAM_TR(i) pt##i.y
-#define AAM_BL(i) pb##i.x
-#define AAM_BR(i) pb##i.y
-        const aam_floatv tl = (aam_floatv)AAM_LANES(AAM_TL), tr = (aam_floatv)AAM_LANES(AAM_TR);
-        const aam_floatv bl = (aam_floatv)AAM_LANES(AAM_BL), br = (aam_floatv)AAM_LANES(AAM_BR);
-        const aam_floatv t = mad(fx, tr - tl, tl), b = mad(fx, br - bl, bl);
-        const aam_floatv hv = mad(fy, b - t, t) - shift;
-        aam_floatv gm = AAM_VLOADF(0, mean_tex + j);
-        for (int k = 0; k < N_MODES; ++k)
-            gm = mad((aam_floatv)cc[k], AAM_VLOADF(0, basis + k * N_PIXELS + j), gm);
-        s_h += hv;
-        s_hh = mad(hv, hv, s_hh);
-        s_m += gm;
-        s_mm = mad(gm, gm, s_mm);
-        s_mh = mad(gm, hv, s_mh);
+        s.q += r.q;
+        s.qq += r.qq;
+        s.m += r.m;
+        s.mm += r.mm;
+        s.qm += r.qm;
+        s.minus_outside += r.minus_outside;
     }
-    float acc[5] = {aam_hsum(s_h), aam_hsum(s_hh), aam_hsum(s_m), aam_hsum(s_mm), aam_hsum(s_mh)};
-    int outside = interior ? 0 : j - aam_hsumi(n_in);
-    for (; j < N_PIXELS; ++j)
-        aam_accumulate_pixel(frame, w, h, shape, pix_vert, pix_w, mean_tex, basis, cc, j, shift, acc, &outside);
-    const float E = aam_finish_E(acc[0], acc[1], acc[2], acc[3], acc[4]);
+    const float E = aam_finish_E_est(aam_hsum(s.q), aam_hsum(s.qq), aam_hsum(s.m), aam_hsum(s.mm), aam_hsum(s.qm), sd_est);
     E_out[pid] = E;
     rho_out[pid] = log1p(E * inv_two_s2);
-    n_outside[pid] = outside;
+    n_outside[pid] = -aam_hsumi(s.minus_outside);
 }
 #endif
 
@@ -212,13 +307,19 @@ __kernel void aam_score_vec(__global const float *frame, const int w, const int 
  *
  * Global size (LOCAL_SIZE, n), local size (LOCAL_SIZE, 1); LOCAL_SIZE a power of two. The
  * work-items stride over the pixels and combine their sums pairwise in local memory.
+ *
+ * Buffers (all global): frame, shapes, c, E, rho, n_outside as aam_score_runs, and
+ *   pix_vert [3][N_PIXELS] int, vertex k of each pixel's triangle
+ *   pix_w    [3][N_PIXELS] float, barycentric coordinate k of each pixel
+ *   mean_tex [N_PIXELS] float, g_bar (standardised texture space)
+ *   basis    [N_MODES][N_PIXELS] float, Phi_g Phi_c,g transposed
  */
 __kernel __attribute__((reqd_work_group_size(LOCAL_SIZE, 1, 1)))
 void aam_score_group(__global const float *frame, const int w, const int h,
                      __global const float *shapes, __global const float *c, const int n,
                      __global const int *pix_vert, __global const float *pix_w,
                      __global const float *mean_tex, __global const float *basis,
-                     __global const float *pix_dense, const float inv_two_s2,
+                     const float inv_two_s2,
                      __global float *E_out, __global float *rho_out, __global int *n_outside)
 {
     const int lid = get_local_id(0);
@@ -232,7 +333,9 @@ void aam_score_group(__global const float *frame, const int w, const int h,
         float cc[N_MODES];
         for (int k = 0; k < N_MODES; ++k)
             cc[k] = c[(size_t)pid * N_MODES + k];
-        const float shift = aam_first_sample(frame, w, h, shape, pix_vert, pix_w);
+        int ignored = 0;
+        const float2 p0 = aam_warp(shape, pix_vert, pix_w, 0);
+        const float shift = aam_bilinear(frame, w, h, p0.x, p0.y, &ignored);
         for (int j = lid; j < N_PIXELS; j += LOCAL_SIZE)
             aam_accumulate_pixel(frame, w, h, shape, pix_vert, pix_w, mean_tex, basis, cc, j, shift, acc, &outside);
     }

@@ -61,7 +61,7 @@ def test_devices_and_bench_commands(capsys):
     assert "would be used" in out and "--device" in out
     assert main(["bench", "--particles", "20", "--pixels", "400", "--modes", "3", "--device", "0:0"]) == 0
     out = capsys.readouterr().out
-    assert "vs numpy" in out and "opencl 0:0 vec" in out
+    assert "vs numpy" in out and "opencl 0:0 runs" in out
 
 
 def test_help_has_examples(capsys):

@@ -10,7 +10,8 @@ from aamtrack.mesh import build_texture_table, delaunay
 from tolerances import E_RTOL, OUTSIDE_ATOL, RHO_RTOL, SAMPLE_ATOL
 
 cl = pytest.importorskip("pyopencl")
-from aamtrack.backends.opencl import KERNEL_FILES, OpenCLBackend, build_options, build_program, list_devices  # noqa: E402
+from aamtrack.backends.opencl import (  # noqa: E402
+    KERNEL_FILES, OpenCLBackend, build_options, build_program, list_devices, triangle_runs)
 
 DEVICES = [f"{pi}:{di}" for pi, di, _, _ in list_devices()]
 
@@ -69,10 +70,21 @@ def test_every_kernel_file_builds(device, fname):
     be = OpenCLBackend(device=device)
     rng = np.random.default_rng(0)
     _, tables = random_tables(rng)
-    build_program(be.context, be.device, fname, build_options(tables, be.device))
+    build_program(be.context, be.device, fname, build_options(tables, be.device, triangle_runs(tables, 8)))
 
 
-@pytest.mark.parametrize("variant", ["vec", "vec-dense", "group"])
+def backend_for(device, variant, tables):
+    """A prepared backend running ``variant``, with NaN-prefilled outputs; skips where the
+    device does not build that variant (the vector kernel is for CPU devices)."""
+    be = OpenCLBackend(device=device, variant=variant)
+    be.prefill_outputs = True
+    be.prepare(tables)
+    if be.variant != variant:
+        pytest.skip(f"{variant} is not built on {be.device.name}")
+    return be
+
+
+@pytest.mark.parametrize("variant", ["runs", "group"])
 @pytest.mark.parametrize("n_particles", [1, 7, 63, 64, 65, 1000])
 def test_score_matches_reference(device, variant, n_particles):
     rng = np.random.default_rng(1000 + n_particles)
@@ -81,12 +93,7 @@ def test_score_matches_reference(device, variant, n_particles):
     frame = frame_of(rng, w, h)
     shapes = random_shapes(rng, ref_pts, n_particles, w, h).astype(np.float32)
     c = rng.normal(size=(n_particles, tables.n_modes)).astype(np.float32)
-    be = OpenCLBackend(device=device, variant=variant.split("-")[0], dense_warp=variant == "vec-dense")
-    if variant.startswith("vec") and not be.device.type & cl.device_type.CPU:
-        pytest.skip("the vector variant is built for CPU devices")
-    be.prefill_outputs = True
-    be.prepare(tables)
-    assert be.dense_warp == (variant == "vec-dense")
+    be = backend_for(device, variant, tables)
     ref = NumpyBackend()
     ref.prepare(tables)
     sigma_s = float(rng.uniform(1, 30))
@@ -111,7 +118,7 @@ def test_score_on_good_fits_and_flat_textures(device):
     from aamtrack.backends.base import standardise
     good = ModelTables(tables.pixel_vertices, tables.pixel_weights, standardise(tex[0]) + rng.normal(0, 0.02, tables.n_pixels),
                        tables.texture_basis * 1e-3, tables.n_points)
-    for variant in ("vec", "group"):
+    for variant in ("runs", "group"):
         be = OpenCLBackend(device=device, variant=variant)
         be.prefill_outputs = True
         be.prepare(good)
@@ -221,10 +228,10 @@ def test_edge_search_finds_a_known_line(device):
         np.testing.assert_array_equal(res.found[0], [True, True, False])
 
 
-@pytest.mark.parametrize("variant", ["vec", "vec-dense", "group"])
+@pytest.mark.parametrize("variant", ["runs", "group"])
 def test_score_interior_and_border_particles(device, variant):
-    """Particles wholly inside the image take the vector kernel's fast path (no clamping or
-    counting); particles that touch the border within the margin, or sit exactly on it, take
+    """Triangles wholly inside the image take the vector kernel's fast path (no clamping or
+    counting); triangles that touch the border within the margin, or sit exactly on it, take
     the general one. Both must agree with the reference."""
     rng = np.random.default_rng(77)
     ref_pts, tables = random_tables(rng, target_pixels=1501, n_modes=6)
@@ -246,15 +253,58 @@ def test_score_interior_and_border_particles(device, variant):
         shapes.append(s3)
     shapes = np.array(shapes, dtype=np.float32)
     c = rng.normal(size=(len(shapes), tables.n_modes)).astype(np.float32)
-    be = OpenCLBackend(device=device, variant=variant.split("-")[0], dense_warp=variant == "vec-dense")
-    if variant.startswith("vec") and not be.device.type & cl.device_type.CPU:
-        pytest.skip("the vector variant is built for CPU devices")
-    be.prefill_outputs = True
-    be.prepare(tables)
+    be = backend_for(device, variant, tables)
     ref = NumpyBackend()
     ref.prepare(tables)
     got = be.score(be.upload(frame), shapes, c, 4.0)
     exp = ref.score(ref.upload(frame), shapes.astype(np.float64), c.astype(np.float64), 4.0)
     check_close("E", got.E, exp.E, E_RTOL)
     assert np.all(got.n_outside[:40] == 0) and np.all(exp.n_outside[:40] == 0)
+    assert np.max(np.abs(got.n_outside - exp.n_outside)) <= OUTSIDE_ATOL
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_triangle_runs_layout(seed):
+    """The score kernel's pixel runs: every texture pixel once, each run in one triangle and
+    starting on a vector boundary, the model texture carried along and zero in the padding."""
+    rng = np.random.default_rng(300 + seed)
+    _, tables = random_tables(rng, n_points=int(rng.integers(5, 40)), target_pixels=int(rng.integers(50, 3000)),
+                              n_modes=int(rng.integers(1, 9)))
+    runs = triangle_runs(tables, 8)
+    m = tables.n_pixels
+    assert sorted(runs.order.tolist()) == list(range(m))
+    starts, counts = runs.tri_run[:, 0], runs.tri_run[:, 1]
+    assert np.all(starts % 8 == 0) and np.all(counts > 0) and counts.sum() == m
+    assert runs.n_run_pixels % 8 == 0 and runs.n_run_pixels == int((-(-counts // 8) * 8).sum())
+    dest = np.concatenate([s + np.arange(n) for s, n in zip(starts, counts)])
+    pad = np.ones(runs.n_run_pixels, bool)
+    pad[dest] = False
+    owner = np.repeat(np.arange(len(counts)), counts)
+    np.testing.assert_array_equal(tables.pixel_vertices[runs.order], runs.tri_vert[owner])
+    np.testing.assert_allclose(runs.run_ab[:, dest].T, tables.pixel_weights[runs.order, 1:], atol=1e-7)
+    np.testing.assert_allclose(runs.run_mean[dest], tables.mean_texture[runs.order], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(runs.run_basis[:, dest].T, tables.texture_basis[runs.order], rtol=1e-6, atol=1e-6)
+    assert not np.any(runs.run_ab[:, pad]) and not np.any(runs.run_mean[pad]) and not np.any(runs.run_basis[:, pad])
+
+
+@pytest.mark.parametrize("target_pixels", [61, 400, 1203])
+def test_score_with_many_small_triangles(device, target_pixels):
+    """Many points and few pixels: runs shorter than, equal to and just over a vector, most of
+    them padded, on particles inside, straddling and wholly off the image."""
+    rng = np.random.default_rng(target_pixels)
+    ref_pts, tables = random_tables(rng, n_points=48, target_pixels=target_pixels, n_modes=3)
+    counts = triangle_runs(tables, 8).tri_run[:, 1]
+    assert np.any(counts < 8) and np.any(counts % 8 != 0)
+    w, h = 70, 50
+    frame = frame_of(rng, w, h)
+    shapes = random_shapes(rng, ref_pts, 65, w, h, off_fraction=0.5).astype(np.float32)
+    c = rng.normal(size=(len(shapes), tables.n_modes)).astype(np.float32)
+    be = backend_for(device, "runs", tables)
+    ref = NumpyBackend()
+    ref.prepare(tables)
+    got = be.score(be.upload(frame), shapes, c, 6.0)
+    exp = ref.score(ref.upload(frame), shapes.astype(np.float64), c.astype(np.float64), 6.0)
+    assert np.any(exp.n_outside > 0) and np.any(exp.n_outside == 0)
+    check_close("E", got.E, exp.E, E_RTOL)
+    check_close("rho", got.rho, exp.rho, RHO_RTOL)
     assert np.max(np.abs(got.n_outside - exp.n_outside)) <= OUTSIDE_ATOL

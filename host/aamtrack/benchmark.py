@@ -21,8 +21,10 @@ from .mesh import build_texture_table, delaunay, drop_outside
 from .synthetic import TEMPLATE
 
 CEILING_SOURCE = r"""
-/* Gather ceiling: bilinear samples (two 8-byte loads each) at pseudo-random positions of a
- * cache-resident frame, 8 lanes per work-item, summed so that nothing is optimised away. */
+/* Gather ceiling: bilinear samples (four loads each) at pseudo-random positions of a
+ * cache-resident frame, 8 lanes per work-item, summed so that nothing is optimised away.
+ * Operators only, no builtins: PoCL 3.0 calls builtins as functions rather than inlining them. */
+typedef float2 __attribute__((aligned(4))) f2u;  /* a pixel and its right neighbour, 4-byte aligned */
 __kernel void aam_gather_ceiling(__global const float *frame, const int w, const int h,
                                  const int n_samples, __global float *out)
 {
@@ -37,14 +39,23 @@ __kernel void aam_gather_ceiling(__global const float *frame, const int w, const
         const int8 x0 = convert_int8(x), y0 = convert_int8(y);
         const float8 fx = x - convert_float8(x0), fy = y - convert_float8(y0);
         const int8 o = y0 * w + x0;
-#define P(i) const float2 t##i = vload2(0, frame + o.s##i), b##i = vload2(0, frame + o.s##i + w);
+#if CEILING_PAIRS
+#define P(i) const f2u t##i = *(__global const f2u *)(frame + o.s##i), b##i = *(__global const f2u *)(frame + o.s##i + w);
         P(0) P(1) P(2) P(3) P(4) P(5) P(6) P(7)
         const float8 tl = (float8)(t0.x, t1.x, t2.x, t3.x, t4.x, t5.x, t6.x, t7.x);
         const float8 tr = (float8)(t0.y, t1.y, t2.y, t3.y, t4.y, t5.y, t6.y, t7.y);
         const float8 bl = (float8)(b0.x, b1.x, b2.x, b3.x, b4.x, b5.x, b6.x, b7.x);
         const float8 br = (float8)(b0.y, b1.y, b2.y, b3.y, b4.y, b5.y, b6.y, b7.y);
-        const float8 t = mad(fx, tr - tl, tl), b = mad(fx, br - bl, bl);
-        acc += mad(fy, b - t, t);
+#else
+#define P(i) const float tl##i = frame[o.s##i], tr##i = frame[o.s##i + 1], bl##i = frame[o.s##i + w], br##i = frame[o.s##i + w + 1];
+        P(0) P(1) P(2) P(3) P(4) P(5) P(6) P(7)
+        const float8 tl = (float8)(tl0, tl1, tl2, tl3, tl4, tl5, tl6, tl7);
+        const float8 tr = (float8)(tr0, tr1, tr2, tr3, tr4, tr5, tr6, tr7);
+        const float8 bl = (float8)(bl0, bl1, bl2, bl3, bl4, bl5, bl6, bl7);
+        const float8 br = (float8)(br0, br1, br2, br3, br4, br5, br6, br7);
+#endif
+        const float8 t = fx * (tr - tl) + tl, b = fx * (br - bl) + bl;
+        acc += fy * (b - t) + t;
     }
     out[gid] = acc.s0 + acc.s1 + acc.s2 + acc.s3 + acc.s4 + acc.s5 + acc.s6 + acc.s7;
 }
@@ -135,18 +146,19 @@ def gather_ceiling(backend, w=320, h=240, n_items=2048, n_samples=8192, repeats=
     """Bilinear samples per second from a cache-resident ``w x h`` frame on the backend's device."""
     import pyopencl as cl
 
-    prg = cl.Program(backend.context, CEILING_SOURCE).build()
-    knl = prg.aam_gather_ceiling
+    knls = [cl.Program(backend.context, CEILING_SOURCE).build(options=[f"-DCEILING_PAIRS={p}"]).aam_gather_ceiling for p in (0, 1)]
     rng = np.random.default_rng(0)
     fh = backend.upload(make_frame(w, h, rng))
     out = cl.Buffer(backend.context, cl.mem_flags.WRITE_ONLY, size=4 * n_items)
 
-    def run():
-        knl(backend.queue, (n_items,), (8,), fh.buf, np.int32(w), np.int32(h), np.int32(n_samples), out)
-        backend.queue.finish()
+    def timed(knl):
+        def run():
+            knl(backend.queue, (n_items,), (8,), fh.buf, np.int32(w), np.int32(h), np.int32(n_samples), out)
+            backend.queue.finish()
+        return median_time(run, repeats)
 
-    t = median_time(run, repeats)
-    return n_items * n_samples / t
+    # the faster of two load styles: four 4-byte loads, or two 8-byte loads of pixel pairs
+    return n_items * n_samples / min(timed(k) for k in knls)
 
 
 @dataclass
@@ -161,7 +173,7 @@ class Row:
 
 
 def run(sizes=((1000, 5000, 15), (10000, 5000, 15), (1000, 20000, 30), (100000, 2000, 10)), devices=None,
-        variants=("vec", "vec-dense", "group"), baseline_particles=1000, repeats=5, frame_size=(640, 480), log=print):
+        variants=("runs", "group"), baseline_particles=1000, repeats=5, frame_size=(640, 480), log=print):
     """Run the benchmark; returns a dict with rows, ceilings and ratios (see the module docstring)."""
     from .backends.opencl import OpenCLBackend, list_devices
 
@@ -190,10 +202,10 @@ def run(sizes=((1000, 5000, 15), (10000, 5000, 15), (1000, 20000, 30), (100000, 
         rows.append(Row(N, mm, k, "cv2.remap loop", 1e3 * t_cv, N * mm / t_cv, note))
         for spec in devs:
             for variant in variants:
-                be = OpenCLBackend(device=spec, variant=variant.split("-")[0], dense_warp=variant == "vec-dense", profile=True)
-                if variant.startswith("vec") and be.variant != "vec":
-                    continue
+                be = OpenCLBackend(device=spec, variant=variant, profile=True)
                 be.prepare(tables)
+                if variant != be.variant:  # no vector kernel on this device
+                    continue
                 fh = be.upload(frame)
                 t = median_time(lambda: be.score(fh, shapes, c, 10.0), repeats=repeats)
                 ev = float(np.median(be.profile_times().get("score", [np.nan])))

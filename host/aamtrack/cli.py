@@ -335,7 +335,7 @@ def cmd_demo(args) -> int:
 def cmd_devices(args) -> int:
     import os
 
-    from .backends.opencl import choose_device, default_dense_warp, list_devices, vector_width
+    from .backends.opencl import choose_device, list_devices, vector_width
     from .errors import BackendUnavailable
 
     try:
@@ -353,7 +353,7 @@ def cmd_devices(args) -> int:
         print(f"{mark} {pi}:{di}  {d.name}  [{kind}, {d.max_compute_units} compute units, {d.global_mem_size // 2**20} MiB]")
         print(f"        platform: {p.name} ({p.version})")
         if d.type & cl.device_type.CPU:
-            print(f"        kernel: aam_score_vec, {vector_width(d)}-wide vectors, dense warp {'on' if default_dense_warp(d) else 'off'}")
+            print(f"        kernel: aam_score_runs (one work-item per particle, {vector_width(d)}-wide vectors)")
         else:
             print("        kernel: aam_score_group (one work-group per particle)")
     why = ("--device " + args.device) if args.device else ("PYOPENCL_CTX=" + os.environ["PYOPENCL_CTX"]) if os.environ.get("PYOPENCL_CTX") else "the first device found"

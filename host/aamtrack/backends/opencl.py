@@ -6,8 +6,9 @@ device found; never an interactive prompt. Programs are built once per (source, 
 device) and their kernel objects kept. Model constants are uploaded once per model
 (:meth:`OpenCLBackend.prepare`), frames once per frame (:meth:`OpenCLBackend.upload`).
 
-The kernel variant is chosen per device type: ``aam_score_vec`` (one work-item per particle,
-explicit vectors) on CPU devices, ``aam_score_group`` (one work-group per particle) elsewhere.
+The kernel variant is chosen per device type: ``aam_score_runs`` (one work-item per particle,
+the texture pixels triangle by triangle in explicit vectors) on CPU devices,
+``aam_score_group`` (one work-group per particle) elsewhere.
 """
 
 from __future__ import annotations
@@ -94,46 +95,73 @@ def choose_device(spec: str | None = None):
 
 
 def vector_width(device) -> int:
-    """Pixels per vector of ``aam_score_vec``: 8 on CPU devices (float16 made PyPI's PoCL hang)."""
+    """Pixels per vector of ``aam_score_runs``: 8 on CPU devices, else 1 (the kernel is not
+    built). bench/kernels.py measured float16 slower than float8 on PoCL 3.1, and PyPI's PoCL 3.0
+    hung compiling float16 kernels."""
     cl = _cl()
     return 8 if device.type & cl.device_type.CPU else 1
 
 
-#: With the dense warp, aam_score_vec warps through a dense (points x pixels) matrix (two vector
-#: FMAs per point and pixel instead of six gathers per pixel), for models of at most this many
-#: points. bench/kernels.py measured it 1.15x faster on PoCL 3.1 and 1.1x slower on the PoCL 3.0
-#: that PyPI ships, so by default it is on except on PoCL older than 3.1.
-DENSE_WARP_MAX_POINTS = 24
-
-
-def pocl_version(device) -> tuple[int, int] | None:
-    """``(major, minor)`` of a PoCL platform, else ``None``."""
-    import re
-
-    m = re.search(r"PoCL (\d+)\.(\d+)", device.platform.version)
-    return (int(m.group(1)), int(m.group(2))) if m else None
-
-
-def default_dense_warp(device) -> bool:
-    v = pocl_version(device)
-    return v is None or v >= (3, 1)
-
-
-def build_options(tables: ModelTables, device, local_size: int = 64, dense_warp: bool = False) -> list[str]:
+def build_options(tables: ModelTables, device, runs: "TriangleRuns", local_size: int = 64) -> list[str]:
     """The ``-D`` list of a model on a device; it is the program cache key (with the sources)."""
     d = kernel_dir()
     # The header's hash among the options: a changed header is a new cache key for every cache
     # (ours, pyopencl's and PoCL's), so no stale build of it is ever reused.
     header_hash = hashlib.sha256((d / "aam_common.h").read_bytes()).hexdigest()[:16]
     return [f"-DN_POINTS={tables.n_points}", f"-DN_PIXELS={tables.n_pixels}", f"-DN_MODES={tables.n_modes}",
-            f"-DLOCAL_SIZE={local_size}", f"-DAAM_VEC={vector_width(device)}", f"-DAAM_HEADER_HASH=0x{header_hash}", f"-DAAM_DENSE_WARP={int(bool(dense_warp))}",
-            f"-I{d}"]
+            f"-DLOCAL_SIZE={local_size}", f"-DAAM_VEC={vector_width(device)}", f"-DN_TRIS={len(runs.tri_vert)}",
+            f"-DN_RUN_PIXELS={runs.n_run_pixels}", f"-DAAM_HEADER_HASH=0x{header_hash}", f"-I{d}"]
+
+
+@dataclass(frozen=True)
+class TriangleRuns:
+    """The texture pixels grouped by triangle for ``aam_score_runs``, each group (run) padded
+    to a multiple of the vector width.
+
+    tri_vert ``(T, 3) int32``: each run's triangle; tri_run ``(T, 2) int32``: (first pixel,
+    pixel count); run_ab ``(2, M) float32``: barycentric coordinates 1 and 2 of each run pixel;
+    run_mean ``(M,)`` and run_basis ``(k, M)``: the model texture per run pixel (0 in padding);
+    order ``(m,)``: the texture pixel of each run pixel that is not padding, in run order.
+    """
+
+    tri_vert: np.ndarray
+    tri_run: np.ndarray
+    run_ab: np.ndarray
+    run_mean: np.ndarray
+    run_basis: np.ndarray
+    order: np.ndarray
+
+    @property
+    def n_run_pixels(self) -> int:
+        return int(self.run_mean.shape[0])
+
+
+def triangle_runs(tables: ModelTables, vec: int) -> TriangleRuns:
+    """Group a model's texture pixels by triangle (see :class:`TriangleRuns`)."""
+    vec = max(int(vec), 1)
+    verts = np.asarray(tables.pixel_vertices, dtype=np.int64)
+    tris, tri_of = np.unique(verts, axis=0, return_inverse=True)
+    tri_of = tri_of.ravel()
+    order = np.argsort(tri_of, kind="stable")
+    counts = np.bincount(tri_of, minlength=len(tris))
+    padded = -(-counts // vec) * vec
+    starts = np.concatenate([[0], np.cumsum(padded)[:-1]])
+    M = int(padded.sum())
+    dest = np.concatenate([starts[t] + np.arange(counts[t]) for t in range(len(tris))])
+    run_ab = np.zeros((2, M), np.float32)
+    run_ab[:, dest] = np.asarray(tables.pixel_weights, dtype=np.float64)[order, 1:].T
+    run_mean = np.zeros(M, np.float32)
+    run_mean[dest] = tables.mean_texture[order]
+    run_basis = np.zeros((tables.n_modes, M), np.float32)
+    run_basis[:, dest] = np.asarray(tables.texture_basis)[order].T
+    return TriangleRuns(tris.astype(np.int32), np.stack([starts, counts], axis=1).astype(np.int32), run_ab, run_mean,
+                        run_basis, order)
 
 
 @dataclass(frozen=True)
 class Kernels:
     sample: object
-    score_vec: object | None
+    score_runs: object | None
     score_group: object
 
 
@@ -163,7 +191,7 @@ class OpenCLBackend(Backend):
     name = "opencl"
 
     def __init__(self, device: str | None = None, profile: bool = False, local_size: int = 64,
-                 variant: str | None = None, dense_warp: bool | None = None):
+                 variant: str | None = None):
         cl = _cl()
         self.cl = cl
         self.device = choose_device(device)
@@ -176,8 +204,9 @@ class OpenCLBackend(Backend):
             raise ValueError(f"local_size must be a power of two, got {local_size}")
         self.local_size = min(local_size, self.device.max_work_group_size)
         is_cpu = bool(self.device.type & cl.device_type.CPU)
-        self.variant = variant or ("vec" if is_cpu else "group")
-        self.dense_warp_option = dense_warp
+        if variant not in (None, "runs", "group"):
+            raise ValueError(f"variant must be 'runs' or 'group', got {variant!r}")
+        self.variant = variant or ("runs" if is_cpu else "group")
         self.tables = None
         self._bufs: dict = {}
         #: Tests set this: outputs are pre-filled with NaN (ints with -1) so an unwritten one shows.
@@ -192,21 +221,18 @@ class OpenCLBackend(Backend):
         if self.tables is tables:
             return
         cl = self.cl
-        dense = self.dense_warp_option
-        if dense is None:
-            dense = default_dense_warp(self.device)
-        self.dense_warp = bool(dense) and self.variant == "vec" and tables.n_points <= DENSE_WARP_MAX_POINTS
-        opts = build_options(tables, self.device, self.local_size, self.dense_warp)
+        runs = triangle_runs(tables, vector_width(self.device))
+        opts = build_options(tables, self.device, runs, self.local_size)
         self.options = opts
         psample = build_program(self.context, self.device, "aam_sample.cl", opts)
         pscore = build_program(self.context, self.device, "aam_score.cl", opts)
         vec_ok = vector_width(self.device) > 1
         self.kernels = Kernels(
             sample=psample.aam_sample,
-            score_vec=pscore.aam_score_vec if vec_ok else None,
+            score_runs=pscore.aam_score_runs if vec_ok else None,
             score_group=pscore.aam_score_group,
         )
-        if self.kernels.score_vec is None and self.variant == "vec":
+        if self.kernels.score_runs is None and self.variant == "runs":
             self.variant = "group"
         mf = cl.mem_flags
         ro = mf.READ_ONLY | mf.COPY_HOST_PTR
@@ -218,14 +244,11 @@ class OpenCLBackend(Backend):
         self.pix_w = const(tables.pixel_weights.T, np.float32)  # [3][m]
         self.mean_tex = const(tables.mean_texture, np.float32)
         self.basis = const(tables.texture_basis.T, np.float32)  # [k][m]
-        if self.dense_warp:
-            dense_w = np.zeros((tables.n_points, tables.n_pixels), dtype=np.float32)
-            cols = np.arange(tables.n_pixels)
-            for kk in range(3):
-                np.add.at(dense_w, (tables.pixel_vertices[:, kk], cols), tables.pixel_weights[:, kk])
-            self.pix_dense = const(dense_w, np.float32)  # [n][m]
-        else:
-            self.pix_dense = self.mean_tex  # not read
+        self.tri_vert = const(runs.tri_vert, np.int32)
+        self.tri_run = const(runs.tri_run, np.int32)
+        self.run_ab = const(runs.run_ab, np.float32)
+        self.run_mean = const(runs.run_mean, np.float32)
+        self.run_basis = const(runs.run_basis, np.float32)
         self.tables = tables
 
     def upload(self, frame: np.ndarray):
@@ -305,14 +328,16 @@ class OpenCLBackend(Backend):
         ebuf, rbuf, obuf = self._buffer("E", E.nbytes), self._buffer("rho", rho.nbytes), self._buffer("n_outside", nout.nbytes)
         self._prefill((ebuf, E.nbytes, False), (rbuf, rho.nbytes, False), (obuf, nout.nbytes, True))
         inv = np.float32(1.0 / (2.0 * float(sigma_s) ** 2))
-        args = (frame.buf, np.int32(frame.w), np.int32(frame.h), sbuf, cbuf, np.int32(n), self.pix_vert, self.pix_w,
-                self.mean_tex, self.basis, self.pix_dense, inv, ebuf, rbuf, obuf)
-        if self.variant == "vec":
+        head = (frame.buf, np.int32(frame.w), np.int32(frame.h), sbuf, cbuf, np.int32(n))
+        tail = (inv, ebuf, rbuf, obuf)
+        if self.variant == "runs":
             ls = 8
             gs = ((n + ls - 1) // ls) * ls
-            ev = self.kernels.score_vec(self.queue, (gs,), (ls,), *args)
+            ev = self.kernels.score_runs(self.queue, (gs,), (ls,), *head, self.tri_vert, self.tri_run, self.run_ab,
+                                         self.run_mean, self.run_basis, *tail)
         else:
-            ev = self.kernels.score_group(self.queue, (self.local_size, n), (self.local_size, 1), *args)
+            ev = self.kernels.score_group(self.queue, (self.local_size, n), (self.local_size, 1), *head, self.pix_vert,
+                                          self.pix_w, self.mean_tex, self.basis, *tail)
         self._record("score", ev)
         cl.enqueue_copy(self.queue, E, ebuf)
         cl.enqueue_copy(self.queue, rho, rbuf)
