@@ -308,3 +308,12 @@ def test_score_with_many_small_triangles(device, target_pixels):
     check_close("E", got.E, exp.E, E_RTOL)
     check_close("rho", got.rho, exp.rho, RHO_RTOL)
     assert np.max(np.abs(got.n_outside - exp.n_outside)) <= OUTSIDE_ATOL
+
+
+def test_triangle_runs_rejects_weights_that_do_not_sum_to_one():
+    rng = np.random.default_rng(5)
+    _, tables = random_tables(rng)
+    bad = ModelTables(tables.pixel_vertices, tables.pixel_weights * 1.01, tables.mean_texture, tables.texture_basis,
+                      tables.n_points)
+    with pytest.raises(ValueError, match="sum to 1"):
+        triangle_runs(bad, 8)

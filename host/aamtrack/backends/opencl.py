@@ -140,6 +140,10 @@ def triangle_runs(tables: ModelTables, vec: int) -> TriangleRuns:
     """Group a model's texture pixels by triangle (see :class:`TriangleRuns`)."""
     vec = max(int(vec), 1)
     verts = np.asarray(tables.pixel_vertices, dtype=np.int64)
+    wsum = np.asarray(tables.pixel_weights, dtype=np.float64).sum(axis=1)
+    if not np.allclose(wsum, 1.0, atol=1e-6):
+        # the kernel computes positions as v0 + w1 (v1 - v0) + w2 (v2 - v0)
+        raise ValueError(f"barycentric weights must sum to 1 (worst: {wsum[np.argmax(np.abs(wsum - 1))]:.6g})")
     tris, tri_of = np.unique(verts, axis=0, return_inverse=True)
     tri_of = tri_of.ravel()
     order = np.argsort(tri_of, kind="stable")
@@ -226,7 +230,8 @@ class OpenCLBackend(Backend):
         self.options = opts
         psample = build_program(self.context, self.device, "aam_sample.cl", opts)
         pscore = build_program(self.context, self.device, "aam_score.cl", opts)
-        vec_ok = vector_width(self.device) > 1
+        # the runs kernel reads its tables as float8: it needs 32-byte aligned buffers
+        vec_ok = vector_width(self.device) > 1 and self.device.mem_base_addr_align >= 256
         self.kernels = Kernels(
             sample=psample.aam_sample,
             score_runs=pscore.aam_score_runs if vec_ok else None,
