@@ -6,15 +6,18 @@
  * texture g_model = g_bar + basis c (eq. 3) and return
  *     E   = sum_j (g_model_j - g_norm_j)^2                     (eq. 4)
  *     rho = log(1 + E / (2 sigma_s^2))                         (eq. 16)
- * and the number of samples whose position was off the image. One pass: the N x m texture
- * matrix never goes to memory; only five sums per particle are kept (of the samples shifted by
- * one sample of the particle, so that float32 does not cancel):
- *     S_h = sum h, S_hh = sum h^2, S_m = sum g_model, S_mm = sum g_model^2, S_mh = sum g_model h.
+ * and the number of samples whose position was off the image. The N x m texture matrix never
+ * goes to memory; only five sums per particle are kept.
  *
  * Two variants compute the same function: aam_score_runs (one work-item per particle looping
  * over the pixels triangle by triangle in AAM_VEC-wide vectors: the shape that wins on CPU
  * devices) and aam_score_group (one work-group per particle with a local-memory reduction:
- * GPUs).
+ * GPUs). Their sums differ, against float32 cancellation:
+ *   aam_score_group: one pass over the samples shifted by one of them, h = g - shift:
+ *     S_h = sum h, S_hh = sum h^2, S_m = sum g_model, S_mm = sum g_model^2, S_mh = sum g_model h
+ *     (aam_finish_E);
+ *   aam_score_runs: a short pass estimates the texture's mean and sd, then one pass sums the
+ *     residuals q = sd_est g_model - (g - mean_est), small for a good fit (aam_finish_E_est).
  */
 #include "aam_common.h"
 

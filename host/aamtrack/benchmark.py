@@ -4,8 +4,9 @@ Times the fused ``score`` per frame after warm-up (median of repeats) side by si
 with (a) the vectorised NumPy reference in float32, chunked over particles, and (b) what an
 OpenCV user would write: a per-particle loop of ``cv2.remap`` with maps built from the
 barycentric table, plus NumPy for the rest. It also measures the machine's ceiling for the same
-work, bilinear samples per second from a cache-resident frame (a gather-only kernel), and the
-fraction of it that ``score`` reaches. Not a test: nothing here asserts.
+work, bilinear samples per second from a cache-resident frame (a gather-only kernel, the faster
+of two load styles), and the fraction of it that ``score`` reaches. Not a test: nothing here
+asserts.
 """
 
 from __future__ import annotations
@@ -21,8 +22,9 @@ from .mesh import build_texture_table, delaunay, drop_outside
 from .synthetic import TEMPLATE
 
 CEILING_SOURCE = r"""
-/* Gather ceiling: bilinear samples (four loads each) at pseudo-random positions of a
- * cache-resident frame, 8 lanes per work-item, summed so that nothing is optimised away.
+/* Gather ceiling: bilinear samples (four 4-byte loads, or with CEILING_PAIRS two 8-byte loads
+ * of pixel pairs) at pseudo-random positions of a cache-resident frame, 8 lanes per
+ * work-item, summed so that nothing is optimised away.
  * Operators only, no builtins: PoCL 3.0 calls builtins as functions rather than inlining them. */
 typedef float2 __attribute__((aligned(4))) f2u;  /* a pixel and its right neighbour, 4-byte aligned */
 __kernel void aam_gather_ceiling(__global const float *frame, const int w, const int h,
