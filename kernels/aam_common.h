@@ -2,8 +2,9 @@
  * aam_common.h: shared helpers of the aamtrack kernels.
  *
  * Provides the one out-of-image rule (aam_bilinear), the piecewise-affine warp of a texture
- * pixel (aam_warp), the unaligned pixel-pair type (aam_pair) and the compile-time sizes with
- * their defaults. Every name starts with aam_ or AAM_. float32 only.
+ * pixel (aam_warp), the unaligned pixel-pair type (aam_pair), the score's final combination
+ * (aam_finish_E_est) and the compile-time sizes with their defaults. Every name starts with
+ * aam_ or AAM_. float32 only.
  *
  * The out-of-image rule (mirrored exactly by aamtrack.backends.numpy_backend.bilinear): a sample
  * position (x, y) is clamped to [0, W-1] x [0, H-1] (replicate border) and sampled bilinearly
@@ -65,28 +66,37 @@ inline float2 aam_warp(__global const float *shape, __global const int *pix_vert
                     w0 * shape[v0 + 1] + w1 * shape[v1 + 1] + w2 * shape[v2 + 1]);
 }
 
-/* Finish a particle's score from its sums over the m pixels (shifted samples h = g - shift):
- * E = sum (g_model - (g - mu)/sd)^2 = S_mm - 2 (S_mh - mean_h S_m) / sd + m   (sd > flat)
- *   = S_mm                                                                  (flat texture).
- * For a good fit E is much smaller than m and the three terms cancel: where the device has
- * double precision, they are combined in it (once per particle; the sums stay float32). */
+/* Where the device has double precision, a particle's final combination of its sums is done
+ * in it (once per particle; the sums stay float32). */
 #ifdef cl_khr_fp64
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
 typedef double aam_real;
 #else
 typedef float aam_real;
 #endif
-inline float aam_finish_E(const float s_h, const float s_hh, const float s_m, const float s_mm,
-                          const float s_mh)
+
+/*
+ * E from the sums over the residuals q_j = sd_est gm_j - (g_j - mean_est), with
+ * mean = mean_est + delta and sd the texture's exact moments (gn = (g - mean) / sd):
+ *   delta = (sd_est S_m - S_q) / m
+ *   sd^2  = (sd_est^2 S_mm - 2 sd_est S_qm + S_qq) / m - delta^2
+ *   E     = sum (gm - gn)^2 = (1 - r)^2 S_mm + 2 (1 - r)(S_qm + delta S_m) / sd
+ *           + (S_qq + 2 delta S_q + m delta^2) / sd^2,   r = sd_est / sd
+ * An identity for any estimates; with good ones q is small, so a good fit's E comes from small
+ * terms instead of cancelling ones (S_mm - 2 S_mgn + m, each about m). Flat texture: E = S_mm.
+ */
+inline float aam_finish_E_est(const float s_q, const float s_qq, const float s_m, const float s_mm,
+                              const float s_qm, const float sd_est)
 {
-    const aam_real inv_m = (aam_real)1 / (aam_real)N_PIXELS;
-    const aam_real mean_h = (aam_real)s_h * inv_m;
-    const aam_real var_raw = (aam_real)s_hh * inv_m - mean_h * mean_h;
-    const aam_real var = var_raw > 0 ? var_raw : 0;
-    const aam_real sd = sqrt(var);
+    const aam_real m = (aam_real)N_PIXELS, se = (aam_real)sd_est;
+    const aam_real delta = (se * s_m - s_q) / m;
+    const aam_real var_raw = (se * se * s_mm - 2 * se * s_qm + s_qq) / m - delta * delta;
+    const aam_real sd = sqrt(var_raw > 0 ? var_raw : 0);
     if (!(sd > (aam_real)AAM_FLAT_STD))
         return s_mm;
-    const aam_real E = (aam_real)s_mm - 2 * ((aam_real)s_mh - mean_h * (aam_real)s_m) / sd + (aam_real)N_PIXELS;
+    const aam_real one_r = 1 - se / sd;
+    const aam_real E = one_r * one_r * s_mm + 2 * one_r * (s_qm + delta * s_m) / sd
+                       + (s_qq + 2 * delta * s_q + m * delta * delta) / (sd * sd);
     return E > 0 ? (float)E : 0.0f;
 }
 

@@ -12,12 +12,9 @@
  * Two variants compute the same function: aam_score_runs (one work-item per particle looping
  * over the pixels triangle by triangle in AAM_VEC-wide vectors: the shape that wins on CPU
  * devices) and aam_score_group (one work-group per particle with a local-memory reduction:
- * GPUs). Their sums differ, against float32 cancellation:
- *   aam_score_group: one pass over the samples shifted by one of them, h = g - shift:
- *     S_h = sum h, S_hh = sum h^2, S_m = sum g_model, S_mm = sum g_model^2, S_mh = sum g_model h
- *     (aam_finish_E);
- *   aam_score_runs: a short pass estimates the texture's mean and sd, then one pass sums the
- *     residuals q = sd_est g_model - (g - mean_est), small for a good fit (aam_finish_E_est).
+ * GPUs). Against float32 cancellation, both first estimate the texture's mean and sd from a
+ * few of its samples, then sum the residuals q = sd_est g_model - (g - mean_est), which are
+ * small for a good fit (aam_finish_E_est).
  */
 #include "aam_common.h"
 
@@ -25,23 +22,25 @@
 #define AAM_MARGIN 0.01f   /* pixels: keeps the interior test clear of float32 rounding */
 #endif
 
-/* Accumulate one scalar pixel j into the five sums (the group kernel). */
+/* Accumulate one scalar pixel j into the five sums of the group kernel (residual
+ * q = sd_est g_model - (g - mean_est), as aam_run_vector). */
 inline void aam_accumulate_pixel(__global const float *frame, const int w, const int h,
                                  __global const float *shape, __global const int *pix_vert,
                                  __global const float *pix_w, __global const float *mean_tex,
                                  __global const float *basis, const float *cc, const int j,
-                                 const float shift, float *acc, int *outside)
+                                 const float mean_est, const float sd_est, float *acc, int *outside)
 {
     const float2 pos = aam_warp(shape, pix_vert, pix_w, j);
-    const float hv = aam_bilinear(frame, w, h, pos.x, pos.y, outside) - shift;
+    const float hv = aam_bilinear(frame, w, h, pos.x, pos.y, outside) - mean_est;
     float gm = mean_tex[j];
     for (int k = 0; k < N_MODES; ++k)
         gm = cc[k] * basis[k * N_PIXELS + j] + gm;
-    acc[0] += hv;
-    acc[1] = hv * hv + acc[1];
+    const float q = sd_est * gm - hv;
+    acc[0] += q;
+    acc[1] = q * q + acc[1];
     acc[2] += gm;
     acc[3] = gm * gm + acc[3];
-    acc[4] = gm * hv + acc[4];
+    acc[4] = q * gm + acc[4];
 }
 
 #if AAM_VEC == 8
@@ -176,34 +175,10 @@ inline bool aam_run_triangle(__global const float *shape, __global const int *tr
 }
 
 #ifndef AAM_EST_RUNS
-#define AAM_EST_RUNS 16  /* runs whose first vector estimates a particle's mean and sd */
+#define AAM_EST_RUNS 16  /* runs whose middle vector estimates a particle's mean and sd */
 #endif
 #define AAM_EST_STRIDE ((N_TRIS + AAM_EST_RUNS - 1) / AAM_EST_RUNS)
 
-/*
- * E from the sums over the residuals q_j = sd_est gm_j - (g_j - mean_est), with
- * mean = mean_est + delta and sd the texture's exact moments (gn = (g - mean) / sd):
- *   delta = (sd_est S_m - S_q) / m
- *   sd^2  = (sd_est^2 S_mm - 2 sd_est S_qm + S_qq) / m - delta^2
- *   E     = sum (gm - gn)^2 = (1 - r)^2 S_mm + 2 (1 - r)(S_qm + delta S_m) / sd
- *           + (S_qq + 2 delta S_q + m delta^2) / sd^2,   r = sd_est / sd
- * An identity for any estimates; with good ones q is small, so a good fit's E comes from small
- * terms instead of cancelling ones (S_mm - 2 S_mgn + m, each about m). Flat texture: E = S_mm.
- */
-inline float aam_finish_E_est(const float s_q, const float s_qq, const float s_m, const float s_mm,
-                              const float s_qm, const float sd_est)
-{
-    const aam_real m = (aam_real)N_PIXELS, se = (aam_real)sd_est;
-    const aam_real delta = (se * s_m - s_q) / m;
-    const aam_real var_raw = (se * se * s_mm - 2 * se * s_qm + s_qq) / m - delta * delta;
-    const aam_real sd = sqrt(var_raw > 0 ? var_raw : 0);
-    if (!(sd > (aam_real)AAM_FLAT_STD))
-        return s_mm;
-    const aam_real one_r = 1 - se / sd;
-    const aam_real E = one_r * one_r * s_mm + 2 * one_r * (s_qm + delta * s_m) / sd
-                       + (s_qq + 2 * delta * s_q + m * delta * delta) / (sd * sd);
-    return E > 0 ? (float)E : 0.0f;
-}
 
 /*
  * \brief Score, one work-item per particle, pixels in triangle runs (CPU devices).
@@ -251,8 +226,8 @@ __kernel void aam_score_runs(__global const float *frame, const int w, const int
     __global const aam_floatv *rm = (__global const aam_floatv *)run_mean;
     __global const aam_floatv *rB = (__global const aam_floatv *)run_basis;
     float ox, oy, ux, uy, vx, vy;
-    /* Pass 1: the texture's mean and sd estimated from the first vector of up to AAM_EST_RUNS
-     * runs (samples shifted by one of them against cancellation). */
+    /* Pass 1: the texture's mean and sd estimated from one vector of up to AAM_EST_RUNS runs
+     * (samples shifted by one of them against cancellation). */
     int ignored = 0;
     const float shift = aam_bilinear(frame, w, h, shape[2 * tri_vert[0]], shape[2 * tri_vert[0] + 1], &ignored);
     aam_floatv e1 = 0.0f, e2 = 0.0f;
@@ -260,12 +235,13 @@ __kernel void aam_score_runs(__global const float *frame, const int w, const int
     int n_est = 0;
     for (int t = 0; t < N_TRIS; t += AAM_EST_STRIDE) {
         const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, &ox, &oy, &ux, &uy, &vx, &vy);
-        const int count = tri_run[2 * t + 1];
-        const aam_floatv hv = aam_run_samples(frame, w, h, ra, rb, tri_run[2 * t] / AAM_VEC, ox, oy, ux, uy, vx, vy,
-                                              shift, interior, true, count, &no_count);
+        /* the run's middle vector: nearer the triangle's centre than its first */
+        const int count = tri_run[2 * t + 1], mid = (count - 1) / AAM_VEC / 2, valid = count - mid * AAM_VEC;
+        const aam_floatv hv = aam_run_samples(frame, w, h, ra, rb, tri_run[2 * t] / AAM_VEC + mid, ox, oy, ux, uy, vx,
+                                              vy, shift, interior, true, valid, &no_count);
         e1 += hv;
         e2 = hv * hv + e2;
-        n_est += count < AAM_VEC ? count : AAM_VEC;
+        n_est += valid < AAM_VEC ? valid : AAM_VEC;
     }
     const float m1 = aam_hsum(e1) / (float)n_est;
     const float var_est = aam_hsum(e2) / (float)n_est - m1 * m1;
@@ -309,7 +285,8 @@ __kernel void aam_score_runs(__global const float *frame, const int w, const int
  * \brief Score, one work-group per particle (GPU devices).
  *
  * Global size (LOCAL_SIZE, n), local size (LOCAL_SIZE, 1); LOCAL_SIZE a power of two. The
- * work-items stride over the pixels and combine their sums pairwise in local memory.
+ * work-items estimate the texture's mean and sd from one pixel each, then stride over the
+ * pixels and combine their sums pairwise in local memory.
  *
  * Buffers (all global): frame, shapes, c, E, rho, n_outside as aam_score_runs, and
  *   pix_vert [3][N_PIXELS] int, vertex k of each pixel's triangle
@@ -329,18 +306,38 @@ void aam_score_group(__global const float *frame, const int w, const int h,
     const int pid = get_group_id(1);
     __local float sums[5][LOCAL_SIZE];
     __local int counts[LOCAL_SIZE];
+    __global const float *shape = shapes + (size_t)(pid < n ? pid : 0) * 2 * N_POINTS;
+    /* Pass 1: the texture's mean and sd estimated from one pixel per work-item, spread over the
+     * texture (the estimate only needs to be close, not exact). */
+    float g_est = 0.0f;
+    if (pid < n) {
+        int ignored = 0;
+        const float2 pe = aam_warp(shape, pix_vert, pix_w, (int)(((long)lid * N_PIXELS) / LOCAL_SIZE));
+        g_est = aam_bilinear(frame, w, h, pe.x, pe.y, &ignored);
+    }
+    sums[0][lid] = g_est;
+    sums[1][lid] = g_est * g_est;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    for (int s = LOCAL_SIZE / 2; s > 0; s >>= 1) {
+        if (lid < s) {
+            sums[0][lid] += sums[0][lid + s];
+            sums[1][lid] += sums[1][lid + s];
+        }
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+    const float mean_est = sums[0][0] / (float)LOCAL_SIZE;
+    const float var_est = sums[1][0] / (float)LOCAL_SIZE - mean_est * mean_est;
+    const float sd_est = var_est > 0.0f ? sqrt(var_est) : 0.0f;
+    barrier(CLK_LOCAL_MEM_FENCE);  /* everyone has read the estimate before sums is reused */
+    /* Pass 2: every pixel, the work-items striding over them. */
     float acc[5] = {0.0f, 0.0f, 0.0f, 0.0f, 0.0f};
     int outside = 0;
     if (pid < n) {
-        __global const float *shape = shapes + (size_t)pid * 2 * N_POINTS;
         float cc[N_MODES];
         for (int k = 0; k < N_MODES; ++k)
             cc[k] = c[(size_t)pid * N_MODES + k];
-        int ignored = 0;
-        const float2 p0 = aam_warp(shape, pix_vert, pix_w, 0);
-        const float shift = aam_bilinear(frame, w, h, p0.x, p0.y, &ignored);
         for (int j = lid; j < N_PIXELS; j += LOCAL_SIZE)
-            aam_accumulate_pixel(frame, w, h, shape, pix_vert, pix_w, mean_tex, basis, cc, j, shift, acc, &outside);
+            aam_accumulate_pixel(frame, w, h, shape, pix_vert, pix_w, mean_tex, basis, cc, j, mean_est, sd_est, acc, &outside);
     }
     for (int q = 0; q < 5; ++q)
         sums[q][lid] = acc[q];
@@ -355,7 +352,7 @@ void aam_score_group(__global const float *frame, const int w, const int h,
         barrier(CLK_LOCAL_MEM_FENCE);
     }
     if (lid == 0 && pid < n) {
-        const float E = aam_finish_E(sums[0][0], sums[1][0], sums[2][0], sums[3][0], sums[4][0]);
+        const float E = aam_finish_E_est(sums[0][0], sums[1][0], sums[2][0], sums[3][0], sums[4][0], sd_est);
         E_out[pid] = E;
         rho_out[pid] = log1p(E * inv_two_s2);
         n_outside[pid] = counts[0];

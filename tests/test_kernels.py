@@ -105,9 +105,10 @@ def test_score_matches_reference(device, variant, n_particles):
     assert np.max(np.abs(got.n_outside - exp.n_outside)) <= OUTSIDE_ATOL
 
 
-def test_score_on_good_fits_and_flat_textures(device):
+@pytest.mark.parametrize("seed", [7, 8, 9, 13])
+def test_score_on_good_fits_and_flat_textures(device, seed):
     """Near-perfect fits (E much smaller than 2m: the cancelling case) and flat textures."""
-    rng = np.random.default_rng(7)
+    rng = np.random.default_rng(seed)
     ref_pts, tables = random_tables(rng, target_pixels=3001, n_modes=4)
     w, h = 90, 70
     frame = frame_of(rng, w, h)
@@ -128,7 +129,7 @@ def test_score_on_good_fits_and_flat_textures(device):
         got = be.score(be.upload(frame), s1, c, 5.0)
         exp = ref.score(ref.upload(frame), s1.astype(np.float64), c.astype(np.float64), 5.0)
         assert exp.E[0] < 0.01 * good.n_pixels
-        check_close(f"E ({variant}, good fit)", got.E, exp.E, 10 * E_RTOL)  # cancellation: E/(2m) ~ 1e-3
+        check_close(f"E ({variant}, good fit)", got.E, exp.E, E_RTOL)
         flat = np.full((h, w), 77.0, np.float32)
         got = be.score(be.upload(flat), s1, c, 5.0)
         exp = ref.score(ref.upload(flat), s1.astype(np.float64), c.astype(np.float64), 5.0)

@@ -4,9 +4,10 @@ The kernels run in float32 and take float32 inputs; the reference runs in float6
 (float32-rounded) inputs, so the differences below are float32 arithmetic only.
 """
 
-#: Relative error of E (eq. 4) against float64. E is assembled from five sums over m pixels,
-#: accumulated lane-wise (8 partial sums) or pairwise (work-group tree) in float32; the final
-#: S_mm - 2 S_mh / sd + m cancels by up to E/(2m) (a good fit), which the bound must cover.
+#: Relative error of E (eq. 4) against float64. E is assembled from five float32 sums over m
+#: pixels (lane-wise per triangle run, or a work-group tree) of residuals against an estimated
+#: mean and sd, so that a good fit (E much smaller than m) does not cancel; the bound holds
+#: for good fits too.
 E_RTOL = 1e-4
 
 #: Relative error of rho = log1p(E / 2 sigma_s^2): d rho <= d E / E, so the same bound.
