@@ -67,6 +67,11 @@ def test_bad_inputs_exit_2_with_one_line(trained, sequence_files, tmp_path):
         ["fit", sequence_files["images"][0], "-m", str(trained), "--init", str(bad_pts), "-o", str(tmp_path / "e.pts")],
         ["train", sequence_files["images"][0], sequence_files["images"][1], "-o", str(tmp_path / "m.npz")],
     ]
+    (tmp_path / "empty").mkdir()
+    cases.append(["train", str(tmp_path / "empty"), "-o", str(tmp_path / "m2.npz")])
+    for n in ("0", "-3"):
+        cases.append(["track", sequence_files["video"], "-m", str(trained), "--init", sequence_files["init"], "--tracker",
+                      "aam-pf", "--particles", n, "-o", str(tmp_path / f"p{n}.csv")])
     (tmp_path / "notvideo.avi").write_bytes(b"this is not a video")
     cases.append(["track", str(tmp_path / "notvideo.avi"), "-m", str(trained), "--init", sequence_files["init"], "-o", str(tmp_path / "f.csv")])
     for argv in cases:
@@ -77,6 +82,21 @@ def test_bad_inputs_exit_2_with_one_line(trained, sequence_files, tmp_path):
         assert len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
         assert lines[0].startswith("aamtrack: error:")
     assert not [f for f in tmp_path.iterdir() if f.suffix in (".csv", ".npz") or f.name.endswith(".pts") and f.name == "e.pts"]
+
+
+def test_train_from_a_folder_of_annotated_images(sequence_files, tmp_path, capsys):
+    import shutil
+    from pathlib import Path
+
+    folder = tmp_path / "train"
+    folder.mkdir()
+    for img in sequence_files["images"]:
+        shutil.copy(img, folder)
+        shutil.copy(Path(img).with_suffix(".pts"), folder)
+    shutil.copy(sequence_files["images"][0], folder / "unannotated.png")  # no .pts beside it: skipped
+    out = tmp_path / "m.npz"
+    assert main(["train", str(folder), "-o", str(out)]) == 0
+    assert f"trained on {len(sequence_files['images'])} images" in capsys.readouterr().out
 
 
 def test_existing_output_needs_force(trained, sequence_files, tmp_path):

@@ -155,3 +155,15 @@ def test_model_file_with_pickle_is_refused(model, tmp_path):
     with pytest.raises(ModelFormatError, match="pickle"):
         load_model(tmp_path / "evil.npz")
     assert not marker.exists()
+
+
+def test_files_that_are_not_models_are_named_so(model, tmp_path):
+    pts = tmp_path / "init.pts"
+    pts.write_text("version: 1\nn_points: 1\n{\n1 2\n}\n")
+    with pytest.raises(ModelFormatError, match="not an aamtrack model"):
+        load_model(pts)
+    raw = tmp_path / "raw.pkl"
+    import pickle
+    raw.write_bytes(pickle.dumps({"a": 1}))
+    with pytest.raises(ModelFormatError, match="pickle"):
+        load_model(raw)

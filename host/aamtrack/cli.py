@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -67,7 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train an AAM from annotated images", epilog=EXAMPLES_TRAIN,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("images", nargs="+", metavar="IMAGE")
+    p.add_argument("images", nargs="+", metavar="IMAGE",
+                   help="annotated images (each with a .pts or .asf file of the same stem beside it), or folders: "
+                        "every image in a folder that has one")
     p.add_argument("-o", "--output", required=True, metavar="MODEL.npz")
     p.add_argument("--contour", default=None, metavar="SPEC",
                    help="the outline points and whether the outline is closed, e.g. 0-13:closed or 0-16:open; default all points, closed")
@@ -175,6 +178,31 @@ def _show_progress(args) -> bool | None:
     return False if getattr(args, "quiet", False) else None
 
 
+def _training_images(paths) -> list[Path]:
+    """The images named, with every annotated image of each folder named in its place (in
+    natural order); a folder with no annotated image is an error."""
+    from .landmarks import find_landmarks_for
+    from .video import image_files
+
+    out = []
+    for arg in paths:
+        p = Path(arg)
+        if not p.is_dir():
+            out.append(p)
+            continue
+        found = []
+        for f in image_files(p):
+            try:
+                find_landmarks_for(f)
+            except InputError:
+                continue
+            found.append(f)
+        if not found:
+            raise InputError(f"{p}: the folder holds no image with a .pts or .asf landmark file of the same stem beside it")
+        out.extend(found)
+    return out
+
+
 def cmd_train(args) -> int:
     from .landmarks import find_landmarks_for, read_landmarks
     from .modelfile import save_model
@@ -185,7 +213,7 @@ def cmd_train(args) -> int:
 
     check_writable(args.output, force=args.force)
     images, lms, names = [], [], []
-    for path in args.images:
+    for path in _training_images(args.images):
         img = read_image(path)
         lm_path = find_landmarks_for(path)
         lms.append(read_landmarks(lm_path, (img.shape[1], img.shape[0])))
@@ -236,7 +264,7 @@ def cmd_track(args) -> int:
     if args.tracker in ("ac", "ac-aam"):
         from .trackers import ACOptions
 
-        kw = dict(n_particles=args.particles or 500, shape_space=args.shape_space, degree=args.spline_degree,
+        kw = dict(n_particles=500 if args.particles is None else args.particles, shape_space=args.shape_space, degree=args.spline_degree,
                   samples_per_span=args.samples_per_span, normal_length=args.normal_length,
                   translation_noise=args.translation_noise, sigma=args.contour_sigma,
                   occlusion_fraction=args.occlusion_fraction, dynamics=args.dynamics, canny_low=args.canny_low,
@@ -249,7 +277,7 @@ def cmd_track(args) -> int:
         from .trackers import PFOptions
 
         options["options"] = PFOptions(
-            n_particles=args.particles or 1000, resampler=args.resampler, translation_noise=args.translation_noise,
+            n_particles=1000 if args.particles is None else args.particles, resampler=args.resampler, translation_noise=args.translation_noise,
             scale_noise=args.scale_noise, rotation_noise=args.rotation_noise, appearance_noise=args.appearance_noise,
             sigma_s=args.sigma_s, sigma=args.sigma, occlusion_threshold=args.occlusion_threshold, estimate=args.estimate,
             refine_iterations=args.refine, recovery_updates=args.recovery_updates, seed=args.seed)

@@ -73,6 +73,16 @@ def load_model(path) -> AppearanceModel:
     if p.is_dir():
         raise ModelFormatError(f"{p}: is a directory, not a model file")
     try:
+        with open(p, "rb") as f:
+            magic = f.read(6)
+    except OSError as e:
+        raise ModelFormatError(f"{p}: unreadable ({e})") from None
+    # np.load takes anything that is neither a zip nor a .npy for a pickle: say what it is
+    if magic[:1] == b"\x80":
+        raise ModelFormatError(f"{p}: contains a pickled object; refused (model files hold plain arrays only)")
+    if not (magic.startswith(b"PK") or magic.startswith(b"\x93NUMPY")):
+        raise ModelFormatError(f"{p}: not an aamtrack model (an .npz file written by aamtrack train)")
+    try:
         loaded = np.load(p, allow_pickle=False)
         if not isinstance(loaded, np.lib.npyio.NpzFile):
             raise ModelFormatError(f"{p}: a single .npy array, not an aamtrack model (.npz)")

@@ -27,6 +27,12 @@ def _natural_key(p: Path):
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", p.name)]
 
 
+def image_files(folder) -> list[Path]:
+    """The image files of a folder (by suffix, see :data:`IMAGE_SUFFIXES`), in natural order
+    (``frame2`` before ``frame10``)."""
+    return sorted((f for f in Path(folder).iterdir() if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES), key=_natural_key)
+
+
 def read_image(path) -> np.ndarray:
     """Read one image file as a grey ``float32`` frame; :class:`InputError` if it cannot be read."""
     p = Path(path)
@@ -62,7 +68,7 @@ class FrameSource:
         if not p.exists():
             raise InputError(f"{p}: no such file or directory")
         if p.is_dir():
-            files = sorted((f for f in p.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES), key=_natural_key)
+            files = image_files(p)
             if not files:
                 raise InputError(f"{p}: the directory holds no image files")
             return cls(p, files, len(files))
