@@ -121,8 +121,11 @@ def test_particle_filter_from_the_command_line_is_reproducible(trained, sequence
 
 
 def test_option_errors_are_one_line_exit_2():
-    for argv in (["track", "x.avi", "-m", "m.npz", "--init", "i.pts", "--tracker", "nope", "-o", "t.csv"], ["track", "x.avi"],
-                 ["train", "a.png", "-o", "m.npz", "--variance", "lots"]):
+    track = ["track", "x.avi", "-m", "m.npz", "--init", "i.pts", "-o", "t.csv"]
+    for argv in (track + ["--tracker", "nope"], ["track", "x.avi"], ["train", "a.png", "-o", "m.npz", "--variance", "lots"],
+                 ["train", "a.png", "-o", "m.npz", "--variance", "0"], track + ["--max-iter", "-1"], track + ["--sigma-s", "0"],
+                 track + ["--occlusion-threshold", "nan"], track + ["--seed", "-1"], track + ["--particles", "2.5"],
+                 track + ["--samples-per-span", "0"], track + ["--normal-length", "inf"], track + ["--occlusion-fraction", "1.5"]):
         p = subprocess.run([sys.executable, "-m", "aamtrack", *argv], capture_output=True, text=True)
         lines = [l for l in p.stderr.splitlines() if l.strip()]
         assert p.returncode == 2 and len(lines) == 1 and lines[0].startswith("aamtrack: error:"), p.stderr

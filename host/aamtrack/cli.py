@@ -38,6 +38,40 @@ EXAMPLES_DEMO = """examples:
   aamtrack demo --out /tmp/demo --quick"""
 
 
+def _int_at_least(lo: int):
+    """An argparse type: an integer >= lo."""
+    def parse(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"must be at least {lo}, got {v}")
+        return v
+    return parse
+
+
+def _float_where(test, what: str):
+    """An argparse type: a finite float for which ``test`` holds (``what`` says which)."""
+    def parse(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not np.isfinite(v) or not test(v):
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text}")
+        return v
+    return parse
+
+
+_COUNT = _int_at_least(1)
+_ITERATIONS = _int_at_least(0)
+_SEED = _int_at_least(0)
+_POSITIVE = _float_where(lambda v: v > 0, "a positive number")
+_NON_NEGATIVE = _float_where(lambda v: v >= 0, "a non-negative number")
+_FRACTION = _float_where(lambda v: 0 < v <= 1, "in (0, 1]")
+
+
 def _add_common(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("-q", "--quiet", action="store_true", help="no progress bar, only errors")
@@ -74,13 +108,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, metavar="MODEL.npz")
     p.add_argument("--contour", default=None, metavar="SPEC",
                    help="the outline points and whether the outline is closed, e.g. 0-13:closed or 0-16:open; default all points, closed")
-    p.add_argument("--variance", type=float, default=0.98, help="fraction of variance kept by each PCA (default 0.98)")
-    p.add_argument("--modes", type=int, default=None, help="number of combined modes instead of --variance")
-    p.add_argument("--texture-scale", type=float, default=None,
+    p.add_argument("--variance", type=_FRACTION, default=0.98, help="fraction of variance kept by each PCA (default 0.98)")
+    p.add_argument("--modes", type=_COUNT, default=None, help="number of combined modes instead of --variance")
+    p.add_argument("--texture-scale", type=_POSITIVE, default=None,
                    help="texture resolution relative to the training images (default: 1, capped at --max-texture-pixels)")
-    p.add_argument("--max-texture-pixels", type=int, default=5000, help="cap of the default texture scale (default 5000)")
-    p.add_argument("--perturbations", type=int, default=1500, help="regression samples for the update matrices (default 1500)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the perturbation draws (default 0)")
+    p.add_argument("--max-texture-pixels", type=_COUNT, default=5000, help="cap of the default texture scale (default 5000)")
+    p.add_argument("--perturbations", type=_COUNT, default=1500, help="regression samples for the update matrices (default 1500)")
+    p.add_argument("--seed", type=_SEED, default=0, help="seed of the perturbation draws (default 0)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
     _add_common(p)
 
@@ -94,45 +128,45 @@ def build_parser() -> argparse.ArgumentParser:
                         "ac-aam: the contour tracker initialising the AAM, switched off under occlusion; "
                         "aam-pf: the AAM-based particle filter with occlusion detection; default aam")
     p.add_argument("-o", "--output", required=True, metavar="TRACK.csv")
-    p.add_argument("--max-iter", type=int, default=30, help="AAM search iterations per frame (default 30)")
+    p.add_argument("--max-iter", type=_ITERATIONS, default=30, help="AAM search iterations per frame (default 30)")
     p.add_argument("--overlay", default=None, metavar="OUT.mp4", help="also write the frames with the estimate drawn (.mp4 or .avi)")
     p.add_argument("--plot", default=None, metavar="OUT.png", help="also write a plot of the track (centroid per frame, occlusion shaded)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (particle trackers); default 0")
+    p.add_argument("--seed", type=_SEED, default=0, help="random seed (particle trackers); default 0")
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
     g = p.add_argument_group("particle trackers (ac, ac-aam, aam-pf); defaults derived from the model")
-    g.add_argument("--particles", type=int, default=None, help="particles per frame (default 1000 for aam-pf, 500 for ac and ac-aam)")
+    g.add_argument("--particles", type=_COUNT, default=None, help="particles per frame (default 1000 for aam-pf, 500 for ac and ac-aam)")
     g.add_argument("--resampler", default="systematic", choices=("systematic", "stratified", "residual", "multinomial"),
                    help="resampling scheme (default systematic)")
-    g.add_argument("--translation-noise", type=float, default=None, metavar="PX",
+    g.add_argument("--translation-noise", type=_NON_NEGATIVE, default=None, metavar="PX",
                    help="process noise std of the translation, image pixels (default 2%% of the object size)")
-    g.add_argument("--scale-noise", type=float, default=None, metavar="REL", help="process noise std of the scale, relative (default 0.01)")
-    g.add_argument("--rotation-noise", type=float, default=None, metavar="RAD", help="process noise std of the rotation, radians (default 0.01)")
-    g.add_argument("--appearance-noise", type=float, default=None, metavar="SD",
+    g.add_argument("--scale-noise", type=_NON_NEGATIVE, default=None, metavar="REL", help="process noise std of the scale, relative (default 0.01)")
+    g.add_argument("--rotation-noise", type=_NON_NEGATIVE, default=None, metavar="RAD", help="process noise std of the rotation, radians (default 0.01)")
+    g.add_argument("--appearance-noise", type=_NON_NEGATIVE, default=None, metavar="SD",
                    help="process noise std of each appearance parameter, in its training std (default 0.1)")
-    g.add_argument("--sigma-s", type=float, default=None, help="Lorentzian scale sigma_s of eq. 16 (default from the training residuals)")
-    g.add_argument("--sigma", type=float, default=None, help="weight temperature sigma of eq. 17 (default 0.2)")
-    g.add_argument("--occlusion-threshold", type=float, default=None, metavar="RHO",
+    g.add_argument("--sigma-s", type=_POSITIVE, default=None, help="Lorentzian scale sigma_s of eq. 16 (default from the training residuals)")
+    g.add_argument("--sigma", type=_POSITIVE, default=None, help="weight temperature sigma of eq. 17 (default 0.2)")
+    g.add_argument("--occlusion-threshold", type=_POSITIVE, default=None, metavar="RHO",
                    help="rho above which a particle fits badly; occlusion when more than half do (default: rho at E = 0.8 m)")
     g.add_argument("--estimate", choices=("mean", "best"), default="mean", help="weighted mean or best particle (default mean)")
-    g.add_argument("--refine", type=int, default=3, metavar="ITER",
+    g.add_argument("--refine", type=_ITERATIONS, default=3, metavar="ITER",
                    help="refine the estimate with this many AAM search iterations when not occluded (default 3; 0: off)")
-    g.add_argument("--recovery-updates", type=int, default=20, metavar="K",
+    g.add_argument("--recovery-updates", type=_ITERATIONS, default=20, metavar="K",
                    help="aam-pf: while occluded, the K best particles take an AAM update step (default 20; 0: the paper's pure random walk)")
     g = p.add_argument_group("active contours (--tracker ac, ac-aam); the noise options above apply too")
     g.add_argument("--shape-space", choices=("similarity", "affine"), default="similarity",
                    help="contour shape space (default similarity, 4 dimensions; affine: 6)")
     g.add_argument("--spline-degree", type=int, choices=(2, 3), default=3, help="B-spline degree (default 3, cubic)")
-    g.add_argument("--samples-per-span", type=int, default=2, help="measurement points per B-spline span (default 2)")
-    g.add_argument("--normal-length", type=float, default=None, metavar="PX",
+    g.add_argument("--samples-per-span", type=_COUNT, default=2, help="measurement points per B-spline span (default 2)")
+    g.add_argument("--normal-length", type=_POSITIVE, default=None, metavar="PX",
                    help="edge search length along each normal, pixels (default 8%% of the object size)")
-    g.add_argument("--contour-sigma", type=float, default=None, metavar="PX",
+    g.add_argument("--contour-sigma", type=_POSITIVE, default=None, metavar="PX",
                    help="sigma of eq. 12, pixels (default: the number of measurement points)")
-    g.add_argument("--occlusion-fraction", type=float, default=0.5,
+    g.add_argument("--occlusion-fraction", type=_FRACTION, default=0.5,
                    help="occlusion when the normals that find no edge exceed this fraction of all (default 0.5)")
     g.add_argument("--dynamics", choices=("random-walk", "constant-velocity"), default="random-walk",
                    help="contour process model (default random-walk, eq. 11)")
-    g.add_argument("--canny-low", type=float, default=None, help="Canny low threshold (default: half the high one)")
-    g.add_argument("--canny-high", type=float, default=None,
+    g.add_argument("--canny-low", type=_NON_NEGATIVE, default=None, help="Canny low threshold (default: half the high one)")
+    g.add_argument("--canny-high", type=_NON_NEGATIVE, default=None,
                    help="Canny high threshold (default: 4x the frame's median gradient magnitude)")
     _add_backend(p)
     _add_common(p)
@@ -144,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init", required=True, metavar="INIT.pts")
     p.add_argument("-o", "--output", required=True, metavar="OUT.pts")
     p.add_argument("--overlay", default=None, metavar="OUT.png", help="also write the image with the start and the fit drawn")
-    p.add_argument("--max-iter", type=int, default=30)
+    p.add_argument("--max-iter", type=_ITERATIONS, default=30)
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
     _add_backend(p)
     _add_common(p)
@@ -154,16 +188,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="the kernel benchmark at a quick size", epilog="examples:\n  aamtrack bench\n  aamtrack bench --particles 5000 --pixels 5000 --modes 15",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--particles", type=int, default=1000)
-    p.add_argument("--pixels", type=int, default=5000)
-    p.add_argument("--modes", type=int, default=15)
+    p.add_argument("--particles", type=_COUNT, default=1000)
+    p.add_argument("--pixels", type=_int_at_least(16), default=5000)
+    p.add_argument("--modes", type=_COUNT, default=15)
     p.add_argument("--device", action="append", default=None, help="device(s) to time (default: every device found)")
 
     p = sub.add_parser("demo", help="the paper's experiment on the built-in synthetic sequence", epilog=EXAMPLES_DEMO,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="aamtrack-demo", metavar="DIR", help="output folder (default ./aamtrack-demo)")
     p.add_argument("--quick", action="store_true", help="fewer particles and iterations (for tests)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_SEED, default=0)
     _add_backend(p)
     _add_common(p)
     return parser

@@ -91,6 +91,13 @@ def resolve_options(model: AppearanceModel, opt: PFOptions) -> PFOptions:
         raise InputError(f"unknown resampler {opt.resampler!r}; choose one of {', '.join(pf.RESAMPLERS)}")
     if opt.estimate not in ("mean", "best"):
         raise InputError(f"estimate must be 'mean' or 'best', got {opt.estimate!r}")
+    for name in ("sigma_s", "sigma", "occlusion_threshold"):
+        v = getattr(opt, name)
+        if v is not None and not (np.isfinite(v) and v > 0):
+            raise InputError(f"{name} must be a positive number, got {v}")
+    for name in ("seed", "recovery_updates"):
+        if getattr(opt, name) < 0:
+            raise InputError(f"{name} must be non-negative, got {getattr(opt, name)}")
     m = model.n_pixels
     e_ref = float(model.stats.get("E_small_perturbation_median", 0.4 * m)) or 0.4 * m
     sigma_s = opt.sigma_s if opt.sigma_s is not None else float(np.sqrt(e_ref / 2))
@@ -107,9 +114,6 @@ def resolve_options(model: AppearanceModel, opt: PFOptions) -> PFOptions:
     for name in ("translation_noise", "scale_noise", "rotation_noise", "appearance_noise"):
         if getattr(out, name) is not None and not getattr(out, name) >= 0:
             raise InputError(f"{name} must be non-negative, got {getattr(out, name)}")
-    for name in ("sigma_s", "sigma"):
-        if not getattr(out, name) > 0:
-            raise InputError(f"{name} must be positive, got {getattr(out, name)}")
     return out
 
 
