@@ -85,7 +85,7 @@ def backend_for(device, variant, tables):
 
 
 @pytest.mark.parametrize("variant", ["runs", "group"])
-@pytest.mark.parametrize("n_particles", [1, 7, 63, 64, 65, 1000])
+@pytest.mark.parametrize("n_particles", [1, 7, 8, 9, 63, 64, 65, 1000])  # local sizes: 8 (runs), 64 (group)
 def test_score_matches_reference(device, variant, n_particles):
     rng = np.random.default_rng(1000 + n_particles)
     ref_pts, tables = random_tables(rng, target_pixels=int(rng.integers(300, 2500)), n_modes=int(rng.integers(1, 16)))

@@ -102,6 +102,11 @@ def vector_width(device) -> int:
     return 8 if device.type & cl.device_type.CPU else 1
 
 
+#: Work-items (particles) per work-group of aam_score_runs: on a CPU device a work-group runs on
+#: one core, so a small one spreads 1000 particles evenly over the cores.
+RUNS_LOCAL_SIZE = 8
+
+
 def build_options(tables: ModelTables, device, runs: "TriangleRuns", local_size: int = 64) -> list[str]:
     """The ``-D`` list of a model on a device; it is the program cache key (with the sources)."""
     d = kernel_dir()
@@ -336,7 +341,7 @@ class OpenCLBackend(Backend):
         head = (frame.buf, np.int32(frame.w), np.int32(frame.h), sbuf, cbuf, np.int32(n))
         tail = (inv, ebuf, rbuf, obuf)
         if self.variant == "runs":
-            ls = 8
+            ls = RUNS_LOCAL_SIZE
             gs = ((n + ls - 1) // ls) * ls
             ev = self.kernels.score_runs(self.queue, (gs,), (ls,), *head, self.tri_vert, self.tri_run, self.run_ab,
                                          self.run_mean, self.run_basis, *tail)
