@@ -21,6 +21,9 @@
 #ifndef AAM_MARGIN
 #define AAM_MARGIN 0.01f   /* pixels: keeps the interior test clear of float32 rounding */
 #endif
+#ifndef AAM_PAIR_LOADS
+#define AAM_PAIR_LOADS 1   /* aam_score_runs reads pixel pairs as 8-byte loads (0: 4-byte loads) */
+#endif
 
 /* Accumulate one scalar pixel j into the five sums of the group kernel (residual
  * q = sd_est g_model - (g - mean_est), as aam_run_vector). */
@@ -110,8 +113,13 @@ inline aam_floatv aam_run_samples(__global const float *frame, const int w, cons
     }
     const aam_floatv fx = xc - convert_float8(x0), fy = yc - convert_float8(y0);
     const aam_intv o = y0 * w + x0;
+#if AAM_PAIR_LOADS
     /* each pixel with its right neighbour: one 8-byte load per row and lane */
 #define AAM_GATHER(i) const aam_pair t##i = *(__global const aam_pair *)(frame + o.s##i), b##i = *(__global const aam_pair *)(frame + o.s##i + w);
+#else
+    /* four 4-byte loads per lane */
+#define AAM_GATHER(i) const float2 t##i = (float2)(frame[o.s##i], frame[o.s##i + 1]), b##i = (float2)(frame[o.s##i + w], frame[o.s##i + w + 1]);
+#endif
     AAM_EACH(AAM_GATHER)
 #define AAM_TL(i) t##i.x
 #define AAM_TR(i) t##i.y

@@ -74,9 +74,11 @@ def test_every_kernel_file_builds(device, fname):
 
 
 def backend_for(device, variant, tables):
-    """A prepared backend running ``variant``, with NaN-prefilled outputs; skips where the
-    device does not build that variant (the vector kernel is for CPU devices)."""
-    be = OpenCLBackend(device=device, variant=variant)
+    """A prepared backend running ``variant`` (``runs-pairs``, ``runs-4byte``: the runs kernel
+    with either load style), with NaN-prefilled outputs; skips where the device does not build
+    that variant (the vector kernel is for CPU devices)."""
+    variant, _, loads = variant.partition("-")
+    be = OpenCLBackend(device=device, variant=variant, pair_loads=None if not loads else loads == "pairs")
     be.prefill_outputs = True
     be.prepare(tables)
     if be.variant != variant:
@@ -84,7 +86,7 @@ def backend_for(device, variant, tables):
     return be
 
 
-@pytest.mark.parametrize("variant", ["runs", "group"])
+@pytest.mark.parametrize("variant", ["runs-pairs", "runs-4byte", "group"])
 @pytest.mark.parametrize("n_particles", [1, 7, 8, 9, 63, 64, 65, 1000])  # local sizes: 8 (runs), 64 (group)
 def test_score_matches_reference(device, variant, n_particles):
     rng = np.random.default_rng(1000 + n_particles)
@@ -229,7 +231,7 @@ def test_edge_search_finds_a_known_line(device):
         np.testing.assert_array_equal(res.found[0], [True, True, False])
 
 
-@pytest.mark.parametrize("variant", ["runs", "group"])
+@pytest.mark.parametrize("variant", ["runs-pairs", "runs-4byte", "group"])
 def test_score_interior_and_border_particles(device, variant):
     """Triangles wholly inside the image take the vector kernel's fast path (no clamping or
     counting); triangles that touch the border within the margin, or sit exactly on it, take
@@ -289,7 +291,8 @@ def test_triangle_runs_layout(seed):
 
 
 @pytest.mark.parametrize("target_pixels", [61, 400, 1203])
-def test_score_with_many_small_triangles(device, target_pixels):
+@pytest.mark.parametrize("loads", ["pairs", "4byte"])
+def test_score_with_many_small_triangles(device, target_pixels, loads):
     """Many points and few pixels: runs shorter than, equal to and just over a vector, most of
     them padded, on particles inside, straddling and wholly off the image."""
     rng = np.random.default_rng(target_pixels)
@@ -300,7 +303,7 @@ def test_score_with_many_small_triangles(device, target_pixels):
     frame = frame_of(rng, w, h)
     shapes = random_shapes(rng, ref_pts, 65, w, h, off_fraction=0.5).astype(np.float32)
     c = rng.normal(size=(len(shapes), tables.n_modes)).astype(np.float32)
-    be = backend_for(device, "runs", tables)
+    be = backend_for(device, f"runs-{loads}", tables)
     ref = NumpyBackend()
     ref.prepare(tables)
     got = be.score(be.upload(frame), shapes, c, 6.0)

@@ -175,9 +175,9 @@ class Row:
 
 
 def run(sizes=((1000, 5000, 15), (10000, 5000, 15), (1000, 20000, 30), (100000, 2000, 10)), devices=None,
-        variants=("runs", "group"), baseline_particles=1000, repeats=5, frame_size=(640, 480), log=print):
+        variants=("runs-pairs", "runs-4byte", "group"), baseline_particles=1000, repeats=5, frame_size=(640, 480), log=print):
     """Run the benchmark; returns a dict with rows, ceilings and ratios (see the module docstring)."""
-    from .backends.opencl import OpenCLBackend, list_devices
+    from .backends.opencl import OpenCLBackend, default_pair_loads, list_devices
 
     rng = np.random.default_rng(0)
     w, h = frame_size
@@ -204,14 +204,17 @@ def run(sizes=((1000, 5000, 15), (10000, 5000, 15), (1000, 20000, 30), (100000, 
         rows.append(Row(N, mm, k, "cv2.remap loop", 1e3 * t_cv, N * mm / t_cv, note))
         for spec in devs:
             for variant in variants:
-                be = OpenCLBackend(device=spec, variant=variant, profile=True)
+                kind, _, loads = variant.partition("-")
+                be = OpenCLBackend(device=spec, variant=kind, profile=True, pair_loads=None if not loads else loads == "pairs")
                 be.prepare(tables)
-                if variant != be.variant:  # no vector kernel on this device
+                if kind != be.variant:  # no vector kernel on this device
                     continue
+                is_default = kind == "runs" and be.pair_loads == default_pair_loads(be.device)
                 fh = be.upload(frame)
                 t = median_time(lambda: be.score(fh, shapes, c, 10.0), repeats=repeats)
                 ev = float(np.median(be.profile_times().get("score", [np.nan])))
-                rows.append(Row(N, mm, k, f"opencl {spec} {variant}", 1e3 * t, N * mm / t, f"kernel events {1e3 * ev:.2f} ms"))
+                rows.append(Row(N, mm, k, f"opencl {spec} {variant}" + (" (default)" if is_default else ""), 1e3 * t, N * mm / t,
+                                f"kernel events {1e3 * ev:.2f} ms"))
         for r in rows[-(2 + len(devs) * len(variants)):]:
             if r.N == N and r.m == mm:
                 log(f"  N={N:6d} m={mm:5d} k={k:2d} {r.method:28s} {r.ms:10.2f} ms  {r.samples_per_s / 1e6:8.1f} M samples/s {r.note}")

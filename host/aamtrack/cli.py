@@ -397,7 +397,7 @@ def cmd_demo(args) -> int:
 def cmd_devices(args) -> int:
     import os
 
-    from .backends.opencl import choose_device, list_devices, vector_width
+    from .backends.opencl import choose_device, default_pair_loads, list_devices, vector_width
     from .errors import BackendUnavailable
 
     try:
@@ -415,7 +415,8 @@ def cmd_devices(args) -> int:
         print(f"{mark} {pi}:{di}  {d.name}  [{kind}, {d.max_compute_units} compute units, {d.global_mem_size // 2**20} MiB]")
         print(f"        platform: {p.name} ({p.version})")
         if d.type & cl.device_type.CPU:
-            print(f"        kernel: aam_score_runs (one work-item per particle, {vector_width(d)}-wide vectors)")
+            loads = "8-byte pixel-pair loads" if default_pair_loads(d) else "4-byte loads"
+            print(f"        kernel: aam_score_runs (one work-item per particle, {vector_width(d)}-wide vectors, {loads})")
         else:
             print("        kernel: aam_score_group (one work-group per particle)")
     why = ("--device " + args.device) if args.device else ("PYOPENCL_CTX=" + os.environ["PYOPENCL_CTX"]) if os.environ.get("PYOPENCL_CTX") else "the first device found"

@@ -102,12 +102,29 @@ def vector_width(device) -> int:
     return 8 if device.type & cl.device_type.CPU else 1
 
 
+def pocl_version(device) -> tuple[int, int] | None:
+    """``(major, minor)`` of a PoCL platform, else ``None``."""
+    import re
+
+    m = re.search(r"PoCL (\d+)\.(\d+)", device.platform.version)
+    return (int(m.group(1)), int(m.group(2))) if m else None
+
+
+def default_pair_loads(device) -> bool:
+    """Whether aam_score_runs reads each pixel with its right neighbour as one 8-byte load
+    (else as two 4-byte loads). bench/kernels.py measured pair loads 1.2x faster on PoCL 3.1
+    (LLVM 15) and 4-byte loads 1.15x faster on the PoCL 3.0 (LLVM 14) that PyPI ships."""
+    v = pocl_version(device)
+    return v is None or v >= (3, 1)
+
+
 #: Work-items (particles) per work-group of aam_score_runs: on a CPU device a work-group runs on
 #: one core, so a small one spreads 1000 particles evenly over the cores.
 RUNS_LOCAL_SIZE = 8
 
 
-def build_options(tables: ModelTables, device, runs: "TriangleRuns", local_size: int = 64) -> list[str]:
+def build_options(tables: ModelTables, device, runs: "TriangleRuns", local_size: int = 64,
+                  pair_loads: bool = True) -> list[str]:
     """The ``-D`` list of a model on a device; it is the program cache key (with the sources)."""
     d = kernel_dir()
     # The header's hash among the options: a changed header is a new cache key for every cache
@@ -115,7 +132,8 @@ def build_options(tables: ModelTables, device, runs: "TriangleRuns", local_size:
     header_hash = hashlib.sha256((d / "aam_common.h").read_bytes()).hexdigest()[:16]
     return [f"-DN_POINTS={tables.n_points}", f"-DN_PIXELS={tables.n_pixels}", f"-DN_MODES={tables.n_modes}",
             f"-DLOCAL_SIZE={local_size}", f"-DAAM_VEC={vector_width(device)}", f"-DN_TRIS={len(runs.tri_vert)}",
-            f"-DN_RUN_PIXELS={runs.n_run_pixels}", f"-DAAM_HEADER_HASH=0x{header_hash}", f"-I{d}"]
+            f"-DN_RUN_PIXELS={runs.n_run_pixels}", f"-DAAM_PAIR_LOADS={int(bool(pair_loads))}",
+            f"-DAAM_HEADER_HASH=0x{header_hash}", f"-I{d}"]
 
 
 @dataclass(frozen=True)
@@ -200,7 +218,7 @@ class OpenCLBackend(Backend):
     name = "opencl"
 
     def __init__(self, device: str | None = None, profile: bool = False, local_size: int = 64,
-                 variant: str | None = None):
+                 variant: str | None = None, pair_loads: bool | None = None):
         cl = _cl()
         self.cl = cl
         self.device = choose_device(device)
@@ -216,6 +234,7 @@ class OpenCLBackend(Backend):
         if variant not in (None, "runs", "group"):
             raise ValueError(f"variant must be 'runs' or 'group', got {variant!r}")
         self.variant = variant or ("runs" if is_cpu else "group")
+        self.pair_loads = default_pair_loads(self.device) if pair_loads is None else bool(pair_loads)
         self.tables = None
         self._bufs: dict = {}
         #: Tests set this: outputs are pre-filled with NaN (ints with -1) so an unwritten one shows.
@@ -231,7 +250,7 @@ class OpenCLBackend(Backend):
             return
         cl = self.cl
         runs = triangle_runs(tables, vector_width(self.device))
-        opts = build_options(tables, self.device, runs, self.local_size)
+        opts = build_options(tables, self.device, runs, self.local_size, self.pair_loads)
         self.options = opts
         psample = build_program(self.context, self.device, "aam_sample.cl", opts)
         pscore = build_program(self.context, self.device, "aam_score.cl", opts)
