@@ -123,17 +123,19 @@ def default_pair_loads(device) -> bool:
 RUNS_LOCAL_SIZE = 8
 
 
-def build_options(tables: ModelTables, device, runs: "TriangleRuns", local_size: int = 64,
+def build_options(tables: ModelTables, device, runs: "TriangleRuns | None", local_size: int = 64,
                   pair_loads: bool = True) -> list[str]:
     """The ``-D`` list of a model on a device; it is the program cache key (with the sources)."""
     d = kernel_dir()
     # The header's hash among the options: a changed header is a new cache key for every cache
     # (ours, pyopencl's and PoCL's), so no stale build of it is ever reused.
     header_hash = hashlib.sha256((d / "aam_common.h").read_bytes()).hexdigest()[:16]
-    return [f"-DN_POINTS={tables.n_points}", f"-DN_PIXELS={tables.n_pixels}", f"-DN_MODES={tables.n_modes}",
-            f"-DLOCAL_SIZE={local_size}", f"-DAAM_VEC={vector_width(device)}", f"-DN_TRIS={len(runs.tri_vert)}",
-            f"-DN_RUN_PIXELS={runs.n_run_pixels}", f"-DAAM_PAIR_LOADS={int(bool(pair_loads))}",
+    opts = [f"-DN_POINTS={tables.n_points}", f"-DN_PIXELS={tables.n_pixels}", f"-DN_MODES={tables.n_modes}",
+            f"-DLOCAL_SIZE={local_size}", f"-DAAM_VEC={vector_width(device)}", f"-DAAM_PAIR_LOADS={int(bool(pair_loads))}",
             f"-DAAM_HEADER_HASH=0x{header_hash}", f"-I{d}"]
+    if runs is not None:  # the runs kernel's sizes (it is built only on devices with vectors)
+        opts += [f"-DN_TRIS={len(runs.tri_vert)}", f"-DN_RUN_PIXELS={runs.n_run_pixels}"]
+    return opts
 
 
 @dataclass(frozen=True)
@@ -249,13 +251,13 @@ class OpenCLBackend(Backend):
         if self.tables is tables:
             return
         cl = self.cl
-        runs = triangle_runs(tables, vector_width(self.device))
+        # the runs kernel reads its tables as float8: it needs 32-byte aligned buffers
+        vec_ok = vector_width(self.device) > 1 and self.device.mem_base_addr_align >= 256
+        runs = triangle_runs(tables, vector_width(self.device)) if vec_ok else None
         opts = build_options(tables, self.device, runs, self.local_size, self.pair_loads)
         self.options = opts
         psample = build_program(self.context, self.device, "aam_sample.cl", opts)
         pscore = build_program(self.context, self.device, "aam_score.cl", opts)
-        # the runs kernel reads its tables as float8: it needs 32-byte aligned buffers
-        vec_ok = vector_width(self.device) > 1 and self.device.mem_base_addr_align >= 256
         self.kernels = Kernels(
             sample=psample.aam_sample,
             score_runs=pscore.aam_score_runs if vec_ok else None,
@@ -273,11 +275,12 @@ class OpenCLBackend(Backend):
         self.pix_w = const(tables.pixel_weights.T, np.float32)  # [3][m]
         self.mean_tex = const(tables.mean_texture, np.float32)
         self.basis = const(tables.texture_basis.T, np.float32)  # [k][m]
-        self.tri_vert = const(runs.tri_vert, np.int32)
-        self.tri_run = const(runs.tri_run, np.int32)
-        self.run_ab = const(runs.run_ab, np.float32)
-        self.run_mean = const(runs.run_mean, np.float32)
-        self.run_basis = const(runs.run_basis, np.float32)
+        if runs is not None:
+            self.tri_vert = const(runs.tri_vert, np.int32)
+            self.tri_run = const(runs.tri_run, np.int32)
+            self.run_ab = const(runs.run_ab, np.float32)
+            self.run_mean = const(runs.run_mean, np.float32)
+            self.run_basis = const(runs.run_basis, np.float32)
         self.tables = tables
 
     def upload(self, frame: np.ndarray):
