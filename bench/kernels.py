@@ -1,6 +1,8 @@
-"""Kernel benchmark: the fused score per frame against the NumPy reference (float32, chunked)
-and a per-particle ``cv2.remap`` loop, side by side in one run, with the machine's bilinear
-gather ceiling. Prints tables and writes bench/results/kernels.json. Not run by CI.
+"""Kernel benchmark: the fused score per frame against a float32 NumPy reimplementation of it
+(vectorised, chunked; not the project's float64 NumPy backend) and a per-particle ``cv2.remap``
+loop, side by side in one run, with the machine's bilinear gather ceiling. The baselines are
+timed on at most 1000 particles and scaled linearly beyond (the "baselines" column says so).
+Prints tables and writes bench/results/kernels.json. Not run by CI.
 
     python bench/kernels.py            # every OpenCL device found, the four sizes of the issue
     python bench/kernels.py --quick    # one small size
@@ -15,7 +17,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from common import table, write_json  # noqa: E402
 
-from aamtrack.benchmark import run  # noqa: E402
+from aamtrack.benchmark import NUMPY_BASELINE, run  # noqa: E402
 
 
 def summarise(result):
@@ -25,7 +27,7 @@ def summarise(result):
     for N, m, k in sizes:
         rs = [r for r in rows if (r["N"], r["m"], r["k"]) == (N, m, k)]
         base = {r["method"]: r for r in rs}
-        np_ms = base["numpy float32"]["ms"]
+        np_ms = base[NUMPY_BASELINE]["ms"]
         cv_ms = base["cv2.remap loop"]["ms"]
         for r in rs:
             if not r["method"].startswith("opencl"):
@@ -34,8 +36,9 @@ def summarise(result):
             ceil = result["devices"][spec]["ceiling_samples_per_s"]
             out.append([N, m, k, r["method"], f"{r['ms']:.2f}", f"{r['samples_per_s'] / 1e6:.0f}", f"{np_ms:.1f}",
                         f"{cv_ms:.1f}", f"{np_ms / r['ms']:.1f}x", f"{cv_ms / r['ms']:.1f}x", f"{r['samples_per_s'] / ceil:.0%}",
-                        r["note"].replace("kernel events ", "")])
-    return table(["N", "m", "k", "method", "ms/frame", "M px/s", "numpy ms", "remap ms", "vs numpy", "vs remap", "of ceiling", "events"], out)
+                        r["note"].replace("kernel events ", ""), base[NUMPY_BASELINE]["note"] or "timed at this N"])
+    return table(["N", "m", "k", "method", "ms/frame", "M px/s", "numpy f32 reimpl. ms", "remap ms", "vs numpy f32", "vs remap",
+                  "of ceiling", "events", "baselines"], out)
 
 
 def linearity(result):

@@ -25,8 +25,8 @@
 #ifndef LOCAL_SIZE
 #define LOCAL_SIZE 64      /* work-items per work-group in the work-group-per-particle kernels */
 #endif
-#ifndef AAM_VEC
-#define AAM_VEC 8          /* pixels per vector of aam_score_runs: 8 (CPU devices), or 1 (not built) */
+#ifndef AAM_RUNS
+#define AAM_RUNS 1         /* build aam_score_runs (CPU devices: 8-wide vectors, 32-byte aligned tables) */
 #endif
 #ifndef AAM_FLAT_STD
 #define AAM_FLAT_STD 1e-3f /* a texture whose std is at most this (grey levels) normalises to 0 */

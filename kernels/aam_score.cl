@@ -10,8 +10,8 @@
  * goes to memory; only five sums per particle are kept.
  *
  * Two variants compute the same function: aam_score_runs (one work-item per particle looping
- * over the pixels triangle by triangle in AAM_VEC-wide vectors: the shape that wins on CPU
- * devices) and aam_score_group (one work-group per particle with a local-memory reduction:
+ * over the pixels triangle by triangle in AAM_VEC-wide vectors, built where AAM_RUNS is 1: the
+ * shape that wins on CPU devices) and aam_score_group (one work-group per particle with a local-memory reduction:
  * GPUs). Against float32 cancellation, both first estimate the texture's mean and sd from a
  * few of its samples, then sum the residuals q = sd_est g_model - (g - mean_est), which are
  * small for a good fit (aam_finish_E_est).
@@ -46,7 +46,9 @@ inline void aam_accumulate_pixel(__global const float *frame, const int w, const
     acc[4] = q * gm + acc[4];
 }
 
-#if AAM_VEC == 8
+#if AAM_RUNS
+/* Pixels per vector: fixed, since the lane macros below spell out 8 lanes. */
+#define AAM_VEC 8
 #ifndef N_TRIS
 #define N_TRIS 1             /* triangles with at least one texture pixel */
 #endif
@@ -127,6 +129,11 @@ inline aam_floatv aam_run_samples(__global const float *frame, const int w, cons
 #define AAM_BR(i) b##i.y
     const aam_floatv tl = (aam_floatv)AAM_LANES(AAM_TL), tr = (aam_floatv)AAM_LANES(AAM_TR);
     const aam_floatv bl = (aam_floatv)AAM_LANES(AAM_BL), br = (aam_floatv)AAM_LANES(AAM_BR);
+#undef AAM_GATHER
+#undef AAM_TL
+#undef AAM_TR
+#undef AAM_BL
+#undef AAM_BR
     const aam_floatv t = fx * (tr - tl) + tl, b = fx * (br - bl) + bl;
     const aam_floatv hv = fy * (b - t) + t - shift;
     return masked ? (keep ? hv : (aam_floatv)0.0f) : hv;
@@ -287,7 +294,14 @@ __kernel void aam_score_runs(__global const float *frame, const int w, const int
     rho_out[pid] = log1p(E * inv_two_s2);
     n_outside[pid] = -aam_hsumi(s.minus_outside);
 }
-#endif
+/* The lane macros are this block's own. */
+#undef AAM_LANES
+#undef AAM_EACH
+#undef AAM_LANE_IDS
+#undef AAM_RUN_VECTORS
+#undef AAM_EST_STRIDE
+#undef AAM_VEC
+#endif /* AAM_RUNS */
 
 /*
  * \brief Score, one work-group per particle (GPU devices).

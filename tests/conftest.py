@@ -36,3 +36,16 @@ def similarity_jitter(points, rng, translation=0.1, scale=0.1, rotation_deg=10.0
     s = 1 + rng.uniform(-scale, scale)
     rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
     return (points - c) @ rot.T * s + c + rng.uniform(-translation, translation, 2) * size
+
+
+def opencl_devices() -> list[str]:
+    """``"P:D"`` of every OpenCL device found; none (not an error) without pyopencl or a platform."""
+    try:
+        from aamtrack.backends.opencl import list_devices
+        from aamtrack.errors import BackendUnavailable
+    except ImportError:
+        return []
+    try:
+        return [f"{pi}:{di}" for pi, di, _, _ in list_devices()]
+    except BackendUnavailable:
+        return []

@@ -3,7 +3,6 @@ import numpy as np
 from aamtrack.backends import get_backend
 from aamtrack.evaluation import score_track
 from aamtrack.trackers import ACAAMTracker, ACOptions, ACTracker
-from aamtrack.trackers.ac import contour_points_of, shape_from_contour
 
 
 def test_ac_aam_switches_the_aam_off_under_occlusion_and_resumes(model, sequence):
@@ -34,4 +33,27 @@ def test_ac_tracker_detects_the_occlusion(model, sequence):
 
 def test_shape_from_contour_inverts_contour_points(model, sequence):
     s = sequence.landmarks[12]
-    np.testing.assert_allclose(shape_from_contour(model, contour_points_of(model, s)), s)
+    np.testing.assert_allclose(model.shape_from_contour(model.contour_points(s)), s)
+
+
+def test_shape_from_a_partial_open_contour(sequence):
+    """The least-squares branch (an open contour over part of the points, like the iBUG jaw):
+    a model shape is recovered exactly from its contour points, under any pose; a training
+    shape closely; and the contour points themselves are followed."""
+    from aamtrack import shapes as sh
+    from aamtrack.training import train
+    idx = sequence.training_frames
+    model = train([sequence.frames[i] for i in idx], [sequence.landmarks[i] for i in idx], contour="0-8:open")
+    assert not model.contour.closed and len(model.contour.indices) == 9 < model.n_points
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        c = rng.normal(size=model.n_modes) * model.appearance_sd * 0.5
+        p = sh.pose_from_similarity(rng.uniform(0.5, 2), rng.uniform(-0.5, 0.5), *rng.uniform(50, 200, 2))
+        truth = model.image_shape(p, c)
+        got = model.shape_from_contour(model.contour_points(truth))
+        assert np.max(sh.normalised_error(got, truth)) < 1e-6
+    for i in idx:  # a training shape lies near the model: within 0.5% (the mean shape posed there: 0.5-3%)
+        truth = sequence.landmarks[i]
+        got = model.shape_from_contour(model.contour_points(truth))
+        assert sh.normalised_error(got, truth) < 5e-3
+        assert sh.normalised_error(model.contour_points(got), model.contour_points(truth)) < 5e-3

@@ -101,7 +101,7 @@ def test_model_round_trip(model, tmp_path):
     m2 = load_model(tmp_path / "m.npz")
     for a in ("mean_shape", "shape_modes", "mean_texture", "texture_modes", "combined_modes", "update_pose", "update_appearance"):
         np.testing.assert_array_equal(getattr(m2, a), getattr(model, a))
-    np.testing.assert_array_equal(m2.table.pixel_vertices, model.table.pixel_vertices)
+    np.testing.assert_array_equal(m2.texture_table.pixel_vertices, model.texture_table.pixel_vertices)
     assert m2.contour == model.contour and m2.shape_weight == model.shape_weight
     assert m2.stats["E_truth_mean"] == model.stats["E_truth_mean"]
 

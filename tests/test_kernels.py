@@ -3,17 +3,19 @@
 import numpy as np
 import pytest
 
-from aamtrack.backends import NumpyBackend
-from aamtrack.backends.base import ModelTables
+from aamtrack.backends import ModelTables, NumpyBackend, WarpTables
 from aamtrack.mesh import build_texture_table, delaunay
+from aamtrack.texture import standardise
 
+from conftest import opencl_devices
 from tolerances import E_RTOL, OUTSIDE_ATOL, RHO_RTOL, SAMPLE_ATOL
 
 cl = pytest.importorskip("pyopencl")
 from aamtrack.backends.opencl import (  # noqa: E402
-    KERNEL_FILES, OpenCLBackend, build_options, build_program, list_devices, triangle_runs)
+    KERNEL_FILES, OpenCLBackend, build_options, choose_variant, kernel_dir, list_devices, triangle_runs)
 
-DEVICES = [f"{pi}:{di}" for pi, di, _, _ in list_devices()]
+# Listed at collection, without failing it: with no OpenCL platform the device tests skip.
+DEVICES = opencl_devices()
 
 
 def random_tables(rng, n_points=14, target_pixels=997, n_modes=5, sliver=False):
@@ -27,7 +29,7 @@ def random_tables(rng, n_points=14, target_pixels=997, n_modes=5, sliver=False):
     m = table.n_pixels
     mean = rng.normal(size=m)
     basis = rng.normal(size=(m, n_modes)) / np.sqrt(m) * 3
-    return pts, ModelTables(table.pixel_vertices, table.pixel_weights, mean, basis, n_points)
+    return pts, ModelTables(WarpTables(table.pixel_vertices, table.pixel_weights, n_points), mean, basis)
 
 
 def random_shapes(rng, ref, n, w, h, off_fraction=0.2):
@@ -60,30 +62,45 @@ def check_close(name, got, ref, rtol):
     assert rel[i] < rtol, f"{name}: max relative error {rel[i]:.3g} at particle {i} (got {got[i]}, reference {ref[i]})"
 
 
-@pytest.fixture(scope="module", params=DEVICES)
+@pytest.fixture(scope="module", params=DEVICES or [pytest.param(None, marks=pytest.mark.skip(reason="no OpenCL device"))])
 def device(request):
     return request.param
 
 
 @pytest.mark.parametrize("fname", KERNEL_FILES)
-def test_every_kernel_file_builds(device, fname):
-    be = OpenCLBackend(device=device)
+@pytest.mark.parametrize("variant", ["runs-pairs", "runs-4byte", "group"])
+def test_every_kernel_file_builds(device, fname, variant):
+    """Every .cl file builds with its default -D set and with each variant's, with compiler output."""
+    be = backend_or_skip(device, variant)
     rng = np.random.default_rng(0)
     _, tables = random_tables(rng)
-    build_program(be.context, be.device, fname, build_options(tables, be.device, triangle_runs(tables, 8)))
+    runs = triangle_runs(tables) if be.variant.kernel == "runs" else None
+    be.program(fname, [f"-I{kernel_dir()}"])
+    be.program(fname, build_options(tables, be.variant, runs))
+
+
+def backend_or_skip(device, variant):
+    """An OpenCL backend running ``variant`` (``runs-pairs``, ``runs-4byte``: the runs kernel
+    with either load style), with NaN-prefilled outputs; skips where the device cannot run
+    that variant (the vector kernel is for CPU devices), as the backend refuses it."""
+    from aamtrack.errors import BackendUnavailable
+    try:
+        be = OpenCLBackend(device=device, variant=variant)
+    except BackendUnavailable as e:
+        pytest.skip(str(e))
+    be.prefill_outputs = True
+    return be
 
 
 def backend_for(device, variant, tables):
-    """A prepared backend running ``variant`` (``runs-pairs``, ``runs-4byte``: the runs kernel
-    with either load style), with NaN-prefilled outputs; skips where the device does not build
-    that variant (the vector kernel is for CPU devices)."""
-    variant, _, loads = variant.partition("-")
-    be = OpenCLBackend(device=device, variant=variant, pair_loads=None if not loads else loads == "pairs")
-    be.prefill_outputs = True
-    be.prepare(tables)
-    if be.variant != variant:
-        pytest.skip(f"{variant} is not built on {be.device.name}")
-    return be
+    """:func:`backend_or_skip` and its handle of ``tables``."""
+    be = backend_or_skip(device, variant)
+    return be, be.prepare(tables)
+
+
+def reference(tables):
+    ref = NumpyBackend()
+    return ref, ref.prepare(tables)
 
 
 @pytest.mark.parametrize("variant", ["runs-pairs", "runs-4byte", "group"])
@@ -95,12 +112,12 @@ def test_score_matches_reference(device, variant, n_particles):
     frame = frame_of(rng, w, h)
     shapes = random_shapes(rng, ref_pts, n_particles, w, h).astype(np.float32)
     c = rng.normal(size=(n_particles, tables.n_modes)).astype(np.float32)
-    be = backend_for(device, variant, tables)
-    ref = NumpyBackend()
-    ref.prepare(tables)
+    be, h = backend_for(device, variant, tables)
+    ref, rh = reference(tables)
     sigma_s = float(rng.uniform(1, 30))
-    got = be.score(be.upload(frame), shapes, c, sigma_s)
-    exp = ref.score(ref.upload(frame), shapes.astype(np.float64), c.astype(np.float64), sigma_s)
+    got = be.score(h, be.upload(frame), shapes, c, sigma_s)
+    exp = ref.score(rh, frame, shapes.astype(np.float64), c.astype(np.float64), sigma_s)
+    assert got.E.dtype == got.rho.dtype == np.float32 and exp.E.dtype == np.float64
     check_close("E", got.E, exp.E, E_RTOL)
     check_close("rho", got.rho, exp.rho, RHO_RTOL)
     assert np.all(got.n_outside >= 0)
@@ -115,26 +132,21 @@ def test_score_on_good_fits_and_flat_textures(device, seed):
     w, h = 90, 70
     frame = frame_of(rng, w, h)
     ref = NumpyBackend()
-    ref.prepare(tables)
     shapes = random_shapes(rng, ref_pts, 20, w, h, off_fraction=0.0)
-    tex = ref.sample(ref.upload(frame), shapes).textures
-    from aamtrack.backends.base import standardise
-    good = ModelTables(tables.pixel_vertices, tables.pixel_weights, standardise(tex[0]) + rng.normal(0, 0.02, tables.n_pixels),
-                       tables.texture_basis * 1e-3, tables.n_points)
-    for variant in ("runs", "group"):
-        be = OpenCLBackend(device=device, variant=variant)
-        be.prefill_outputs = True
-        be.prepare(good)
-        ref.prepare(good)
+    tex = ref.sample(ref.prepare_warp(tables.warp), frame, shapes).textures
+    good = ModelTables(tables.warp, standardise(tex[0]) + rng.normal(0, 0.02, tables.n_pixels), tables.texture_basis * 1e-3)
+    for variant in ("runs-pairs", "runs-4byte", "group"):
+        be, gh = backend_for(device, variant, good)
+        rh = ref.prepare(good)
         c = np.zeros((1, good.n_modes), np.float32)
         s1 = shapes[:1].astype(np.float32)
-        got = be.score(be.upload(frame), s1, c, 5.0)
-        exp = ref.score(ref.upload(frame), s1.astype(np.float64), c.astype(np.float64), 5.0)
+        got = be.score(gh, frame, s1, c, 5.0)
+        exp = ref.score(rh, frame, s1.astype(np.float64), c.astype(np.float64), 5.0)
         assert exp.E[0] < 0.01 * good.n_pixels
         check_close(f"E ({variant}, good fit)", got.E, exp.E, E_RTOL)
         flat = np.full((h, w), 77.0, np.float32)
-        got = be.score(be.upload(flat), s1, c, 5.0)
-        exp = ref.score(ref.upload(flat), s1.astype(np.float64), c.astype(np.float64), 5.0)
+        got = be.score(gh, flat, s1, c, 5.0)
+        exp = ref.score(rh, flat, s1.astype(np.float64), c.astype(np.float64), 5.0)
         check_close(f"E ({variant}, flat)", got.E, exp.E, E_RTOL)
 
 
@@ -148,11 +160,10 @@ def test_sample_matches_reference(device, n_shapes, sliver):
     shapes = random_shapes(rng, ref_pts, n_shapes, w, h, off_fraction=0.4).astype(np.float32)
     be = OpenCLBackend(device=device)
     be.prefill_outputs = True
-    be.prepare(tables)
     ref = NumpyBackend()
-    ref.prepare(tables)
-    got = be.sample(be.upload(frame), shapes)
-    exp = ref.sample(ref.upload(frame), shapes.astype(np.float64))
+    got = be.sample(be.prepare_warp(tables.warp), be.upload(frame), shapes)  # a warp handle is all sample needs
+    exp = ref.sample(ref.prepare(tables), frame, shapes.astype(np.float64))  # a model handle serves too
+    assert got.textures.dtype == np.float32 and exp.textures.dtype == np.float64
     assert np.all(np.isfinite(got.textures))
     err = np.abs(got.textures - exp.textures)
     i, j = np.unravel_index(np.argmax(err), err.shape)
@@ -165,17 +176,26 @@ def test_wholly_off_and_nan_shapes_stay_finite(device):
     ref_pts, tables = random_tables(rng)
     frame = frame_of(rng, 64, 48)
     shapes = np.stack([ref_pts + 1e4, ref_pts - 1e6, np.full_like(ref_pts, np.nan), ref_pts * 1e-6]).astype(np.float32)
-    be = OpenCLBackend(device=device)
-    be.prefill_outputs = True
-    be.prepare(tables)
-    ref = NumpyBackend()
-    ref.prepare(tables)
+    be, h = backend_for(device, None, tables)
+    ref, rh = reference(tables)
     c = np.zeros((4, tables.n_modes), np.float32)
-    got = be.score(be.upload(frame), shapes, c, 3.0)
-    exp = ref.score(ref.upload(frame), shapes.astype(np.float64), c.astype(np.float64), 3.0)
+    got = be.score(h, frame, shapes, c, 3.0)
+    exp = ref.score(rh, frame, shapes.astype(np.float64), c.astype(np.float64), 3.0)
     assert np.all(np.isfinite(got.E)) and np.all(np.isfinite(got.rho))
     np.testing.assert_array_equal(got.n_outside[:3], tables.n_pixels)
     check_close("E", got.E, exp.E, E_RTOL)
+
+
+def test_collection_without_an_opencl_platform_skips(tmp_path):
+    """A machine with pyopencl but no OpenCL platform: the device tests skip, nothing errors."""
+    import os
+    import subprocess
+    import sys
+    env = dict(os.environ, OCL_ICD_VENDORS=str(tmp_path / "no-such-folder"), PYOPENCL_CTX="")  # the ICD loader finds nothing
+    p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", __file__, "-k", "builds or selection or variant"],
+                       capture_output=True, text=True, env=env, cwd=os.path.dirname(__file__))
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    assert "skipped" in p.stdout and "error" not in p.stdout.lower()
 
 
 def test_no_device_error_names_the_fix(monkeypatch):
@@ -189,7 +209,7 @@ def test_no_device_error_names_the_fix(monkeypatch):
         opencl.choose_device(None)
 
 
-def test_device_selection_syntax():
+def test_device_selection_syntax(device):
     from aamtrack.backends.opencl import choose_device
     from aamtrack.errors import BackendUnavailable
     assert choose_device("0:0").int_ptr == list_devices()[0][3].int_ptr
@@ -256,11 +276,10 @@ def test_score_interior_and_border_particles(device, variant):
         shapes.append(s3)
     shapes = np.array(shapes, dtype=np.float32)
     c = rng.normal(size=(len(shapes), tables.n_modes)).astype(np.float32)
-    be = backend_for(device, variant, tables)
-    ref = NumpyBackend()
-    ref.prepare(tables)
-    got = be.score(be.upload(frame), shapes, c, 4.0)
-    exp = ref.score(ref.upload(frame), shapes.astype(np.float64), c.astype(np.float64), 4.0)
+    be, h = backend_for(device, variant, tables)
+    ref, rh = reference(tables)
+    got = be.score(h, frame, shapes, c, 4.0)
+    exp = ref.score(rh, frame, shapes.astype(np.float64), c.astype(np.float64), 4.0)
     check_close("E", got.E, exp.E, E_RTOL)
     assert np.all(got.n_outside[:40] == 0) and np.all(exp.n_outside[:40] == 0)
     assert np.max(np.abs(got.n_outside - exp.n_outside)) <= OUTSIDE_ATOL
@@ -303,11 +322,10 @@ def test_score_with_many_small_triangles(device, target_pixels, loads):
     frame = frame_of(rng, w, h)
     shapes = random_shapes(rng, ref_pts, 65, w, h, off_fraction=0.5).astype(np.float32)
     c = rng.normal(size=(len(shapes), tables.n_modes)).astype(np.float32)
-    be = backend_for(device, f"runs-{loads}", tables)
-    ref = NumpyBackend()
-    ref.prepare(tables)
-    got = be.score(be.upload(frame), shapes, c, 6.0)
-    exp = ref.score(ref.upload(frame), shapes.astype(np.float64), c.astype(np.float64), 6.0)
+    be, h = backend_for(device, f"runs-{loads}", tables)
+    ref, rh = reference(tables)
+    got = be.score(h, frame, shapes, c, 6.0)
+    exp = ref.score(rh, frame, shapes.astype(np.float64), c.astype(np.float64), 6.0)
     assert np.any(exp.n_outside > 0) and np.any(exp.n_outside == 0)
     check_close("E", got.E, exp.E, E_RTOL)
     check_close("rho", got.rho, exp.rho, RHO_RTOL)
@@ -317,7 +335,112 @@ def test_score_with_many_small_triangles(device, target_pixels, loads):
 def test_triangle_runs_rejects_weights_that_do_not_sum_to_one():
     rng = np.random.default_rng(5)
     _, tables = random_tables(rng)
-    bad = ModelTables(tables.pixel_vertices, tables.pixel_weights * 1.01, tables.mean_texture, tables.texture_basis,
-                      tables.n_points)
+    bad = ModelTables(WarpTables(tables.pixel_vertices, tables.pixel_weights * 1.01, tables.n_points), tables.mean_texture,
+                      tables.texture_basis)
     with pytest.raises(ValueError, match="sum to 1"):
         triangle_runs(bad, 8)
+
+
+def test_two_models_on_one_backend_keep_their_own_tables(device):
+    """Handles, not bindings: preparing a second model does not re-target the first."""
+    rng = np.random.default_rng(21)
+    pts_a, ta = random_tables(rng, n_points=14, target_pixels=800, n_modes=3)
+    pts_b, tb = random_tables(rng, n_points=9, target_pixels=1500, n_modes=6)
+    frame = frame_of(rng, 100, 80)
+    be = OpenCLBackend(device=device)
+    ref = NumpyBackend()
+    ha = be.prepare(ta)
+    hb = be.prepare(tb)
+    sa = random_shapes(rng, pts_a, 11, 100, 80).astype(np.float32)
+    sb = random_shapes(rng, pts_b, 5, 100, 80).astype(np.float32)
+    ca = rng.normal(size=(11, 3)).astype(np.float32)
+    cb = rng.normal(size=(5, 6)).astype(np.float32)
+    fh = be.upload(frame)
+    for h, t, s, c in ((ha, ta, sa, ca), (hb, tb, sb, cb), (ha, ta, sa, ca)):
+        got = be.score(h, fh, s, c, 5.0)
+        exp = ref.score(ref.prepare(t), frame, s.astype(np.float64), c.astype(np.float64), 5.0)
+        check_close("E", got.E, exp.E, E_RTOL)
+        assert be.sample(h, fh, s).textures.shape == (len(s), t.n_pixels)
+
+
+def test_handles_and_frames_are_checked(device):
+    rng = np.random.default_rng(22)
+    pts, tables = random_tables(rng)
+    a, b = OpenCLBackend(device=device), OpenCLBackend(device=device)
+    ha = a.prepare(tables)
+    frame = frame_of(rng, 60, 50)
+    shapes = random_shapes(rng, pts, 3, 60, 50)
+    c = np.zeros((3, tables.n_modes))
+    with pytest.raises(ValueError, match="belongs to another backend"):
+        b.score(ha, frame, shapes, c, 1.0)
+    with pytest.raises(ValueError, match="belongs to another backend"):
+        a.score(ha, b.upload(frame), shapes, c, 1.0)
+    with pytest.raises(TypeError, match="PreparedModel"):
+        a.score(ha.warp, frame, shapes, c, 1.0)
+    with pytest.raises(ValueError, match="shapes must have shape"):
+        a.score(ha, frame, shapes[:, :3], c, 1.0)
+    with pytest.raises(ValueError, match="c must have shape"):
+        a.score(ha, frame, shapes, c[:2], 1.0)
+    with pytest.raises(ValueError, match="sigma_s"):
+        a.score(ha, frame, shapes, c, 0.0)
+    # a plain array, a colour frame and an uploaded one give the same scores
+    colour = np.repeat(frame[:, :, None], 3, axis=2)
+    e1 = a.score(ha, frame, shapes, c, 1.0).E
+    np.testing.assert_array_equal(e1, a.score(ha, a.upload(frame), shapes, c, 1.0).E)
+    np.testing.assert_allclose(e1, a.score(ha, colour, shapes, c, 1.0).E, rtol=1e-5)
+
+
+def test_explicit_variant_that_cannot_run_raises(device):
+    from aamtrack.errors import BackendUnavailable
+    be = OpenCLBackend(device=device)
+    if be.variant.kernel == "runs":
+        assert OpenCLBackend(device=device, variant="runs-4byte").variant.name == "runs-4byte"
+        assert OpenCLBackend(device=device, variant="runs-pairs").variant.name == "runs-pairs"
+    else:  # a GPU, or a CPU device with less aligned buffers: the runs kernel is refused, not replaced
+        with pytest.raises(BackendUnavailable, match="cannot run"):
+            OpenCLBackend(device=device, variant="runs")
+    assert OpenCLBackend(device=device, variant="group").variant.kernel == "group"
+    with pytest.raises(ValueError, match="variant must be one of"):
+        OpenCLBackend(device=device, variant="fast")
+
+
+def test_variant_table():
+    """The decision table of choose_variant on described devices (no OpenCL call needed)."""
+    from types import SimpleNamespace
+
+    from aamtrack.errors import BackendUnavailable
+    cpu, gpu = cl.device_type.CPU, cl.device_type.GPU
+
+    def dev(kind, align=1024, version="OpenCL 3.0 PoCL 3.1+Debian"):
+        return SimpleNamespace(type=kind, mem_base_addr_align=align, name="test device",
+                               platform=SimpleNamespace(version=version, name="Portable Computing Language"))
+    assert choose_variant(dev(cpu)).name == "runs-pairs"
+    assert choose_variant(dev(cpu, version="OpenCL 3.0 PoCL 3.0")).name == "runs-4byte"
+    assert choose_variant(dev(cpu, version="OpenCL 3.0 Intel")).name == "runs-pairs"
+    assert choose_variant(dev(cpu, align=128)).name == "group"
+    assert choose_variant(dev(gpu)).name == "group"
+    assert choose_variant(dev(cpu), "runs-4byte").name == "runs-4byte"
+    for d in (dev(gpu), dev(cpu, align=128)):
+        with pytest.raises(BackendUnavailable):
+            choose_variant(d, "runs")
+        assert choose_variant(d, "group").name == "group"
+
+
+def test_programs_are_cached_per_backend(device):
+    """Programs live on the backend (so with its context), built once per source and options."""
+    import gc
+    import weakref
+
+    from aamtrack.backends import opencl
+    rng = np.random.default_rng(23)
+    _, tables = random_tables(rng)
+    be = OpenCLBackend(device=device)
+    be.prepare(tables)
+    n = len(be._programs)
+    be.prepare(tables)
+    assert len(be._programs) == n > 0
+    assert not any(isinstance(v, dict) and v for k, v in vars(opencl).items() if k.isupper() and k.startswith("_"))
+    ctx = weakref.ref(be.context)
+    del be
+    gc.collect()
+    assert ctx() is None, "a dropped backend's context must not be kept alive"

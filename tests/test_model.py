@@ -3,12 +3,13 @@ import pytest
 
 from aamtrack import shapes as sh
 from aamtrack.backends import NumpyBackend
-from aamtrack.backends.base import standardise
+from aamtrack.backends import WarpTables
 from aamtrack.backends.numpy_backend import bilinear
 from aamtrack.errors import InputError
 from aamtrack.fitting import Fitter
 from aamtrack.mesh import build_texture_table, delaunay
 from aamtrack.model import ContourSpec
+from aamtrack.texture import standardise
 from aamtrack.training import TrainingOptions, train
 
 from conftest import similarity_jitter
@@ -20,11 +21,11 @@ def test_pca_reconstructs_the_training_data_at_full_variance(sequence):
     lms = [sequence.landmarks[i] for i in idx]
     model = train(frames, lms, TrainingOptions(variance=1.0, n_perturbations=60), contour=sequence.contour)
     be = NumpyBackend()
-    be.prepare(model.tables())
+    h = be.prepare(model.backend_tables())
     for i, (f, lm) in enumerate(zip(frames, lms)):
         p, c = np.array(model.stats["training_poses"][i]), np.array(model.stats["training_appearance"][i])
         np.testing.assert_allclose(model.image_shape(p, c), lm, atol=1e-6)
-        tex = standardise(be.sample(be.upload(f.astype(np.float32)), lm[None]).textures)[0]
+        tex = standardise(be.sample(h, f.astype(np.float32), lm[None]).textures)[0]
         np.testing.assert_allclose(model.model_texture(c), tex, atol=1e-6)
 
 
@@ -39,9 +40,8 @@ def test_warp_reproduces_a_painted_texture():
     xy = table.pixel_xy + np.floor(ref.min(axis=0)).astype(int) + [30, 20]
     img[xy[:, 1], xy[:, 0]] = texture
     be = NumpyBackend()
-    from aamtrack.backends.base import ModelTables
-    be.prepare(ModelTables(table.pixel_vertices, table.pixel_weights, np.zeros(table.n_pixels), np.zeros((table.n_pixels, 1)), len(ref)))
-    out = be.sample(be.upload(img.astype(np.float32)), sh.apply_pose(pose, ref)[None])
+    warp = be.prepare_warp(WarpTables(table.pixel_vertices, table.pixel_weights, len(ref)))
+    out = be.sample(warp, img.astype(np.float32), sh.apply_pose(pose, ref)[None])
     np.testing.assert_allclose(out.textures[0], texture, atol=1e-9)
     assert out.n_outside[0] == 0
     np.testing.assert_allclose(table.to_image(texture)[table.pixel_xy[:, 1], table.pixel_xy[:, 0]], texture)
@@ -66,12 +66,11 @@ def test_regression_update_lowers_the_error(model, sequence):
             dp = sh.pose_from_similarity(1 + rng.uniform(-0.05, 0.05), np.deg2rad(rng.uniform(-5, 5)),
                                          *rng.uniform(-0.05, 0.05, 2) * model.reference_size)
             p = sh.compose_poses(p0, dp)
-            r, E, _ = fitter.residuals(fh, p[None], c0[None])
-            delta = model.update_matrix() @ r[0]
+            res = fitter.residuals(fh, p[None], c0[None])
+            delta = model.update_matrix() @ res.r[0]
             from aamtrack.model import apply_update
             p1, c1 = apply_update(p, c0, delta)
-            _, E1, _ = fitter.residuals(fh, p1[None], c1[None])
-            lowered += E1[0] < E[0]
+            lowered += fitter.residuals(fh, p1[None], c1[None]).E[0] < res.E[0]
             trials += 1
     assert lowered / trials >= 0.9
 
@@ -133,6 +132,6 @@ def test_concave_outline_drops_the_triangles_outside(model, sequence):
     # The neck is concave: no texture pixel may lie outside the mean outline polygon.
     import cv2
     poly = model.mean_shape.astype(np.float32).reshape(-1, 1, 2)
-    pos = model.table.positions(model.mean_shape[None])[0]
+    pos = model.texture_table.positions(model.mean_shape[None])[0]
     inside = [cv2.pointPolygonTest(poly, (float(x), float(y)), True) >= -0.75 for x, y in pos]
     assert all(inside)

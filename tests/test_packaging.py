@@ -36,10 +36,10 @@ def test_wheel_ships_the_kernels_and_runs_them(tmp_path):
         "from aamtrack.backends.opencl import kernel_dir, OpenCLBackend;"
         f"assert Path(aamtrack.__file__).resolve().is_relative_to(Path({str(site)!r}).resolve()), aamtrack.__file__;"
         f"assert kernel_dir().resolve().is_relative_to(Path({str(site)!r}).resolve()), kernel_dir();"
-        "from aamtrack.backends.base import ModelTables;"
-        "t = ModelTables(np.zeros((3, 3), np.int32) + [0, 1, 2], np.full((3, 3), 1 / 3), np.zeros(3), np.zeros((3, 1)), 3);"
-        "be = OpenCLBackend(); be.prepare(t);"
-        "r = be.score(be.upload(np.ones((4, 4), np.float32)), np.array([[[0, 0], [2, 0], [0, 2]]], np.float32), np.zeros((1, 1), np.float32), 1.0);"
+        "from aamtrack.backends import ModelTables, WarpTables;"
+        "t = ModelTables(WarpTables(np.zeros((3, 3), np.int32) + [0, 1, 2], np.full((3, 3), 1 / 3), 3), np.zeros(3), np.zeros((3, 1)));"
+        "be = OpenCLBackend(); h = be.prepare(t);"
+        "r = be.score(h, np.ones((4, 4), np.float32), np.array([[[0, 0], [2, 0], [0, 2]]], np.float32), np.zeros((1, 1), np.float32), 1.0);"
         "print('ok', float(r.E[0]))"
     )
     env = dict(os.environ, PYTHONPATH=str(site))

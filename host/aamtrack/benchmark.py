@@ -1,12 +1,16 @@
 """The kernel benchmark behind ``bench/kernels.py`` and ``aamtrack bench``.
 
 Times the fused ``score`` per frame after warm-up (median of repeats) side by side, in one run,
-with (a) the vectorised NumPy reference in float32, chunked over particles, and (b) what an
+with (a) a float32 NumPy reimplementation of the score, vectorised and chunked over particles
+(what a NumPy user would write; the project's float64 NumPy backend is slower still), and (b) what an
 OpenCV user would write: a per-particle loop of ``cv2.remap`` with maps built from the
 barycentric table, plus NumPy for the rest. It also measures the machine's ceiling for the same
-work, bilinear samples per second from a cache-resident frame (a gather-only kernel, the faster
-of two load styles), and the fraction of it that ``score`` reaches. Not a test: nothing here
-asserts.
+work, bilinear samples per second from a cache-resident frame (``kernels/aam_ceiling.cl``, a
+gather-only kernel, the faster of two load styles), and the fraction of it that ``score``
+reaches. Not a test: nothing here asserts.
+
+Both baselines are timed on at most ``baseline_particles`` particles; at larger N their times
+are scaled linearly to N (the rows say so), since the per-particle cost of either is constant.
 """
 
 from __future__ import annotations
@@ -17,52 +21,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .backends.base import ModelTables
+from .backends.base import ModelTables, WarpTables
+from .errors import BackendUnavailable
 from .mesh import build_texture_table, delaunay, drop_outside
 from .synthetic import TEMPLATE
-
-CEILING_SOURCE = r"""
-/* Gather ceiling: bilinear samples (four 4-byte loads, or with CEILING_PAIRS two 8-byte loads
- * of pixel pairs) at pseudo-random positions of a cache-resident frame, 8 lanes per
- * work-item, summed so that nothing is optimised away.
- * Operators only, no builtins: PoCL 3.0 calls builtins as functions rather than inlining them. */
-typedef float2 __attribute__((aligned(4))) f2u;  /* a pixel and its right neighbour, 4-byte aligned */
-__kernel void aam_gather_ceiling(__global const float *frame, const int w, const int h,
-                                 const int n_samples, __global float *out)
-{
-    const int gid = get_global_id(0);
-    uint8 s = (uint8)(gid * 8 + 1, gid * 8 + 2, gid * 8 + 3, gid * 8 + 4, gid * 8 + 5, gid * 8 + 6, gid * 8 + 7, gid * 8 + 8) * 2654435761u;
-    const float sx = (float)(w - 2) / 4294967296.0f, sy = (float)(h - 2) / 4294967296.0f;
-    float8 acc = 0.0f;
-    for (int j = 0; j < n_samples; j += 8) {
-        s = s * 1664525u + 1013904223u;
-        const float8 x = convert_float8(s) * sx;
-        const float8 y = convert_float8(s ^ (s >> 13)) * sy;
-        const int8 x0 = convert_int8(x), y0 = convert_int8(y);
-        const float8 fx = x - convert_float8(x0), fy = y - convert_float8(y0);
-        const int8 o = y0 * w + x0;
-#if CEILING_PAIRS
-#define P(i) const f2u t##i = *(__global const f2u *)(frame + o.s##i), b##i = *(__global const f2u *)(frame + o.s##i + w);
-        P(0) P(1) P(2) P(3) P(4) P(5) P(6) P(7)
-        const float8 tl = (float8)(t0.x, t1.x, t2.x, t3.x, t4.x, t5.x, t6.x, t7.x);
-        const float8 tr = (float8)(t0.y, t1.y, t2.y, t3.y, t4.y, t5.y, t6.y, t7.y);
-        const float8 bl = (float8)(b0.x, b1.x, b2.x, b3.x, b4.x, b5.x, b6.x, b7.x);
-        const float8 br = (float8)(b0.y, b1.y, b2.y, b3.y, b4.y, b5.y, b6.y, b7.y);
-#else
-#define P(i) const float tl##i = frame[o.s##i], tr##i = frame[o.s##i + 1], bl##i = frame[o.s##i + w], br##i = frame[o.s##i + w + 1];
-        P(0) P(1) P(2) P(3) P(4) P(5) P(6) P(7)
-        const float8 tl = (float8)(tl0, tl1, tl2, tl3, tl4, tl5, tl6, tl7);
-        const float8 tr = (float8)(tr0, tr1, tr2, tr3, tr4, tr5, tr6, tr7);
-        const float8 bl = (float8)(bl0, bl1, bl2, bl3, bl4, bl5, bl6, bl7);
-        const float8 br = (float8)(br0, br1, br2, br3, br4, br5, br6, br7);
-#endif
-        const float8 t = fx * (tr - tl) + tl, b = fx * (br - bl) + bl;
-        acc += fy * (b - t) + t;
-    }
-    out[gid] = acc.s0 + acc.s1 + acc.s2 + acc.s3 + acc.s4 + acc.s5 + acc.s6 + acc.s7;
-}
-"""
-
 
 def make_tables(n_pixels: int, n_modes: int, rng: np.random.Generator):
     """A head-and-shoulders mesh with about ``n_pixels`` texture pixels and random modes."""
@@ -72,7 +34,7 @@ def make_tables(n_pixels: int, n_modes: int, rng: np.random.Generator):
     table = build_texture_table(ref, tris)
     m = table.n_pixels
     q, _ = np.linalg.qr(rng.normal(size=(m, n_modes)))
-    tables = ModelTables(table.pixel_vertices, table.pixel_weights, rng.normal(size=m), q * np.sqrt(m) * 0.3, len(ref))
+    tables = ModelTables(WarpTables(table.pixel_vertices, table.pixel_weights, len(ref)), rng.normal(size=m), q * np.sqrt(m) * 0.3)
     return ref, tables
 
 
@@ -88,7 +50,8 @@ def make_frame(w, h, rng):
 
 
 def numpy_score_float32(frame, shapes, c, tables: ModelTables, sigma_s, chunk=64):
-    """What a NumPy user would write: the reference, vectorised, in float32, chunked."""
+    """What a NumPy user would write: the score reimplemented in float32, vectorised, chunked
+    (the same function as the reference backend's, not the backend itself)."""
     f = frame.astype(np.float32)
     h, w = f.shape
     V = tables.pixel_vertices
@@ -148,19 +111,23 @@ def gather_ceiling(backend, w=320, h=240, n_items=2048, n_samples=8192, repeats=
     """Bilinear samples per second from a cache-resident ``w x h`` frame on the backend's device."""
     import pyopencl as cl
 
-    knls = [cl.Program(backend.context, CEILING_SOURCE).build(options=[f"-DCEILING_PAIRS={p}"]).aam_gather_ceiling for p in (0, 1)]
+    knls = [backend.kernel("aam_ceiling.cl", [f"-DCEILING_PAIRS={p}"], "aam_gather_ceiling") for p in (0, 1)]
     rng = np.random.default_rng(0)
     fh = backend.upload(make_frame(w, h, rng))
     out = cl.Buffer(backend.context, cl.mem_flags.WRITE_ONLY, size=4 * n_items)
 
     def timed(knl):
         def run():
-            knl(backend.queue, (n_items,), (8,), fh.buf, np.int32(w), np.int32(h), np.int32(n_samples), out)
+            knl(backend.queue, (n_items,), (8,), fh.data, np.int32(w), np.int32(h), np.int32(n_samples), out)
             backend.queue.finish()
         return median_time(run, repeats)
 
     # the faster of two load styles: four 4-byte loads, or two 8-byte loads of pixel pairs
     return n_items * n_samples / min(timed(k) for k in knls)
+
+
+#: The name of the NumPy baseline's rows: a float32 reimplementation, not the NumPy backend.
+NUMPY_BASELINE = "numpy float32 reimpl."
 
 
 @dataclass
@@ -177,7 +144,7 @@ class Row:
 def run(sizes=((1000, 5000, 15), (10000, 5000, 15), (1000, 20000, 30), (100000, 2000, 10)), devices=None,
         variants=("runs-pairs", "runs-4byte", "group"), baseline_particles=1000, repeats=5, frame_size=(640, 480), log=print):
     """Run the benchmark; returns a dict with rows, ceilings and ratios (see the module docstring)."""
-    from .backends.opencl import OpenCLBackend, default_pair_loads, list_devices
+    from .backends.opencl import OpenCLBackend, choose_variant, list_devices
 
     rng = np.random.default_rng(0)
     w, h = frame_size
@@ -200,18 +167,19 @@ def run(sizes=((1000, 5000, 15), (10000, 5000, 15), (1000, 20000, 30), (100000, 
         t_np = median_time(lambda: numpy_score_float32(frame, shapes[:nb], c[:nb], tables, 10.0), repeats=3) * scale
         t_cv = median_time(lambda: remap_score_loop(frame, shapes[:nb], c[:nb], tables, 10.0), repeats=3) * scale
         note = f"timed on {nb} particles, scaled x{scale:g}" if scale != 1 else ""
-        rows.append(Row(N, mm, k, "numpy float32", 1e3 * t_np, N * mm / t_np, note))
+        rows.append(Row(N, mm, k, NUMPY_BASELINE, 1e3 * t_np, N * mm / t_np, note))
         rows.append(Row(N, mm, k, "cv2.remap loop", 1e3 * t_cv, N * mm / t_cv, note))
         for spec in devs:
+            default = choose_variant(OpenCLBackend(device=spec).device).name
             for variant in variants:
-                kind, _, loads = variant.partition("-")
-                be = OpenCLBackend(device=spec, variant=kind, profile=True, pair_loads=None if not loads else loads == "pairs")
-                be.prepare(tables)
-                if kind != be.variant:  # no vector kernel on this device
+                try:
+                    be = OpenCLBackend(device=spec, variant=variant, profile=True)
+                except BackendUnavailable:  # e.g. no vector kernel on this device
                     continue
-                is_default = kind == "runs" and be.pair_loads == default_pair_loads(be.device)
+                is_default = variant == default
+                prepared = be.prepare(tables)
                 fh = be.upload(frame)
-                t = median_time(lambda: be.score(fh, shapes, c, 10.0), repeats=repeats)
+                t = median_time(lambda: be.score(prepared, fh, shapes, c, 10.0), repeats=repeats)
                 ev = float(np.median(be.profile_times().get("score", [np.nan])))
                 rows.append(Row(N, mm, k, f"opencl {spec} {variant}" + (" (default)" if is_default else ""), 1e3 * t, N * mm / t,
                                 f"kernel events {1e3 * ev:.2f} ms"))

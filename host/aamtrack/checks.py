@@ -55,3 +55,44 @@ def as_frame(image, name: str = "frame") -> np.ndarray:
         raise InputError(f"{name} has non-finite pixel values")
     return np.ascontiguousarray(out)
 
+
+
+def as_shape(points, name: str = "shape", n_points: int | None = None) -> np.ndarray:
+    """:func:`as_points` for a shape that must have an extent: points that all lie at one place
+    (to a thousandth of a pixel) place no model, so they are an :class:`InputError` too."""
+    arr = as_points(points, name, n_points)
+    spread = float(np.sqrt(np.mean(np.sum((arr - arr.mean(axis=0)) ** 2, axis=1))))
+    if not spread > 1e-3:
+        raise InputError(f"{name}: all {len(arr)} points lie at one place ({arr[0, 0]:g}, {arr[0, 1]:g}); "
+                         "a shape needs points that spread over the object")
+    return arr
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to this process now (Linux ``MemAvailable``, else physical
+    memory), or ``None`` where neither can be read."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    import os
+
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(needed_bytes: float, what: str) -> None:
+    """Raise :class:`InputError` when ``what`` needs more memory than is available, before
+    anything is allocated; the message gives both amounts."""
+    avail = available_memory()
+    if avail is not None and needed_bytes > avail:
+        raise InputError(f"{what} needs about {_gib(needed_bytes)} of memory, but {_gib(avail)} is available")
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2**30:.1f} GiB" if n >= 2**30 else f"{n / 2**20:.0f} MiB"

@@ -14,7 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .errors import AamtrackError, InputError
+from .errors import AamtrackError, InputError, OutputError
+from .fitting import DEFAULT_MAX_ITER
+from .options import COUNT, ITERATIONS, SEED, Kind
 
 log = logging.getLogger("aamtrack")
 
@@ -38,38 +40,79 @@ EXAMPLES_DEMO = """examples:
   aamtrack demo --out /tmp/demo --quick"""
 
 
-def _int_at_least(lo: int):
-    """An argparse type: an integer >= lo."""
+def _arg_type(kind):
+    """An argparse type from an option :class:`~aamtrack.options.Kind` (the library's own check)."""
     def parse(text):
         try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if v < lo:
-            raise argparse.ArgumentTypeError(f"must be at least {lo}, got {v}")
-        return v
+            return kind.parse(text)
+        except InputError as e:
+            raise argparse.ArgumentTypeError(str(e).replace("it must be", "must be")) from None
+    parse.__name__ = kind.what  # argparse names the type in its message
     return parse
 
 
-def _float_where(test, what: str):
-    """An argparse type: a finite float for which ``test`` holds (``what`` says which)."""
-    def parse(text):
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not np.isfinite(v) or not test(v):
-            raise argparse.ArgumentTypeError(f"must be {what}, got {text}")
-        return v
-    return parse
+def _add_option_flags(p: argparse.ArgumentParser, sources: dict, titles: dict | None = None) -> None:
+    """Add one flag per field of the option dataclasses in ``sources`` (a label, such as a
+    tracker's name, to its class), with the help and defaults of the fields: a flag shared by
+    several labels is added once, its default given per label where they differ. Flags are
+    grouped by the labels that use them (``titles``: a group title per frozenset of labels)."""
+    import dataclasses
+
+    from .options import describe_default, flag_of
+
+    by_flag: dict = {}
+    for label, cls in sources.items():
+        for f in dataclasses.fields(cls):
+            by_flag.setdefault(flag_of(f), {})[label] = f
+    groups: dict = {}
+    for flag, users in by_flag.items():
+        f = next(iter(users.values()))
+        texts: dict = {}
+        for label, fu in users.items():
+            texts.setdefault(describe_default(fu), []).append(label)
+        if len(texts) == 1:
+            default = f"default {next(iter(texts))}"
+        else:
+            default = "default " + "; ".join(f"{t} for {', '.join(labels)}" for t, labels in texts.items())
+        key = frozenset(users)
+        if key not in groups:
+            title = (titles or {}).get(key)
+            groups[key] = p.add_argument_group(title) if title else p
+        meta = f.metadata
+        kw = dict(default=None, dest=_dest(flag), help=f"{meta['help']} ({default})".replace("%", "%%"))
+        if meta.get("kind") is not None:
+            kw["type"] = _arg_type(meta["kind"])
+        else:
+            choices = meta["choices"]
+            kw["choices"] = choices
+            if all(isinstance(c, int) for c in choices):
+                kw["type"] = int
+        if meta.get("metavar") or "choices" not in kw:
+            kw["metavar"] = meta.get("metavar") or flag.lstrip("-").upper().replace("-", "_")
+        groups[key].add_argument(flag, **kw)
 
 
-_COUNT = _int_at_least(1)
-_ITERATIONS = _int_at_least(0)
-_SEED = _int_at_least(0)
-_POSITIVE = _float_where(lambda v: v > 0, "a positive number")
-_NON_NEGATIVE = _float_where(lambda v: v >= 0, "a non-negative number")
-_FRACTION = _float_where(lambda v: 0 < v <= 1, "in (0, 1]")
+def _dest(flag: str) -> str:
+    return "opt_" + flag.lstrip("-").replace("-", "_")
+
+
+def _given_options(args, cls) -> dict:
+    """The fields of options class ``cls`` whose flags were given on the command line."""
+    import dataclasses
+
+    from .options import flag_of
+
+    out = {}
+    for f in dataclasses.fields(cls):
+        v = getattr(args, _dest(flag_of(f)), None)
+        if v is not None:
+            out[f.name] = v
+    return out
+
+
+_ITERATIONS = _arg_type(ITERATIONS)
+_COUNT = _arg_type(COUNT)
+_SEED = _arg_type(SEED)
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
@@ -108,13 +151,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, metavar="MODEL.npz")
     p.add_argument("--contour", default=None, metavar="SPEC",
                    help="the outline points and whether the outline is closed, e.g. 0-13:closed or 0-16:open; default all points, closed")
-    p.add_argument("--variance", type=_FRACTION, default=0.98, help="fraction of variance kept by each PCA (default 0.98)")
-    p.add_argument("--modes", type=_COUNT, default=None, help="number of combined modes instead of --variance")
-    p.add_argument("--texture-scale", type=_POSITIVE, default=None,
-                   help="texture resolution relative to the training images (default: 1, capped at --max-texture-pixels)")
-    p.add_argument("--max-texture-pixels", type=_COUNT, default=5000, help="cap of the default texture scale (default 5000)")
-    p.add_argument("--perturbations", type=_COUNT, default=1500, help="regression samples for the update matrices (default 1500)")
-    p.add_argument("--seed", type=_SEED, default=0, help="seed of the perturbation draws (default 0)")
+    from .training import TrainingOptions
+
+    _add_option_flags(p, {"train": TrainingOptions})
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
     _add_common(p)
 
@@ -128,46 +167,17 @@ def build_parser() -> argparse.ArgumentParser:
                         "ac-aam: the contour tracker initialising the AAM, switched off under occlusion; "
                         "aam-pf: the AAM-based particle filter with occlusion detection; default aam")
     p.add_argument("-o", "--output", required=True, metavar="TRACK.csv")
-    p.add_argument("--max-iter", type=_ITERATIONS, default=30, help="AAM search iterations per frame (default 30)")
+    p.add_argument("--max-iter", type=_ITERATIONS, default=None,
+                   help=f"AAM search iterations per frame (aam, ac-aam; aam-pf's first frame) (default {DEFAULT_MAX_ITER})")
     p.add_argument("--overlay", default=None, metavar="OUT.mp4", help="also write the frames with the estimate drawn (.mp4 or .avi)")
     p.add_argument("--plot", default=None, metavar="OUT.png", help="also write a plot of the track (centroid per frame, occlusion shaded)")
-    p.add_argument("--seed", type=_SEED, default=0, help="random seed (particle trackers); default 0")
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
-    g = p.add_argument_group("particle trackers (ac, ac-aam, aam-pf); defaults derived from the model")
-    g.add_argument("--particles", type=_COUNT, default=None, help="particles per frame (default 1000 for aam-pf, 500 for ac and ac-aam)")
-    g.add_argument("--resampler", default="systematic", choices=("systematic", "stratified", "residual", "multinomial"),
-                   help="resampling scheme (default systematic)")
-    g.add_argument("--translation-noise", type=_NON_NEGATIVE, default=None, metavar="PX",
-                   help="process noise std of the translation, image pixels (default 2%% of the object size)")
-    g.add_argument("--scale-noise", type=_NON_NEGATIVE, default=None, metavar="REL", help="process noise std of the scale, relative (default 0.01)")
-    g.add_argument("--rotation-noise", type=_NON_NEGATIVE, default=None, metavar="RAD", help="process noise std of the rotation, radians (default 0.01)")
-    g.add_argument("--appearance-noise", type=_NON_NEGATIVE, default=None, metavar="SD",
-                   help="process noise std of each appearance parameter, in its training std (default 0.1)")
-    g.add_argument("--sigma-s", type=_POSITIVE, default=None, help="Lorentzian scale sigma_s of eq. 16 (default from the training residuals)")
-    g.add_argument("--sigma", type=_POSITIVE, default=None, help="weight temperature sigma of eq. 17 (default 0.2)")
-    g.add_argument("--occlusion-threshold", type=_POSITIVE, default=None, metavar="RHO",
-                   help="rho above which a particle fits badly; occlusion when more than half do (default: rho at E = 0.8 m)")
-    g.add_argument("--estimate", choices=("mean", "best"), default="mean", help="weighted mean or best particle (default mean)")
-    g.add_argument("--refine", type=_ITERATIONS, default=3, metavar="ITER",
-                   help="refine the estimate with this many AAM search iterations when not occluded (default 3; 0: off)")
-    g.add_argument("--recovery-updates", type=_ITERATIONS, default=20, metavar="K",
-                   help="aam-pf: while occluded, the K best particles take an AAM update step (default 20; 0: the paper's pure random walk)")
-    g = p.add_argument_group("active contours (--tracker ac, ac-aam); the noise options above apply too")
-    g.add_argument("--shape-space", choices=("similarity", "affine"), default="similarity",
-                   help="contour shape space (default similarity, 4 dimensions; affine: 6)")
-    g.add_argument("--spline-degree", type=int, choices=(2, 3), default=3, help="B-spline degree (default 3, cubic)")
-    g.add_argument("--samples-per-span", type=_COUNT, default=2, help="measurement points per B-spline span (default 2)")
-    g.add_argument("--normal-length", type=_POSITIVE, default=None, metavar="PX",
-                   help="edge search length along each normal, pixels (default 8%% of the object size)")
-    g.add_argument("--contour-sigma", type=_POSITIVE, default=None, metavar="PX",
-                   help="sigma of eq. 12, pixels (default: the number of measurement points)")
-    g.add_argument("--occlusion-fraction", type=_FRACTION, default=0.5,
-                   help="occlusion when the normals that find no edge exceed this fraction of all (default 0.5)")
-    g.add_argument("--dynamics", choices=("random-walk", "constant-velocity"), default="random-walk",
-                   help="contour process model (default random-walk, eq. 11)")
-    g.add_argument("--canny-low", type=_NON_NEGATIVE, default=None, help="Canny low threshold (default: half the high one)")
-    g.add_argument("--canny-high", type=_NON_NEGATIVE, default=None,
-                   help="Canny high threshold (default: 4x the frame's median gradient magnitude)")
+    from .trackers import TRACKER_OPTIONS
+
+    _add_option_flags(p, TRACKER_OPTIONS, {
+        frozenset(TRACKER_OPTIONS): "particle trackers (ac, ac-aam, aam-pf); defaults derived from the model where it says so",
+        frozenset({"aam-pf"}): "the AAM particle filter (aam-pf)",
+        frozenset({"ac", "ac-aam"}): "active contours (ac, ac-aam)"})
     _add_backend(p)
     _add_common(p)
 
@@ -178,7 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init", required=True, metavar="INIT.pts")
     p.add_argument("-o", "--output", required=True, metavar="OUT.pts")
     p.add_argument("--overlay", default=None, metavar="OUT.png", help="also write the image with the start and the fit drawn")
-    p.add_argument("--max-iter", type=_ITERATIONS, default=30)
+    p.add_argument("--max-iter", type=_ITERATIONS, default=DEFAULT_MAX_ITER, help=f"AAM search iterations (default {DEFAULT_MAX_ITER})")
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
     _add_backend(p)
     _add_common(p)
@@ -189,7 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="the kernel benchmark at a quick size", epilog="examples:\n  aamtrack bench\n  aamtrack bench --particles 5000 --pixels 5000 --modes 15",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--particles", type=_COUNT, default=1000)
-    p.add_argument("--pixels", type=_int_at_least(16), default=5000)
+    p.add_argument("--pixels", type=_arg_type(Kind(True, lambda v: v >= 16, "a whole number of at least 16")), default=5000)
     p.add_argument("--modes", type=_COUNT, default=15)
     p.add_argument("--device", action="append", default=None, help="device(s) to time (default: every device found)")
 
@@ -253,8 +263,7 @@ def cmd_train(args) -> int:
         lms.append(read_landmarks(lm_path, (img.shape[1], img.shape[0])))
         images.append(img)
         names.append(str(path))
-    opt = TrainingOptions(variance=args.variance, n_modes=args.modes, texture_scale=args.texture_scale,
-                          max_texture_pixels=args.max_texture_pixels, n_perturbations=args.perturbations, seed=args.seed)
+    opt = TrainingOptions(**_given_options(args, TrainingOptions))
     bar = Progress("training", len(images), enabled=_show_progress(args))
     model = train(images, lms, opt, contour=args.contour, names=names, progress=lambda d, t: bar.update(d, t))
     bar.close()
@@ -272,20 +281,36 @@ def _backend(args):
 
 
 def _read_init(path, n_points):
-    from .checks import as_points
+    from .checks import as_shape
     from .landmarks import read_landmarks
 
     pts = read_landmarks(path)
     if len(pts) != n_points:
         raise InputError(f"{path}: {len(pts)} points, but the model has {n_points}")
-    return as_points(pts, str(path), n_points)
+    return as_shape(pts, str(path), n_points)
+
+
+def _warn_unused_flags(args) -> None:
+    """Say which of the tracker flags given do not apply to the tracker chosen (they are ignored)."""
+    import dataclasses
+
+    from .options import flag_of
+    from .trackers import AAM_SEARCHING, TRACKER_OPTIONS
+
+    mine = {flag_of(f) for f in dataclasses.fields(TRACKER_OPTIONS[args.tracker])} if args.tracker in TRACKER_OPTIONS else set()
+    every = {flag_of(f) for cls in set(TRACKER_OPTIONS.values()) for f in dataclasses.fields(cls)}
+    unused = sorted(f for f in every - mine if getattr(args, _dest(f)) is not None)
+    if args.max_iter is not None and args.tracker not in AAM_SEARCHING:
+        unused.append("--max-iter")
+    if unused:
+        log.warning("%s: not used by --tracker %s; ignored", ", ".join(unused), args.tracker)
 
 
 def cmd_track(args) -> int:
     from .modelfile import load_model
     from .output import TrackWriter, check_writable
     from .progress import Progress
-    from .trackers import make_tracker
+    from .trackers import TRACKER_OPTIONS, make_tracker
     from .video import FrameSource
 
     for out in (args.output, args.overlay, args.plot):
@@ -294,28 +319,9 @@ def cmd_track(args) -> int:
     model = load_model(args.model)
     init = _read_init(args.init, model.n_points)
     source = FrameSource.open(args.video)
-    options = {"max_iter": args.max_iter}
-    if args.tracker in ("ac", "ac-aam"):
-        from .trackers import ACOptions
-
-        kw = dict(n_particles=500 if args.particles is None else args.particles, shape_space=args.shape_space, degree=args.spline_degree,
-                  samples_per_span=args.samples_per_span, normal_length=args.normal_length,
-                  translation_noise=args.translation_noise, sigma=args.contour_sigma,
-                  occlusion_fraction=args.occlusion_fraction, dynamics=args.dynamics, canny_low=args.canny_low,
-                  canny_high=args.canny_high, resampler=args.resampler, seed=args.seed)
-        for name in ("scale_noise", "rotation_noise"):
-            if getattr(args, name) is not None:
-                kw[name] = getattr(args, name)
-        options = {"options": ACOptions(**kw)} if args.tracker == "ac" else {"options": ACOptions(**kw), "max_iter": args.max_iter}
-    if args.tracker == "aam-pf":
-        from .trackers import PFOptions
-
-        options["options"] = PFOptions(
-            n_particles=1000 if args.particles is None else args.particles, resampler=args.resampler, translation_noise=args.translation_noise,
-            scale_noise=args.scale_noise, rotation_noise=args.rotation_noise, appearance_noise=args.appearance_noise,
-            sigma_s=args.sigma_s, sigma=args.sigma, occlusion_threshold=args.occlusion_threshold, estimate=args.estimate,
-            refine_iterations=args.refine, recovery_updates=args.recovery_updates, seed=args.seed)
-    tracker = make_tracker(args.tracker, model, _backend(args), **options)
+    options = _given_options(args, TRACKER_OPTIONS[args.tracker]) if args.tracker in TRACKER_OPTIONS else {}
+    _warn_unused_flags(args)
+    tracker = make_tracker(args.tracker, model, _backend(args), max_iter=args.max_iter, **options)
     from . import render
 
     writer = TrackWriter(args.output, model.n_points, force=args.force)
@@ -337,11 +343,12 @@ def cmd_track(args) -> int:
         if overlay is not None:
             overlay.abandon()
         kept = writer.abandon()
+        where = f"the rows so far are in {kept}" if kept else "nothing was kept"
         if isinstance(e, KeyboardInterrupt):
-            print(f"aamtrack: interrupted after {writer.rows} frames; the rows so far are in {kept}", file=sys.stderr)
+            print(f"aamtrack: interrupted after {writer.rows} frames; {where}", file=sys.stderr)
             return 130
-        if isinstance(e, AamtrackError):
-            raise InputError(f"{e} (stopped after {writer.rows} frames; the rows so far are in {kept})") from None
+        if isinstance(e, AamtrackError) and not isinstance(e, OutputError):
+            raise InputError(f"{e} (stopped after {writer.rows} frames; {where})") from None
         raise
     bar.close()
     writer.commit()
@@ -371,7 +378,7 @@ def cmd_fit(args) -> int:
     init = _read_init(args.init, model.n_points)
     frame = read_image(args.image)
     fitter = Fitter(model, _backend(args), max_iter=args.max_iter)
-    res = fitter.fit_from_shape(fitter.backend.upload(frame), init)
+    res = fitter.fit_from_shape(frame, init)
     write_pts(args.output, res.shape)
     if args.overlay:
         from . import render
@@ -397,7 +404,7 @@ def cmd_demo(args) -> int:
 def cmd_devices(args) -> int:
     import os
 
-    from .backends.opencl import choose_device, default_pair_loads, list_devices, vector_width
+    from .backends.opencl import RUNS_VECTOR, choose_device, choose_variant, list_devices
     from .errors import BackendUnavailable
 
     try:
@@ -414,11 +421,13 @@ def cmd_devices(args) -> int:
         kind = cl.device_type.to_string(d.type)
         print(f"{mark} {pi}:{di}  {d.name}  [{kind}, {d.max_compute_units} compute units, {d.global_mem_size // 2**20} MiB]")
         print(f"        platform: {p.name} ({p.version})")
-        if d.type & cl.device_type.CPU:
-            loads = "8-byte pixel-pair loads" if default_pair_loads(d) else "4-byte loads"
-            print(f"        kernel: aam_score_runs (one work-item per particle, {vector_width(d)}-wide vectors, {loads})")
+        v = choose_variant(d)
+        if v.kernel == "runs":
+            loads = "8-byte pixel-pair loads" if v.pair_loads else "4-byte loads"
+            print(f"        kernel: aam_score_runs, variant {v.name} (one work-item per particle, {RUNS_VECTOR}-wide "
+                  f"vectors, {loads}): {v.reason}")
         else:
-            print("        kernel: aam_score_group (one work-group per particle)")
+            print(f"        kernel: aam_score_group, variant {v.name}: {v.reason}")
     why = ("--device " + args.device) if args.device else ("PYOPENCL_CTX=" + os.environ["PYOPENCL_CTX"]) if os.environ.get("PYOPENCL_CTX") else "the first device found"
     print(f"* would be used ({why}).")
     print("choose another with --device P:D or PYOPENCL_CTX=P:D (platform:device as listed), e.g. --device 0:0")
@@ -426,7 +435,7 @@ def cmd_devices(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .benchmark import run
+    from .benchmark import NUMPY_BASELINE, run
 
     res = run(sizes=((args.particles, args.pixels, args.modes),), devices=args.device, repeats=3,
               log=lambda s: print(s))
@@ -434,11 +443,12 @@ def cmd_bench(args) -> int:
     base = {r["method"]: r["ms"] for r in rows}
     print()
     print(f"{'method':28s} {'ms/frame':>10s} {'vs numpy':>9s} {'vs remap':>9s} {'of ceiling':>10s}")
+    print(f"(numpy: {NUMPY_BASELINE}, a float32 reimplementation of the score in NumPy; remap: a cv2.remap loop)")
     for r in rows:
         extra = ""
         if r["method"].startswith("opencl"):
             ceil = res["devices"][r["method"].split()[1]]["ceiling_samples_per_s"]
-            extra = f"{base['numpy float32'] / r['ms']:8.1f}x {base['cv2.remap loop'] / r['ms']:8.1f}x {r['samples_per_s'] / ceil:9.0%}"
+            extra = f"{base[NUMPY_BASELINE] / r['ms']:8.1f}x {base['cv2.remap loop'] / r['ms']:8.1f}x {r['samples_per_s'] / ceil:9.0%}"
         print(f"{r['method']:28s} {r['ms']:10.2f} {extra}")
     return 0
 
@@ -455,6 +465,9 @@ def main(argv=None) -> int:
     _setup_logging(args)
     try:
         return COMMANDS[args.command](args)
+    except OutputError as e:  # not bad input, not a fault of ours: the message says what to do
+        print(f"aamtrack: error: {e}", file=sys.stderr)
+        return 1
     except InputError as e:
         print(f"aamtrack: error: {e}", file=sys.stderr)
         return 2

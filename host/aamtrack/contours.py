@@ -41,6 +41,15 @@ def cardinal_bspline_derivative(t: np.ndarray, degree: int) -> np.ndarray:
     return cardinal_bspline(t + 0.5, degree - 1) - cardinal_bspline(t - 0.5, degree - 1)
 
 
+def unit_normals(tangents: np.ndarray) -> np.ndarray:
+    """Unit normals ``(..., 2)`` (x, y) of tangents ``(..., 2)``: each turned by +90 degrees,
+    ``(-ty, tx)``, and scaled to length 1 (a zero tangent gives a zero normal)."""
+    t = np.asarray(tangents, dtype=np.float64)
+    nrm = np.stack([-t[..., 1], t[..., 0]], axis=-1)
+    length = np.linalg.norm(nrm, axis=-1, keepdims=True)
+    return nrm / np.maximum(length, 1e-12)
+
+
 @dataclass(frozen=True)
 class BSpline:
     """A uniform B-spline contour over ``n_control`` control points."""
@@ -94,11 +103,8 @@ class BSpline:
         return np.einsum("sn,...nd->...sd", self.basis(s), Q)
 
     def normals(self, Q: np.ndarray, s) -> np.ndarray:
-        """Unit normals ``(..., len(s), 2)`` (the tangent turned by +90 degrees)."""
-        t = np.einsum("sn,...nd->...sd", self.basis_derivative(s), Q)
-        nrm = np.stack([-t[..., 1], t[..., 0]], axis=-1)
-        length = np.linalg.norm(nrm, axis=-1, keepdims=True)
-        return nrm / np.where(length > 0, length, 1.0)
+        """Unit normals ``(..., len(s), 2)`` (see :func:`unit_normals`)."""
+        return unit_normals(np.einsum("sn,...nd->...sd", self.basis_derivative(s), Q))
 
     @cached_property
     def _interpolation(self) -> np.ndarray:

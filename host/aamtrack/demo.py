@@ -66,13 +66,9 @@ def run_demo(out="aamtrack-demo", quick: bool = False, seed: int = 0, backend: s
     for name in trackers:
         opts = {}
         if name == "aam-pf":
-            from .trackers import PFOptions
-
-            opts["options"] = PFOptions(n_particles=300 if quick else 1000, seed=seed)
+            opts = dict(n_particles=300 if quick else 1000, seed=seed)
         elif name == "ac-aam":
-            from .trackers import ACOptions
-
-            opts["options"] = ACOptions(n_particles=200 if quick else 500, seed=seed)
+            opts = dict(n_particles=200 if quick else 500, seed=seed)
         tracker = make_tracker(name, model, be, **opts)
         source = FrameSource.open(files["video"])
         csv = out / f"track_{name}.csv"

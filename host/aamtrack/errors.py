@@ -20,3 +20,7 @@ class ModelFormatError(InputError):
 
 class BackendUnavailable(AamtrackError, RuntimeError):
     """The requested compute backend cannot run on this machine (no OpenCL platform, ...)."""
+
+
+class OutputError(AamtrackError, OSError):
+    """An output could not be written (the disk is full, ...); the message names the file."""

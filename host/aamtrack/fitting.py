@@ -1,15 +1,21 @@
-"""The AAM search: linear updates with step damping, then a Gauss-Newton fine-tuning.
+"""The AAM search: linear updates with step damping, then Levenberg-Marquardt fine-tuning.
 
 1. From ``(p, c)`` the residual ``r = g_image - g_model`` (standardised texture sampled at the
    shape of eq. 2 placed by ``p``, minus eq. 3). The update ``[dp; dc] = [R_p; R_c] r`` (eqs. 5, 6)
    is tried with damping k = 1, 0.5, 0.25, 0.125 (all candidates sampled in one backend call);
-   the first that lowers ``E = |r|^2`` (eq. 4) is taken. Iterate until no step lowers ``E``, the
-   relative decrease falls below ``tol`` or ``max_iter`` is reached.
-2. Fine-tuning: Levenberg-Marquardt steps on ``E`` with a central-difference Jacobian of ``r``
-   with respect to the state (again one backend call for all the differences).
+   the first that lowers ``E = |r|^2`` (eq. 4) is taken (:meth:`Fitter.damped_step`, which
+   takes many states at once and also serves the particle filter). Iterate until no step lowers
+   ``E``, the relative decrease falls below ``tol`` or ``max_iter`` is reached.
+2. Fine-tuning: ``fine_tune_steps`` (default 2) Levenberg-Marquardt steps on ``E`` with a
+   central-difference Jacobian of ``r`` with respect to the state (again one backend call for
+   all the differences, and one for the four damping values tried).
 
 Samples off the image follow the backend's out-of-image rule; nothing here raises or gives NaN
 for a start anywhere in (or off) the image.
+
+References
+----------
+Cootes, Edwards, Taylor, "Active Appearance Models", ECCV 1998 / PAMI 2001.
 """
 
 from __future__ import annotations
@@ -19,9 +25,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .backends import Backend, NumpyBackend
-from .backends.base import standardise
-from .checks import as_points
+from .checks import as_shape
 from .model import AppearanceModel, apply_update
+from .texture import standardise
+
+#: Search iterations per fit, unless told otherwise (the trackers' and the command line's default).
+DEFAULT_MAX_ITER = 30
+
+DAMPING = (1.0, 0.5, 0.25, 0.125)
 
 
 @dataclass
@@ -44,17 +55,39 @@ class FitResult:
     history: list = field(default_factory=list)
 
 
-DAMPING = (1.0, 0.5, 0.25, 0.125)
+@dataclass(frozen=True)
+class Residuals:
+    """Residuals of ``K`` states: ``r (K, m)`` float64, ``E (K,)`` float64, ``n_outside (K,) int32``."""
+
+    r: np.ndarray
+    E: np.ndarray
+    n_outside: np.ndarray
+
+
+@dataclass(frozen=True)
+class DampedStep:
+    """The outcome of one damped update of ``K`` states: the new states ``P (K, 4)``,
+    ``C (K, k)`` with their :class:`Residuals` (a state that no damping improved is unchanged),
+    and ``improved (K,) bool``."""
+
+    P: np.ndarray
+    C: np.ndarray
+    res: Residuals
+    improved: np.ndarray
 
 
 class Fitter:
-    """AAM search on one frame at a time. ``backend`` defaults to the NumPy reference."""
+    """AAM search on one frame at a time. ``backend`` defaults to the NumPy reference.
 
-    def __init__(self, model: AppearanceModel, backend: Backend | None = None, max_iter: int = 30,
+    Frames may be plain ``(rows, cols)`` arrays (grey, or BGR colour) or frames already
+    uploaded to ``backend``; a search uploads a plain array once.
+    """
+
+    def __init__(self, model: AppearanceModel, backend: Backend | None = None, max_iter: int = DEFAULT_MAX_ITER,
                  tol: float = 1e-4, fine_tune_steps: int = 2, damping=DAMPING):
         self.model = model
         self.backend = backend or NumpyBackend()
-        self.backend.prepare(model.tables())
+        self.prepared = self.backend.prepare(model.backend_tables())
         self.max_iter = int(max_iter)
         self.tol = float(tol)
         self.fine_tune_steps = int(fine_tune_steps)
@@ -65,68 +98,90 @@ class Fitter:
         # Central-difference steps: 0.5% in scale/rotation terms, 0.5% of the size, 5% of a mode's sd.
         self.jacobian_steps = np.concatenate([[5e-3, 5e-3, 5e-3 * size, 5e-3 * size], 0.05 * sd])
 
-    def residuals(self, frame, p: np.ndarray, c: np.ndarray):
-        """Residuals ``(N, m)``, errors ``(N,)`` and outside counts ``(N,)`` of states ``p (N, 4)``, ``c (N, k)``."""
-        shapes = self.model.image_shape(p, c)
-        res = self.backend.sample(frame, shapes)
-        r = standardise(res.textures) - self.model.model_texture(c)
-        return r, np.sum(r * r, axis=1), res.n_outside
+    def residuals(self, frame, P: np.ndarray, C: np.ndarray) -> Residuals:
+        """Residuals of states ``P (K, 4)``, ``C (K, k)`` on a frame (one backend call)."""
+        shapes = self.model.image_shape(P, C)
+        res = self.backend.sample(self.prepared, frame, shapes)
+        r = standardise(res.textures) - self.model.model_texture(C)
+        return Residuals(r, np.sum(r * r, axis=1), res.n_outside)
+
+    def damped_step(self, frame, P: np.ndarray, C: np.ndarray, res: Residuals | None = None) -> DampedStep:
+        """One AAM update of each of ``K`` states (eqs. 5, 6): ``[dp; dc] = R r``, tried with
+        every damping factor (all ``K x len(damping)`` candidates in one backend call); each
+        state takes the first factor that lowers its ``E``, or stays. ``res``: the states'
+        residuals if known."""
+        m = self.model
+        P = np.asarray(P, dtype=np.float64)
+        C = np.asarray(C, dtype=np.float64)
+        K, D = len(P), len(self.damping)
+        if res is None:
+            res = self.residuals(frame, P, C)
+        delta = res.r @ self.R.T  # (K, 4 + k)
+        steps = (self.damping[None, :, None] * delta[:, None, :]).reshape(K * D, -1)
+        Pk, Ck = apply_update(np.repeat(P, D, axis=0), np.repeat(C, D, axis=0), steps)
+        Ck = m.clip_appearance(Ck)
+        cand = self.residuals(frame, Pk, Ck)
+        better = cand.E.reshape(K, D) < res.E[:, None]
+        improved = better.any(axis=1)
+        rows = np.arange(K) * D + np.argmax(better, axis=1)
+        keep = improved[:, None]
+        out = Residuals(np.where(keep, cand.r[rows], res.r), np.where(improved, cand.E[rows], res.E),
+                        np.where(improved, cand.n_outside[rows], res.n_outside).astype(np.int32))
+        return DampedStep(np.where(keep, Pk[rows], P), np.where(keep, Ck[rows], C), out, improved)
 
     def initial_state(self, frame, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pose and appearance from a starting shape ``(n, 2)``: Procrustes and projection onto the
-        shape model, the appearance's texture part from the texture sampled there."""
+        """Pose and appearance from a starting shape ``(n, 2)`` (x, y image pixels): Procrustes
+        and projection onto the shape model, the appearance's texture part from the texture
+        sampled there."""
         m = self.model
-        points = as_points(points, "initial shape", m.n_points)
+        points = as_shape(points, "initial shape", m.n_points)
         p, b_s = m.pose_and_shape_from_points(points)
         c0 = m.appearance_from(b_s, None)
-        tex = self.backend.sample(frame, m.image_shape(p, c0)[None]).textures[0]
+        tex = self.backend.sample(self.prepared, frame, m.image_shape(p, c0)[None]).textures[0]
         return p, m.appearance_from(b_s, tex)
 
     def fit(self, frame, p: np.ndarray, c: np.ndarray, max_iter: int | None = None) -> FitResult:
-        """Search from pose ``p (4,)`` and appearance ``c (k,)`` on an uploaded frame
-        (``max_iter`` overrides the fitter's for this search)."""
+        """Search from pose ``p (4,)`` and appearance ``c (k,)`` (``max_iter`` overrides the
+        fitter's for this search)."""
         m = self.model
-        p = np.asarray(p, dtype=np.float64).copy()
-        c = m.clip_appearance(np.asarray(c, dtype=np.float64).copy())
-        r, E, nout = self.residuals(frame, p[None], c[None])
-        r, E, nout = r[0], float(E[0]), int(nout[0])
-        history = [E]
+        frame = self.backend.as_frame(frame)
+        P = np.asarray(p, dtype=np.float64).reshape(1, 4).copy()
+        C = m.clip_appearance(np.asarray(c, dtype=np.float64).reshape(1, m.n_modes).copy())
+        res = self.residuals(frame, P, C)
+        history = [float(res.E[0])]
         converged = False
         it = 0
         for it in range(1, (self.max_iter if max_iter is None else int(max_iter)) + 1):
-            delta = self.R @ r
-            P, C = apply_update(p[None], c[None], self.damping[:, None] * delta[None])
-            C = m.clip_appearance(C)
-            rr, EE, nn = self.residuals(frame, P, C)
-            better = np.flatnonzero(EE < E)
-            if better.size == 0:
+            step = self.damped_step(frame, P, C, res)
+            if not step.improved[0]:
                 converged = True
                 break
-            j = better[0]
-            rel = (E - EE[j]) / max(E, 1e-300)
-            p, c, r, E, nout = P[j], C[j], rr[j], float(EE[j]), int(nn[j])
-            history.append(E)
+            rel = (res.E[0] - step.res.E[0]) / max(res.E[0], 1e-300)
+            P, C, res = step.P, step.C, step.res
+            history.append(float(res.E[0]))
             if rel < self.tol:
                 converged = True
                 break
         for _ in range(self.fine_tune_steps):
-            step = self._lm_step(frame, p, c, r, E)
+            step = self._lm_step(frame, P, C, res)
             if step is None:
                 break
-            p, c, r, E, nout = step
-            history.append(E)
-        return FitResult(m.image_shape(p, c), p, c, E, it, converged, nout, history)
+            P, C, res = step
+            history.append(float(res.E[0]))
+        return FitResult(m.image_shape(P[0], C[0]), P[0], C[0], float(res.E[0]), it, converged, int(res.n_outside[0]), history)
 
-    def _lm_step(self, frame, p, c, r, E):
+    def _lm_step(self, frame, P, C, res: Residuals):
+        """One Levenberg-Marquardt step of a single state ``P (1, 4)``, ``C (1, k)``: the best of
+        four damping values ``mu``, or ``None`` where none lowers ``E``."""
         m = self.model
         K = m.n_params
         h = self.jacobian_steps
         deltas = np.vstack([np.diag(h), -np.diag(h)])
-        P, C = apply_update(p[None], c[None], deltas)
-        rr, _, _ = self.residuals(frame, P, C)
+        Pd, Cd = apply_update(np.repeat(P, 2 * K, axis=0), np.repeat(C, 2 * K, axis=0), deltas)
+        rr = self.residuals(frame, Pd, Cd).r
         J = ((rr[:K] - rr[K:]) / (2 * h[:, None])).T  # (m, K)
         JtJ = J.T @ J
-        g = J.T @ r
+        g = J.T @ res.r[0]
         dia = np.diag(np.diag(JtJ) + 1e-12)
         steps = []
         for mu in (1e-3, 1e-2, 1e-1, 1.0):
@@ -136,15 +191,16 @@ class Fitter:
                 continue
         if not steps:
             return None
-        P, C = apply_update(p[None], c[None], np.array(steps))
-        C = m.clip_appearance(C)
-        rr, EE, nn = self.residuals(frame, P, C)
-        j = int(np.argmin(EE))
-        if not EE[j] < E:
+        Ps, Cs = apply_update(np.repeat(P, len(steps), axis=0), np.repeat(C, len(steps), axis=0), np.array(steps))
+        Cs = m.clip_appearance(Cs)
+        cand = self.residuals(frame, Ps, Cs)
+        j = int(np.argmin(cand.E))
+        if not cand.E[j] < res.E[0]:
             return None
-        return P[j], C[j], rr[j], float(EE[j]), int(nn[j])
+        return Ps[j:j + 1], Cs[j:j + 1], Residuals(cand.r[j:j + 1], cand.E[j:j + 1], cand.n_outside[j:j + 1])
 
-    def fit_from_shape(self, frame, points: np.ndarray) -> FitResult:
+    def fit_from_shape(self, frame, points: np.ndarray, max_iter: int | None = None) -> FitResult:
         """Search from a starting shape ``(n, 2)`` (x, y image pixels)."""
+        frame = self.backend.as_frame(frame)
         p, c = self.initial_state(frame, points)
-        return self.fit(frame, p, c)
+        return self.fit(frame, p, c, max_iter=max_iter)

@@ -49,6 +49,32 @@ def triangle_areas(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     return 0.5 * ((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1]))
 
 
+#: A triangle whose area is below this fraction of the mesh's largest is degenerate: numerically
+#: zero, so that its barycentric coordinates cannot be solved for. A thin sliver above it is
+#: fine: it holds few texture pixels or none, and the warp samples it like any other.
+DEGENERATE_AREA_FRACTION = 1e-9
+
+
+def degenerate_triangles(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Indices ``(d,) int`` of the triangles whose area over ``(n, 2)`` points is below
+    :data:`DEGENERATE_AREA_FRACTION` of the largest (all of them when every area is zero)."""
+    areas = np.abs(triangle_areas(points, triangles))
+    return np.flatnonzero(areas < DEGENERATE_AREA_FRACTION * areas.max(initial=0.0)) if areas.max(initial=0.0) > 0 \
+        else np.arange(len(areas))
+
+
+def warp_positions(shapes: np.ndarray, pixel_vertices: np.ndarray, pixel_weights: np.ndarray) -> np.ndarray:
+    """The piecewise-affine warp: image positions ``(N, m, 2)`` (x, y) of every texture pixel
+    for shapes ``(N, n, 2)`` (x, y), with each pixel's triangle vertices ``(m, 3) int`` and
+    barycentric coordinates ``(m, 3)``. Computed in the shapes' floating dtype (float64 for
+    integer input)."""
+    shapes = np.asarray(shapes)
+    if not np.issubdtype(shapes.dtype, np.floating):
+        shapes = shapes.astype(np.float64)
+    w = np.asarray(pixel_weights, dtype=shapes.dtype)
+    return np.einsum("nmkd,mk->nmd", shapes[:, pixel_vertices, :], w)
+
+
 def drop_outside(points: np.ndarray, triangles: np.ndarray, outline: np.ndarray) -> np.ndarray:
     """Keep the triangles whose centroid lies inside the closed polygon through ``outline`` indices."""
     poly = np.asarray(points, dtype=np.float32)[outline].reshape(-1, 1, 2)
@@ -90,9 +116,7 @@ class TextureTable:
 
     def positions(self, shapes: np.ndarray) -> np.ndarray:
         """Warp every texture pixel through ``(N, n, 2)`` shapes: ``(N, m, 2)`` (x, y) float64."""
-        shapes = np.asarray(shapes, dtype=np.float64)
-        v = shapes[:, self.pixel_vertices, :]  # (N, m, 3, 2)
-        return np.einsum("nmkd,mk->nmd", v, self.pixel_weights)
+        return warp_positions(np.asarray(shapes, dtype=np.float64), self.pixel_vertices, self.pixel_weights)
 
     def to_image(self, texture: np.ndarray, fill: float = 0.0) -> np.ndarray:
         """Paint a texture vector ``(m,)`` into its ``(height, width)`` texture image."""
@@ -106,13 +130,13 @@ def build_texture_table(ref_points: np.ndarray, triangles: np.ndarray) -> Textur
     """Rasterise the reference shape ``(n, 2)`` (pixels) over ``triangles``.
 
     A pixel centre on an edge shared by two triangles goes to the first of them; barycentric
-    coordinates are computed in float64.
+    coordinates are computed in float64. Raises :class:`InputError` naming the degenerate
+    triangles (:func:`degenerate_triangles`), if any.
     """
     ref = np.asarray(ref_points, dtype=np.float64)
-    areas = triangle_areas(ref, triangles)
-    if np.any(np.abs(areas) < 1e-9):
-        bad = np.flatnonzero(np.abs(areas) < 1e-9).tolist()
-        raise InputError(f"the mean shape has degenerate (zero-area) triangle(s) {bad}: check for duplicate or collinear landmarks")
+    bad = degenerate_triangles(ref, triangles)
+    if bad.size:
+        raise InputError(f"the mean shape has degenerate triangle(s) {bad.tolist()}: check for duplicate or collinear landmarks")
     lo = np.floor(ref.min(axis=0)).astype(int)
     hi = np.ceil(ref.max(axis=0)).astype(int)
     xs, ys = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1))

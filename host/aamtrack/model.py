@@ -17,9 +17,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import shapes as sh
-from .backends.base import ModelTables, standardise
+from .backends.base import ModelTables, WarpTables
 from .errors import InputError
 from .mesh import TextureTable
+from .texture import standardise
 
 
 @dataclass(frozen=True)
@@ -71,7 +72,7 @@ class AppearanceModel:
     ----------
     mean_shape : ``(n, 2)`` reference-frame (x, y), texture pixels, centred at the origin.
     shape_modes : ``(2n, ks)`` orthonormal shape modes ``Phi_s``; ``shape_variances (ks,)``.
-    table : the texture-pixel table of the reference frame (:class:`~aamtrack.mesh.TextureTable`).
+    texture_table : the texture-pixel table of the reference frame (:class:`~aamtrack.mesh.TextureTable`).
     mean_texture : ``(m,)`` standardised ``g_bar``; ``texture_modes (m, kg)`` ``Phi_g``; ``texture_variances (kg,)``.
     shape_weight : ``r`` of ``Psi_s = r I`` (texture units per reference-frame pixel).
     combined_modes : ``(ks + kg, k)`` ``Phi_c``; ``combined_variances (k,)``.
@@ -86,7 +87,7 @@ class AppearanceModel:
     mean_shape: np.ndarray
     shape_modes: np.ndarray
     shape_variances: np.ndarray
-    table: TextureTable
+    texture_table: TextureTable
     mean_texture: np.ndarray
     texture_modes: np.ndarray
     texture_variances: np.ndarray
@@ -105,7 +106,7 @@ class AppearanceModel:
         phi_cg = self.combined_modes[ks:]
         self.shape_basis = self.shape_modes @ phi_cs / self.shape_weight  # (2n, k)
         self.texture_basis = self.texture_modes @ phi_cg  # (m, k)
-        self._tables = None
+        self._backend_tables = None
 
     # -- sizes --------------------------------------------------------------------------------
     @property
@@ -135,17 +136,15 @@ class AppearanceModel:
         """Size (sqrt of the bounding-box area) of the mean shape in the reference frame, pixels."""
         return float(sh.shape_size(self.mean_shape))
 
-    def tables(self) -> ModelTables:
-        """The constants a backend uploads once per model."""
-        if self._tables is None:
-            self._tables = ModelTables(
-                pixel_vertices=self.table.pixel_vertices,
-                pixel_weights=self.table.pixel_weights,
+    def backend_tables(self) -> ModelTables:
+        """The constants a backend's ``prepare`` takes (made once, then the same object)."""
+        if self._backend_tables is None:
+            self._backend_tables = ModelTables(
+                warp=WarpTables(self.texture_table.pixel_vertices, self.texture_table.pixel_weights, self.n_points),
                 mean_texture=self.mean_texture,
                 texture_basis=self.texture_basis,
-                n_points=self.n_points,
             )
-        return self._tables
+        return self._backend_tables
 
     # -- synthesis (eqs. 2, 3) --------------------------------------------------------------------
     def reference_shape(self, c: np.ndarray) -> np.ndarray:
@@ -169,11 +168,68 @@ class AppearanceModel:
 
     # -- projections --------------------------------------------------------------------------------
     def pose_and_shape_from_points(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pose ``(4,)`` and shape parameters ``b_s (ks,)`` that best explain image points ``(n, 2)``."""
+        """Pose ``(4,)`` and shape parameters ``b_s (ks,)`` that best explain image points ``(n, 2)``
+        (x, y pixels): Procrustes onto the mean shape, then projection onto the shape modes."""
         p = sh.fit_pose(self.mean_shape, points)
         ref = sh.apply_pose(sh.invert_pose(p), points)
         b_s = self.shape_modes.T @ (sh.to_vector(ref) - sh.to_vector(self.mean_shape))
         return p, b_s
+
+    def contour_points(self, shape: np.ndarray) -> np.ndarray:
+        """The contour's landmarks ``(n_contour, 2)`` of a full shape ``(n, 2)``, in contour order."""
+        return np.asarray(shape, dtype=np.float64)[list(self.contour.indices)]
+
+    def shape_from_contour(self, points: np.ndarray) -> np.ndarray:
+        """A full image shape ``(n, 2)`` (x, y pixels) from its contour landmarks ``(n_contour, 2)``.
+
+        Where the contour names every landmark, they are put back in landmark order. Otherwise
+        (an open or partial contour, such as the iBUG jaw) the pose and shape parameters that
+        best explain the contour points are found by least squares on those rows of the shape
+        model (linearised, then two pose/shape alternations; a tiny ridge term, the shape
+        parameters clipped to 3 standard deviations), and the other landmarks come from that
+        model shape. A shape of the model is recovered exactly (to rounding) where its contour
+        rows determine it.
+        """
+        idx = np.array(self.contour.indices)
+        n = self.n_points
+        points = np.asarray(points, dtype=np.float64)
+        if len(idx) == n:  # a contour spec names each point once: a permutation
+            out = np.empty((n, 2))
+            out[idx] = points
+            return out
+        mean = self.mean_shape
+        rows = np.concatenate([idx, idx + n])
+        Phi = self.shape_modes[rows]  # (2c, ks): the contour's rows, [x..; y..]
+        ks, c2 = Phi.shape[1], len(rows)
+        lim = 3 * np.sqrt(self.shape_variances)
+        # points = M (mean + Phi b) + t, M = [[a, -e], [e, a]], is bilinear in (a, e) and b. With
+        # u = a b and v = e b it is linear: points = a m + e J m + t + Phi u + J Phi v (J turns
+        # by 90 degrees), solved by least squares with a tiny ridge term on u and v; then
+        # b = (a u + e v) / (a^2 + e^2). Exact for a shape of the model whose contour rows
+        # determine it; two pose/shape alternations then settle the rest.
+        m = sh.to_vector(mean[idx])
+        half = c2 // 2
+
+        def turn(v):  # J on stacked [x..; y..] vectors: (x, y) -> (-y, x)
+            return np.concatenate([-v[half:], v[:half]], axis=0)
+
+        ones_x = np.concatenate([np.ones(half), np.zeros(half)])
+        A = np.column_stack([m, turn(m), ones_x, 1 - ones_x, Phi, turn(Phi)])
+        y = sh.to_vector(points)
+        reg = np.zeros(A.shape[1])
+        reg[4:] = 1e-8 * np.trace(Phi.T @ Phi) / max(ks, 1)
+        sol = np.linalg.solve(A.T @ A + np.diag(reg), A.T @ y)
+        a, e = sol[0], sol[1]
+        d = a * a + e * e
+        b = (a * sol[4:4 + ks] + e * sol[4 + ks:]) / d if d > 1e-24 else np.zeros(ks)
+        b = np.clip(b, -lim, lim)
+        G = Phi.T @ Phi + reg[4] * np.eye(ks)
+        for _ in range(2):
+            p = sh.fit_pose(sh.to_points(sh.to_vector(mean) + self.shape_modes @ b)[idx], points)
+            ref = sh.apply_pose(sh.invert_pose(p), points)
+            b = np.clip(np.linalg.solve(G, Phi.T @ (sh.to_vector(ref) - m)), -lim, lim)
+        full = sh.to_points(sh.to_vector(mean) + self.shape_modes @ b)
+        return sh.apply_pose(sh.fit_pose(full[idx], points), full)
 
     def appearance_from(self, b_s: np.ndarray, texture: np.ndarray | None) -> np.ndarray:
         """Combined parameters ``c (k,)`` from shape parameters and a raw sampled texture ``(m,)``.

@@ -10,7 +10,6 @@ the file is ever executed.
 from __future__ import annotations
 
 import json
-import os
 import zipfile
 from pathlib import Path
 
@@ -19,7 +18,7 @@ import numpy as np
 from .errors import ModelFormatError
 from .mesh import TextureTable
 from .model import AppearanceModel, ContourSpec
-from .output import check_writable, temporary_path
+from .output import atomic_output, check_writable
 
 FORMAT_VERSION = 1
 
@@ -33,7 +32,7 @@ def save_model(model: AppearanceModel, path, force: bool = True) -> None:
     from . import __version__
 
     p = check_writable(path, force=force)
-    t = model.table
+    t = model.texture_table
     header = {
         "format_version": FORMAT_VERSION,
         "package": "aamtrack",
@@ -55,14 +54,8 @@ def save_model(model: AppearanceModel, path, force: bool = True) -> None:
         combined_modes=model.combined_modes, combined_variances=model.combined_variances,
         update_pose=model.update_pose, update_appearance=model.update_appearance,
     )
-    tmp = temporary_path(p.with_suffix(".npz"))
-    try:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, header=np.array(json.dumps(header)), **arrays)
-        os.replace(tmp, p)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_output(p, force=force) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, header=np.array(json.dumps(header)), **arrays)
 
 
 def load_model(path) -> AppearanceModel:
@@ -147,7 +140,7 @@ def load_model(path) -> AppearanceModel:
         )
         return AppearanceModel(
             mean_shape=ms.astype(np.float64), shape_modes=arr["shape_modes"].astype(np.float64),
-            shape_variances=arr["shape_variances"].astype(np.float64), table=table,
+            shape_variances=arr["shape_variances"].astype(np.float64), texture_table=table,
             mean_texture=arr["mean_texture"].astype(np.float64), texture_modes=arr["texture_modes"].astype(np.float64),
             texture_variances=arr["texture_variances"].astype(np.float64), shape_weight=float(header["shape_weight"]),
             combined_modes=arr["combined_modes"].astype(np.float64), combined_variances=arr["combined_variances"].astype(np.float64),

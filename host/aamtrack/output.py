@@ -1,12 +1,24 @@
-"""Writing outputs safely: to a temporary file beside the target, renamed only when complete."""
+"""Writing outputs safely: to a temporary file beside the target, renamed only when complete.
+
+Every output (track CSV, model, overlay video, picture, landmark file) goes through
+:class:`AtomicFile`: a temporary file in the target's folder, created with the permissions any
+new file gets (``0666`` less the umask, as ``open`` gives), renamed onto the target when
+complete and removed when not. A full disk is an :class:`~aamtrack.errors.OutputError` that
+names the file being written.
+"""
 
 from __future__ import annotations
 
+import errno
 import os
-import tempfile
+import secrets
+from contextlib import contextmanager
 from pathlib import Path
 
-from .errors import InputError
+from .errors import InputError, OutputError
+
+#: errno values that mean the disk (or the user's quota) is full
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
 
 
 def check_writable(path, force: bool = True) -> Path:
@@ -22,25 +34,70 @@ def check_writable(path, force: bool = True) -> Path:
     return p
 
 
-def temporary_path(path) -> Path:
-    """A fresh temporary path in the same folder as ``path`` with the same suffix."""
-    p = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=f".part{p.suffix}", dir=p.parent if str(p.parent) else ".")
-    os.close(fd)
-    return Path(tmp)
-
-
-def atomic_write_text(path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and a rename."""
-    p = check_writable(path)
-    tmp = temporary_path(p)
+@contextmanager
+def reporting_disk_full(path):
+    """Turn an ``OSError`` that says the disk is full into an :class:`OutputError` naming ``path``."""
     try:
-        with open(tmp, "w", newline="\n") as fh:
-            fh.write(text)
-        os.replace(tmp, p)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
+        yield
+    except OSError as e:
+        if e.errno in DISK_FULL and not isinstance(e, OutputError):
+            raise OutputError(f"{path}: the disk is full ({os.strerror(e.errno)}) while writing it; nothing was "
+                              "written there, free some space and run again") from None
         raise
+
+
+class AtomicFile:
+    """A temporary file beside ``path`` that becomes ``path`` on :meth:`commit`.
+
+    ``tmp`` is its path (``.<stem>.<random>.part<suffix>``, so that tools that go by the
+    suffix, like OpenCV's writers, still see it); it exists, empty, from the start.
+    :meth:`discard` removes it, :meth:`keep_as` renames it elsewhere.
+    """
+
+    def __init__(self, path, force: bool = True):
+        self.path = check_writable(path, force=force)
+        folder = self.path.parent if str(self.path.parent) else Path(".")
+        with reporting_disk_full(self.path):
+            while True:
+                tmp = folder / f".{self.path.stem}.{secrets.token_hex(4)}.part{self.path.suffix}"
+                try:
+                    # 0o666 less the umask, like any file a program creates
+                    os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+                    break
+                except FileExistsError:
+                    continue
+        self.tmp = tmp
+
+    def commit(self) -> Path:
+        os.replace(self.tmp, self.path)
+        return self.path
+
+    def keep_as(self, target) -> Path:
+        os.replace(self.tmp, target)
+        return Path(target)
+
+    def discard(self) -> None:
+        self.tmp.unlink(missing_ok=True)
+
+
+@contextmanager
+def atomic_output(path, force: bool = True):
+    """``with atomic_output(path) as tmp:`` write ``tmp``; on success it replaces ``path``,
+    on any failure it is removed (a full disk is reported as :class:`OutputError`)."""
+    f = AtomicFile(path, force=force)
+    try:
+        with reporting_disk_full(f.path):
+            yield f.tmp
+        f.commit()
+    except BaseException:
+        f.discard()
+        raise
+
+
+def atomic_write_text(path, text: str, force: bool = True) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename."""
+    with atomic_output(path, force=force) as tmp, open(tmp, "w", newline="\n") as fh:
+        fh.write(text)
 
 
 class TrackWriter:
@@ -52,13 +109,17 @@ class TrackWriter:
     """
 
     def __init__(self, path, n_points: int, force: bool = True):
-        self.path = check_writable(path, force=force)
+        self.file = AtomicFile(path, force=force)
+        self.path = self.file.path
         self.n_points = int(n_points)
-        self.tmp = temporary_path(self.path)
-        self.fh = open(self.tmp, "w", newline="\n")
+        self.fh = open(self.file.tmp, "w", newline="\n")
         cols = ",".join(f"x{i},y{i}" for i in range(self.n_points))
-        self.fh.write(f"frame,occluded,{cols}\n")
         self.rows = 0
+        self._write(f"frame,occluded,{cols}\n")
+
+    def _write(self, text: str) -> None:
+        with reporting_disk_full(self.path):
+            self.fh.write(text)
 
     def write(self, index: int, occluded: bool, shape) -> None:
         import numpy as np
@@ -71,19 +132,25 @@ class TrackWriter:
                 coords = "," * (2 * self.n_points - 1)
             else:
                 coords = ",".join(f"{v:.3f}" for v in s.ravel())
-        self.fh.write(f"{index},{int(bool(occluded))},{coords}\n")
+        self._write(f"{index},{int(bool(occluded))},{coords}\n")
         self.rows += 1
 
     def commit(self) -> Path:
-        self.fh.close()
-        os.replace(self.tmp, self.path)
-        return self.path
+        with reporting_disk_full(self.path):
+            self.fh.close()
+        return self.file.commit()
 
-    def abandon(self) -> Path:
-        self.fh.close()
-        target = self.path.with_name(self.path.stem + ".incomplete" + self.path.suffix)
-        os.replace(self.tmp, target)
-        return target
+    def abandon(self) -> Path | None:
+        """Keep the rows so far in ``<stem>.incomplete.csv``; returns its path, or ``None``
+        where they cannot be kept (the disk is full: then nothing is left behind)."""
+        try:
+            self.fh.close()
+        except OSError as e:
+            if e.errno not in DISK_FULL:
+                raise
+            self.file.discard()
+            return None
+        return self.file.keep_as(self.path.with_name(self.path.stem + ".incomplete" + self.path.suffix))
 
 
 def read_track(path):

@@ -11,7 +11,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .output import check_writable, temporary_path
+from .errors import InputError, OutputError
+from .output import AtomicFile, atomic_output, check_writable
 
 GREEN = (60, 200, 60)
 WHITE = (255, 255, 255)
@@ -66,13 +67,13 @@ def annotate(frame, index: int, shape, occluded: bool, colour=GREEN, closed=True
 
 
 class OverlayWriter:
-    """Writes an overlay video (``.mp4``, ``.avi``) or, for ``.png``/``.jpg``, a single picture;
-    through a temporary file renamed when complete."""
+    """Writes an overlay video (``.mp4``, ``.avi``) through a temporary file renamed when
+    complete (:class:`~aamtrack.output.AtomicFile`)."""
 
     def __init__(self, path, fps: float = 25.0, force: bool = True):
-        self.path = check_writable(path, force=force)
+        self.file = AtomicFile(path, force=force)
+        self.path = self.file.path
         self.fps = fps
-        self.tmp = temporary_path(self.path)
         self.writer = None
         self.frames = 0
 
@@ -80,10 +81,8 @@ class OverlayWriter:
         if self.writer is None:
             h, w = img.shape[:2]
             fourcc = "mp4v" if self.path.suffix.lower() == ".mp4" else "MJPG"
-            self.writer = cv2.VideoWriter(str(self.tmp), cv2.VideoWriter_fourcc(*fourcc), self.fps, (w, h), True)
+            self.writer = cv2.VideoWriter(str(self.file.tmp), cv2.VideoWriter_fourcc(*fourcc), self.fps, (w, h), True)
             if not self.writer.isOpened():
-                from .errors import InputError
-
                 raise InputError(f"{self.path}: OpenCV cannot write this video format (use .mp4 or .avi)")
         self.writer.write(img)
         self.frames += 1
@@ -91,27 +90,25 @@ class OverlayWriter:
     def commit(self) -> Path:
         if self.writer is not None:
             self.writer.release()
-        os.replace(self.tmp, self.path)
-        return self.path
+        if self.frames and os.path.getsize(self.file.tmp) == 0:  # OpenCV's writer fails silently
+            self.file.discard()
+            raise OutputError(f"{self.path}: the video could not be written (is the disk full?); nothing was written there")
+        return self.file.commit()
 
     def abandon(self) -> None:
         if self.writer is not None:
             self.writer.release()
-        self.tmp.unlink(missing_ok=True)
+        self.file.discard()
 
 
 def write_image(path, img: np.ndarray, force: bool = True) -> Path:
     """Write a picture through a temporary file and a rename."""
     p = check_writable(path, force=force)
-    tmp = temporary_path(p)
-    try:
+    if not cv2.haveImageWriter(str(p)):
+        raise InputError(f"{p}: OpenCV cannot write this image format (use .png or .jpg)")
+    with atomic_output(p, force=force) as tmp:
         if not cv2.imwrite(str(tmp), img):
-            from .errors import InputError
-
-            raise InputError(f"{p}: OpenCV cannot write this image format")
-        os.replace(tmp, p)
-    finally:
-        tmp.unlink(missing_ok=True)
+            raise OutputError(f"{p}: the picture could not be written (is the disk full?); nothing was written there")
     return p
 
 

@@ -1,7 +1,7 @@
 """Point sets, similarity poses and generalised Procrustes analysis.
 
 Points are ``(n, 2)`` arrays of (x, y) pixel coordinates. A shape *vector* stacks them as
-``[x1..xn, y1..yn]`` (DESIGN 1.1). A pose ``p = (a, b, tx, ty)`` (Cootes' similarity parameters,
+``[x1..xn, y1..yn]`` (Cootes et al. 1998). A pose ``p = (a, b, tx, ty)`` (Cootes' similarity parameters,
 ``a = s cos(theta) - 1``, ``b = s sin(theta)``) maps the model's reference frame to the image::
 
     x' = (1 + a) x - b y + tx
@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+
 def to_vector(points: np.ndarray) -> np.ndarray:
     """``(..., n, 2)`` points -> ``(..., 2n)`` vectors ``[x1..xn, y1..yn]``."""
     points = np.asarray(points)
@@ -28,20 +29,6 @@ def to_points(vector: np.ndarray) -> np.ndarray:
     vector = np.asarray(vector)
     n = vector.shape[-1] // 2
     return np.stack([vector[..., :n], vector[..., n:]], axis=-1)
-
-
-def pose_matrix(pose: np.ndarray) -> np.ndarray:
-    """``(..., 4)`` poses -> ``(..., 2, 3)`` affine matrices ``[[1+a, -b, tx], [b, 1+a, ty]]``."""
-    pose = np.asarray(pose, dtype=np.float64)
-    a, b, tx, ty = np.moveaxis(pose, -1, 0)
-    m = np.empty(pose.shape[:-1] + (2, 3))
-    m[..., 0, 0] = 1 + a
-    m[..., 0, 1] = -b
-    m[..., 0, 2] = tx
-    m[..., 1, 0] = b
-    m[..., 1, 1] = 1 + a
-    m[..., 1, 2] = ty
-    return m
 
 
 def apply_pose(pose: np.ndarray, points: np.ndarray) -> np.ndarray:

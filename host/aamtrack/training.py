@@ -1,6 +1,6 @@
 """Building an appearance model and its update matrices from images and landmarks.
 
-Steps (DESIGN 1.1): generalised Procrustes alignment with each image's pose; shape PCA; the
+Steps (Cootes, Edwards, Taylor 1998; Hoffmann et al. 2007, section 2): generalised Procrustes alignment with each image's pose; shape PCA; the
 reference frame (the mean shape at the texture scale, Delaunay-triangulated, triangles outside a
 closed outline dropped) and its texture-pixel table; sampling and photometric normalisation of
 every training texture; texture PCA; the combined PCA with shape weight ``r``; and the linear
@@ -23,12 +23,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import shapes as sh
-from .backends.base import standardise
-from .backends.numpy_backend import NumpyBackend
-from .checks import as_frame, as_points
+from .backends import Backend, NumpyBackend, WarpTables
+from .checks import as_frame, as_points, check_memory
 from .errors import InputError
-from .mesh import build_texture_table, delaunay, drop_outside, triangle_areas
+from .mesh import build_texture_table, delaunay, drop_outside
 from .model import AppearanceModel, ContourSpec
+from .options import COUNT, FRACTION, NON_NEGATIVE, POSITIVE, SEED, check_fields, option
+from .texture import standardise
 
 log = logging.getLogger(__name__)
 
@@ -37,30 +38,36 @@ MIN_TRAINING_IMAGES = 3
 
 @dataclass(frozen=True)
 class TrainingOptions:
-    """Training options.
+    """Training options; each field's help says what it is, values are checked when made.
 
-    variance : fraction of variance kept by each PCA (shape, texture, combined), in (0, 1].
-    n_shape_modes, n_texture_modes, n_modes : fixed mode counts instead (``None``: by variance).
-    texture_scale : reference-frame scale relative to the mean object size in the training
-        images (1.0 = the same pixel density); ``None`` picks 1.0 capped to ``max_texture_pixels``.
-    max_texture_pixels : cap of the automatic texture scale.
-    n_perturbations : regression samples in all (split over the images).
-    translation_range, scale_range, rotation_range_deg, appearance_range_sd : perturbation ranges.
-    seed : seed of the perturbation draws.
+    ``texture_scale``: the reference frame's scale relative to the mean object size in the
+    training images (1.0 = the same pixel density); ``None`` picks 1.0, capped so that the
+    texture has at most ``max_texture_pixels``. The perturbation ranges are relative to the
+    object's size (see the module docstring).
     """
 
-    variance: float = 0.98
-    n_shape_modes: int | None = None
-    n_texture_modes: int | None = None
-    n_modes: int | None = None
-    texture_scale: float | None = None
-    max_texture_pixels: int = 5000
-    n_perturbations: int = 1500
-    translation_range: float = 0.15
-    scale_range: float = 0.15
-    rotation_range_deg: float = 15.0
-    appearance_range_sd: float = 1.0
-    seed: int = 0
+    variance: float = option(0.98, "fraction of variance kept by each PCA (shape, texture, combined)", FRACTION)
+    n_shape_modes: int | None = option(None, "shape modes (instead of choosing them by variance)", COUNT, flag="--shape-modes",
+                                       default_text="by variance")
+    n_texture_modes: int | None = option(None, "texture modes (instead of choosing them by variance)", COUNT, flag="--texture-modes",
+                                         default_text="by variance")
+    n_modes: int | None = option(None, "combined modes (instead of choosing them by variance)", COUNT, flag="--modes",
+                                 default_text="by variance")
+    texture_scale: float | None = option(None, "texture resolution relative to the training images", POSITIVE,
+                                         default_text="1, capped at max_texture_pixels")
+    max_texture_pixels: int = option(5000, "cap of the default texture scale, pixels", COUNT)
+    n_perturbations: int = option(1500, "regression samples for the update matrices", COUNT, flag="--perturbations")
+    translation_range: float = option(0.15, "perturbation range of the translation, fraction of the object size",
+                                      NON_NEGATIVE)
+    scale_range: float = option(0.15, "perturbation range of the scale, relative", NON_NEGATIVE)
+    rotation_range_deg: float = option(15.0, "perturbation range of the rotation, degrees", NON_NEGATIVE,
+                                       flag="--rotation-range")
+    appearance_range_sd: float = option(1.0, "perturbation range of each appearance parameter, training stds",
+                                        NON_NEGATIVE, flag="--appearance-range")
+    seed: int = option(0, "seed of the perturbation draws", SEED)
+
+    def __post_init__(self):
+        check_fields(self)
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -147,7 +154,7 @@ def _ridge_dual_cv(A: np.ndarray, X: np.ndarray, groups: np.ndarray, grid=(1e-4,
 
 
 def train(images, landmarks, options: TrainingOptions | None = None, contour: str | ContourSpec | None = None,
-          names: list[str] | None = None, progress=None) -> AppearanceModel:
+          names: list[str] | None = None, progress=None, backend: Backend | None = None) -> AppearanceModel:
     """Train an appearance model.
 
     Parameters
@@ -158,10 +165,10 @@ def train(images, landmarks, options: TrainingOptions | None = None, contour: st
     contour : outline spec (``"0-13:closed"``) or :class:`ContourSpec`; default all points, closed.
     names : names of the images for error messages.
     progress : optional callable ``progress(done, total)`` for the perturbation stage.
+    backend : the backend that samples the training textures (default: the NumPy reference,
+        so that a model does not depend on the device it was trained on).
     """
     opt = options or TrainingOptions()
-    if not 0 < opt.variance <= 1:
-        raise InputError(f"variance must lie in (0, 1], got {opt.variance}")
     names = names or [f"image {i}" for i in range(len(images))]
     frames, pts = _check_training_set(images, landmarks, names)
     n = pts.shape[1]
@@ -183,8 +190,6 @@ def train(images, landmarks, options: TrainingOptions | None = None, contour: st
         return mean_shape, tris, build_texture_table(mean_shape, tris)
 
     if opt.texture_scale is not None:
-        if not opt.texture_scale > 0:
-            raise InputError(f"texture_scale must be positive, got {opt.texture_scale}")
         scale = opt.texture_scale * mean_size / unit_size
         mean_shape, tris, table = reference(scale)
     else:
@@ -193,10 +198,6 @@ def train(images, landmarks, options: TrainingOptions | None = None, contour: st
         if table.n_pixels > opt.max_texture_pixels:
             scale *= np.sqrt(opt.max_texture_pixels / table.n_pixels)
             mean_shape, tris, table = reference(scale)
-    areas = triangle_areas(mean_shape, tris)
-    if np.any(areas < 1e-3 * np.abs(areas).max()):
-        bad = np.flatnonzero(areas < 1e-3 * np.abs(areas).max()).tolist()
-        raise InputError(f"the mean shape has degenerate triangle(s) {bad}: check for collinear landmarks")
 
     ref_shapes = aligned * scale  # (l, n, 2) reference frame
     to_unit = np.array([1.0 / scale - 1.0, 0.0, 0.0, 0.0])
@@ -207,11 +208,9 @@ def train(images, landmarks, options: TrainingOptions | None = None, contour: st
     # Keep the mean of the aligned shapes as the model's mean shape (it is the triangulated one).
     mean_shape = sh.to_points(s_mean)
 
-    backend = NumpyBackend()
-    from .backends.base import ModelTables
-
-    backend.prepare(ModelTables(table.pixel_vertices, table.pixel_weights, np.zeros(table.n_pixels), np.zeros((table.n_pixels, 1)), n))
-    textures = np.stack([backend.sample(backend.upload(f), p[None]).textures[0] for f, p in zip(frames, pts)])
+    backend = backend or NumpyBackend()
+    warp = backend.prepare_warp(WarpTables(table.pixel_vertices, table.pixel_weights, n))
+    textures = np.stack([backend.sample(warp, f, p[None]).textures[0] for f, p in zip(frames, pts)])
     g_std = standardise(textures)
     g_mean, g_modes, g_var = pca(g_std, opt.variance, opt.n_texture_modes)
 
@@ -223,23 +222,25 @@ def train(images, landmarks, options: TrainingOptions | None = None, contour: st
     c_true = b @ c_modes
 
     model = AppearanceModel(
-        mean_shape=mean_shape, shape_modes=s_modes, shape_variances=s_var, table=table,
+        mean_shape=mean_shape, shape_modes=s_modes, shape_variances=s_var, texture_table=table,
         mean_texture=g_mean, texture_modes=g_modes, texture_variances=g_var, shape_weight=r,
         combined_modes=c_modes, combined_variances=c_var,
         update_pose=np.zeros((4, table.n_pixels)), update_appearance=np.zeros((c_modes.shape[1], table.n_pixels)),
         contour=spec, options=opt.to_dict(),
     )
-    backend.prepare(model.tables())
 
     # -- regression of the updates on known perturbations -----------------------------------------
     rng = np.random.default_rng(opt.seed)
     k = model.n_modes
     per_image = max(20, opt.n_perturbations // len(frames))
+    n_rows = per_image * len(frames)
+    # the residuals (rows x m) twice over, and the dual ridge's rows x rows Gram matrix twice
+    check_memory(8.0 * (2 * n_rows * model.n_pixels + 2 * n_rows * n_rows), f"training with {opt.n_perturbations} perturbations")
     ref_size = model.reference_size
     rows_A, rows_X, groups, E_pert, mag = [], [], [], [], []
     E_truth = []
     for i, f in enumerate(frames):
-        fh = backend.upload(f)
+        fh = backend.upload(f)  # once per image: every sample below reads it
         u = rng.uniform(0.1, 1.0, size=(per_image, 1))
         z = rng.uniform(-1, 1, size=(per_image, 4 + k)) * u
         dscale = 1 + z[:, 0] * opt.scale_range
@@ -249,7 +250,7 @@ def train(images, landmarks, options: TrainingOptions | None = None, contour: st
         dc = z[:, 4:] * opt.appearance_range_sd * model.appearance_sd
         p_pert = sh.compose_poses(poses[i], dp)
         c_pert = c_true[i] + dc
-        tex = backend.sample(fh, model.image_shape(p_pert, c_pert)).textures
+        tex = backend.sample(warp, fh, model.image_shape(p_pert, c_pert)).textures
         resid = standardise(tex) - model.model_texture(c_pert)
         target = np.hstack([sh.invert_pose(dp), -dc])
         rows_A.append(resid)
@@ -257,7 +258,7 @@ def train(images, landmarks, options: TrainingOptions | None = None, contour: st
         groups.append(np.full(per_image, i))
         E_pert.append(np.sum(resid**2, axis=1))
         mag.append(u[:, 0])
-        t0 = backend.sample(fh, model.image_shape(poses[i], c_true[i])[None]).textures
+        t0 = backend.sample(warp, fh, model.image_shape(poses[i], c_true[i])[None]).textures
         E_truth.append(float(np.sum((standardise(t0) - model.model_texture(c_true[i])) ** 2)))
         if progress:
             progress(i + 1, len(frames))

@@ -1,15 +1,23 @@
-"""Compute backends: ``numpy`` (the float64 reference) and ``opencl`` (the kernels)."""
+"""Compute backends: ``numpy`` (the float64 reference) and ``opencl`` (the kernels).
+
+See :mod:`aamtrack.backends.base` for the contract: prepared tables and uploaded frames are
+handles that the caller keeps and passes back.
+"""
 
 from __future__ import annotations
 
-from .base import Backend, ModelTables, SampleResult, ScoreResult, lorentzian, standardise
+from .base import (Backend, EdgeResult, ModelTables, PreparedModel, PreparedWarp, SampleResult, ScoreResult,
+                   UploadedImage, WarpTables)
 from .numpy_backend import NumpyBackend
 
 BACKENDS = ("auto", "opencl", "numpy")
 
 
-def get_backend(name: str = "opencl", device: str | None = None, profile: bool = False) -> Backend:
-    """Make a backend by name: ``"numpy"`` or ``"opencl"`` (``device`` in ``PYOPENCL_CTX`` syntax)."""
+def get_backend(name: str = "opencl", device: str | None = None, profile: bool = False,
+                variant: str | None = None) -> Backend:
+    """Make a backend by name: ``"numpy"``, ``"opencl"`` (``device`` in ``PYOPENCL_CTX`` syntax,
+    ``variant`` as :func:`aamtrack.backends.opencl.choose_variant`) or ``"auto"`` (OpenCL where
+    a device is found, else NumPy with a warning)."""
     from ..errors import InputError
 
     if name == "numpy":
@@ -17,18 +25,21 @@ def get_backend(name: str = "opencl", device: str | None = None, profile: bool =
     if name == "auto":
         import logging
 
+        from ..errors import BackendUnavailable
+
         try:
             from .opencl import OpenCLBackend
 
-            return OpenCLBackend(device=device, profile=profile)
-        except Exception as e:  # no OpenCL platform or device: the reference runs instead
+            return OpenCLBackend(device=device, profile=profile, variant=variant)
+        except BackendUnavailable as e:  # no OpenCL platform or device: the reference runs instead
             logging.getLogger(__name__).warning("OpenCL unavailable (%s); using the NumPy backend", e)
             return NumpyBackend()
     if name == "opencl":
         from .opencl import OpenCLBackend
 
-        return OpenCLBackend(device=device, profile=profile)
+        return OpenCLBackend(device=device, profile=profile, variant=variant)
     raise InputError(f"unknown backend {name!r}; choose one of {', '.join(BACKENDS)}")
 
 
-__all__ = ["Backend", "ModelTables", "SampleResult", "ScoreResult", "NumpyBackend", "get_backend", "lorentzian", "standardise", "BACKENDS"]
+__all__ = ["Backend", "EdgeResult", "ModelTables", "PreparedModel", "PreparedWarp", "SampleResult", "ScoreResult",
+           "UploadedImage", "WarpTables", "NumpyBackend", "get_backend", "BACKENDS"]

@@ -1,14 +1,24 @@
-"""The backend contract (DESIGN 2.1): the per-shape work of a whole frame at once.
+"""The backend contract: the per-shape work of a whole frame at once, with no hidden state.
 
-A backend samples textures of many shapes (``sample``) and scores many particles in one fused
-pass (``score``: sample, normalise, synthesise the model texture, error ``E`` of eq. 4 and the
-Lorentzian ``rho`` of eq. 16 of Hoffmann et al. 2007). The trackers never loop over particles.
+A backend samples the textures of many shapes (``sample``) and scores many particles in one fused
+pass (``score``: sample, normalise, synthesise the model texture, the error ``E`` of eq. 4 and
+the Lorentzian ``rho`` of eq. 16 of Hoffmann et al. 2007). The trackers never loop over
+particles. Everything a backend holds for the caller is a *handle* that the caller keeps and
+passes back, as pyopencl's programs and buffers are:
+
+- ``prepare_warp(WarpTables) -> PreparedWarp``: what ``sample`` needs (the warp tables);
+- ``prepare(ModelTables) -> PreparedModel``: what ``score`` needs (and ``sample``: it carries
+  its warp); two models prepared on one backend never disturb each other;
+- ``upload(frame) -> UploadedImage``: a frame, once per frame. Every operation also takes a
+  plain ``(rows, cols)`` array (grey, or BGR colour as OpenCV reads it) and uploads it itself.
 
 The one out-of-image rule, shared by every backend: a sample position (x, y) is clamped to
 ``[0, W-1] x [0, H-1]`` (replicate border) and sampled bilinearly there; a position outside that
 box, or not a number, is counted as *outside* (a NaN coordinate is sampled at 0). Photometric
-normalisation standardises a texture over its ``m`` pixels; a texture whose standard deviation
-is at most :data:`FLAT_TEXTURE_STD` (grey levels) normalises to all zeros.
+normalisation is :func:`aamtrack.texture.standardise`.
+
+Result dtypes: the OpenCL backend returns float32 textures, ``E`` and ``rho`` (the kernels are
+float32); the NumPy reference returns float64. Counts are int32, ``found`` is bool, everywhere.
 """
 
 from __future__ import annotations
@@ -18,13 +28,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: A texture whose standard deviation (grey levels, 0..255 scale) is at most this is flat.
-FLAT_TEXTURE_STD = 1e-3
+from ..checks import as_frame
 
 
 @dataclass(frozen=True)
 class SampleResult:
-    """Textures of ``N`` shapes: ``textures (N, m)`` raw grey levels, ``n_outside (N,) int32``."""
+    """Textures of ``N`` shapes: ``textures (N, m)`` raw grey levels (float32 from OpenCL,
+    float64 from NumPy), ``n_outside (N,) int32`` samples off the image."""
 
     textures: np.ndarray
     n_outside: np.ndarray
@@ -32,7 +42,8 @@ class SampleResult:
 
 @dataclass(frozen=True)
 class ScoreResult:
-    """Per particle: ``E (N,)`` (eq. 4), ``rho (N,)`` (eq. 16), ``n_outside (N,) int32``."""
+    """Per particle: ``E (N,)`` (eq. 4), ``rho (N,)`` (eq. 16), both float32 from OpenCL and
+    float64 from NumPy, and ``n_outside (N,) int32`` samples off the image."""
 
     E: np.ndarray
     rho: np.ndarray
@@ -49,23 +60,43 @@ class EdgeResult:
 
 
 @dataclass(frozen=True)
-class ModelTables:
-    """What a backend needs of a model, in the layouts the kernels read.
+class WarpTables:
+    """The piecewise-affine warp of a model's texture pixels, in the layout the kernels read.
 
     Attributes
     ----------
     pixel_vertices : ``(m, 3) int32``  vertex indices of each texture pixel's triangle.
-    pixel_weights : ``(m, 3) float64``  its barycentric coordinates.
-    mean_texture : ``(m,) float64``  ``g_bar`` in the standardised texture space.
-    texture_basis : ``(m, k) float64``  ``Phi_g Phi_c,g`` (eq. 3), so ``g_model = g_bar + basis @ c``.
+    pixel_weights : ``(m, 3) float64``  its barycentric coordinates (they sum to 1).
     n_points : int  landmarks per shape.
     """
 
     pixel_vertices: np.ndarray
     pixel_weights: np.ndarray
+    n_points: int
+
+    @property
+    def n_pixels(self) -> int:
+        return int(self.pixel_vertices.shape[0])
+
+
+@dataclass(frozen=True)
+class ModelTables:
+    """What ``score`` needs of a model: its warp and its texture model.
+
+    Attributes
+    ----------
+    warp : :class:`WarpTables`.
+    mean_texture : ``(m,) float64``  ``g_bar`` in the standardised texture space.
+    texture_basis : ``(m, k) float64``  ``Phi_g Phi_c,g`` (eq. 3), so ``g_model = g_bar + basis @ c``.
+    """
+
+    warp: WarpTables
     mean_texture: np.ndarray
     texture_basis: np.ndarray
-    n_points: int
+
+    @property
+    def n_points(self) -> int:
+        return self.warp.n_points
 
     @property
     def n_pixels(self) -> int:
@@ -75,48 +106,175 @@ class ModelTables:
     def n_modes(self) -> int:
         return int(self.texture_basis.shape[1])
 
+    @property
+    def pixel_vertices(self) -> np.ndarray:
+        return self.warp.pixel_vertices
+
+    @property
+    def pixel_weights(self) -> np.ndarray:
+        return self.warp.pixel_weights
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedWarp:
+    """A backend's handle of :class:`WarpTables` (from :meth:`Backend.prepare_warp`)."""
+
+    owner: "Backend"
+    tables: WarpTables
+    data: object
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedModel:
+    """A backend's handle of :class:`ModelTables` (from :meth:`Backend.prepare`); its ``warp``
+    serves ``sample``."""
+
+    owner: "Backend"
+    tables: ModelTables
+    warp: PreparedWarp
+    data: object
+
+
+@dataclass(frozen=True, eq=False)
+class UploadedImage:
+    """A frame (``kind == "frame"``) or a binary edge map (``"edges"``) on a backend;
+    ``width`` and ``height`` in pixels."""
+
+    owner: "Backend"
+    kind: str
+    width: int
+    height: int
+    data: object
+
 
 class Backend(ABC):
-    """Compute backend: ``prepare`` once per model, ``upload`` once per frame."""
+    """A compute backend (see the module docstring). Subclasses implement the ``_``-methods;
+    the public ones check their arguments once, here."""
 
     name = "abstract"
 
-    @abstractmethod
-    def prepare(self, tables: ModelTables) -> None:
-        """Take a model's constant tables (upload them once)."""
+    # -- handles -------------------------------------------------------------------------------
+    def prepare_warp(self, warp: WarpTables) -> PreparedWarp:
+        """Take a model's warp tables (uploaded once); the handle serves :meth:`sample`."""
+        if not isinstance(warp, WarpTables):
+            raise TypeError(f"prepare_warp takes WarpTables, got {type(warp).__name__}")
+        return PreparedWarp(self, warp, self._prepare_warp(warp))
 
-    @abstractmethod
-    def upload(self, frame: np.ndarray):
-        """Take one grey ``(rows, cols) float32`` frame; returns a handle for ``sample``/``score``."""
+    def prepare(self, tables: ModelTables) -> PreparedModel:
+        """Take a model's constant tables (uploaded once); the handle serves :meth:`score` and
+        :meth:`sample`."""
+        if not isinstance(tables, ModelTables):
+            raise TypeError(f"prepare takes ModelTables, got {type(tables).__name__}")
+        warp = self.prepare_warp(tables.warp)
+        return PreparedModel(self, tables, warp, self._prepare_model(tables, warp))
 
-    @abstractmethod
-    def sample(self, frame, shapes: np.ndarray) -> SampleResult:
-        """Textures of ``(N, n, 2)`` shapes (x, y image pixels) on an uploaded frame."""
+    def upload(self, frame) -> UploadedImage:
+        """Take one frame: grey ``(rows, cols)`` or colour ``(rows, cols, 3)`` (BGR), any real
+        dtype (:func:`aamtrack.checks.as_frame`); returns its handle."""
+        f = as_frame(frame)
+        return UploadedImage(self, "frame", f.shape[1], f.shape[0], self._upload(f))
 
-    @abstractmethod
-    def score(self, frame, shapes: np.ndarray, c: np.ndarray, sigma_s: float) -> ScoreResult:
-        """Fused per-particle score of ``(N, n, 2)`` shapes with appearance ``c (N, k)``."""
+    def upload_edges(self, edges) -> UploadedImage:
+        """Take one binary edge map ``(rows, cols)`` (non-zero: edge); returns its handle."""
+        e = np.asarray(edges)
+        if e.ndim != 2:
+            raise ValueError(f"edges must be a (rows, cols) map, got shape {e.shape}")
+        e = np.ascontiguousarray(e != 0)
+        return UploadedImage(self, "edges", e.shape[1], e.shape[0], self._upload_edges(e))
 
-    @abstractmethod
-    def upload_edges(self, edges: np.ndarray):
-        """Take one binary edge map ``(rows, cols)`` (non-zero: edge); returns a handle."""
+    def as_frame(self, frame) -> UploadedImage:
+        """``frame`` itself if it is this backend's uploaded frame, else :meth:`upload` of it."""
+        return self._own(frame, "frame") if isinstance(frame, UploadedImage) else self.upload(frame)
 
-    @abstractmethod
-    def edge_search(self, edges, points: np.ndarray, normals: np.ndarray, length: int) -> "EdgeResult":
+    # -- operations ----------------------------------------------------------------------------
+    def sample(self, warp: PreparedWarp | PreparedModel, frame, shapes: np.ndarray) -> SampleResult:
+        """Textures of ``(N, n, 2)`` shapes (x, y image pixels) on a frame (a handle or an array)."""
+        if isinstance(warp, PreparedModel):
+            warp = self._own(warp, None).warp
+        warp = self._own(warp, None)
+        if not isinstance(warp, PreparedWarp):
+            raise TypeError(f"sample takes a PreparedWarp or PreparedModel, got {type(warp).__name__}")
+        f = self.as_frame(frame)
+        shapes = _check_shapes(shapes, warp.tables.n_points)
+        if len(shapes) == 0:
+            return SampleResult(np.zeros((0, warp.tables.n_pixels), self.result_dtype), np.zeros(0, np.int32))
+        return self._sample(warp, f, shapes)
+
+    def score(self, model: PreparedModel, frame, shapes: np.ndarray, c: np.ndarray, sigma_s: float) -> ScoreResult:
+        """Fused per-particle score of ``(N, n, 2)`` shapes (x, y image pixels) with appearance
+        ``c (N, k)`` on a frame (a handle or an array); ``sigma_s > 0`` is eq. 16's scale."""
+        model = self._own(model, None)
+        if not isinstance(model, PreparedModel):
+            raise TypeError(f"score takes a PreparedModel, got {type(model).__name__}")
+        f = self.as_frame(frame)
+        shapes = _check_shapes(shapes, model.tables.n_points)
+        n, k = len(shapes), model.tables.n_modes
+        c = np.asarray(c)
+        if c.size != n * k:
+            raise ValueError(f"c must have shape ({n}, {k}), got {c.shape}")
+        c = c.reshape(n, k)
+        sigma_s = float(sigma_s)
+        if not (np.isfinite(sigma_s) and sigma_s > 0):
+            raise ValueError(f"sigma_s must be a positive number, got {sigma_s}")
+        if n == 0:
+            z = np.zeros(0, self.result_dtype)
+            return ScoreResult(z, z, np.zeros(0, np.int32))
+        return self._score(model, f, shapes, c, sigma_s)
+
+    def edge_search(self, edges, points: np.ndarray, normals: np.ndarray, length: int) -> EdgeResult:
         """For ``(N, M, 2)`` points and unit normals (x, y), the nearest edge along each normal,
-        both ways, within ``length`` one-pixel steps."""
+        both ways, within ``length`` one-pixel steps; ``edges`` a handle or a binary map."""
+        e = self._own(edges, "edges") if isinstance(edges, UploadedImage) else self.upload_edges(edges)
+        p = np.asarray(points)
+        nrm = np.asarray(normals)
+        if p.shape != nrm.shape or p.ndim < 1 or p.shape[-1] != 2:
+            raise ValueError(f"points and normals must both be (..., 2), got {p.shape} and {nrm.shape}")
+        if int(length) != length or length < 0:
+            raise ValueError(f"length must be a non-negative whole number of steps, got {length}")
+        if p.size == 0:
+            return EdgeResult(np.zeros(p.shape[:-1], np.float32), np.zeros(p.shape[:-1], bool))
+        return self._edge_search(e, p, nrm, int(length))
+
+    # -- what a backend implements --------------------------------------------------------------
+    #: dtype of the floating-point results
+    result_dtype = np.float64
+
+    @abstractmethod
+    def _prepare_warp(self, warp: WarpTables) -> object: ...
+
+    @abstractmethod
+    def _prepare_model(self, tables: ModelTables, warp: PreparedWarp) -> object: ...
+
+    @abstractmethod
+    def _upload(self, frame: np.ndarray) -> object:
+        """``frame``: ``(rows, cols) float32``, C-contiguous, at least 2 x 2."""
+
+    @abstractmethod
+    def _upload_edges(self, edges: np.ndarray) -> object:
+        """``edges``: ``(rows, cols) bool``, C-contiguous."""
+
+    @abstractmethod
+    def _sample(self, warp: PreparedWarp, frame: UploadedImage, shapes: np.ndarray) -> SampleResult: ...
+
+    @abstractmethod
+    def _score(self, model: PreparedModel, frame: UploadedImage, shapes: np.ndarray, c: np.ndarray,
+               sigma_s: float) -> ScoreResult: ...
+
+    @abstractmethod
+    def _edge_search(self, edges: UploadedImage, points: np.ndarray, normals: np.ndarray, length: int) -> EdgeResult: ...
+
+    def _own(self, handle, kind):
+        """``handle`` if this backend made it (and, for images, it is of ``kind``)."""
+        owner = getattr(handle, "owner", None)
+        if owner is not None and owner is not self:
+            raise ValueError(f"this {type(handle).__name__} belongs to another backend ({owner!r}), not to {self!r}")
+        if kind is not None and handle.kind != kind:
+            raise ValueError(f"expected an uploaded {kind} map, got an uploaded {handle.kind}")
+        return handle
 
 
-def standardise(textures: np.ndarray) -> np.ndarray:
-    """Zero-mean, unit-variance textures over the last axis (population std); flat ones -> 0."""
-    t = np.asarray(textures, dtype=np.float64)
-    mu = t.mean(axis=-1, keepdims=True)
-    d = t - mu
-    sd = np.sqrt(np.mean(d * d, axis=-1, keepdims=True))
-    flat = sd <= FLAT_TEXTURE_STD
-    return np.where(flat, 0.0, d / np.where(flat, 1.0, sd))
-
-
-def lorentzian(E: np.ndarray, sigma_s: float) -> np.ndarray:
-    """Eq. 16: ``rho = log(1 + E / (2 sigma_s^2))``."""
-    return np.log1p(np.asarray(E, dtype=np.float64) / (2.0 * float(sigma_s) ** 2))
+def _check_shapes(shapes, n_points: int) -> np.ndarray:
+    s = np.asarray(shapes)
+    if s.ndim != 3 or s.shape[1:] != (n_points, 2):
+        raise ValueError(f"shapes must have shape (N, {n_points}, 2), got {s.shape}")
+    return s

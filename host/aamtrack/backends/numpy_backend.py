@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import Backend, EdgeResult, ModelTables, SampleResult, ScoreResult, lorentzian, standardise
+from ..mesh import warp_positions
+from ..texture import lorentzian, standardise
+from .base import (Backend, EdgeResult, ModelTables, PreparedModel, PreparedWarp, SampleResult, ScoreResult,
+                   UploadedImage, WarpTables)
 
 #: Particles per chunk: bounds the ``(chunk, m, 3, 2)`` float64 temporaries to ~100 MB at m = 20000.
 _CHUNK_ELEMENTS = 4_000_000
@@ -39,63 +42,64 @@ def bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray):
     return top * (1 - fy) + bot * fy, outside
 
 
+def _chunks(n: int, m: int):
+    step = max(1, _CHUNK_ELEMENTS // (6 * m))
+    for start in range(0, n, step):
+        yield slice(start, min(n, start + step))
+
+
 class NumpyBackend(Backend):
-    """Reference backend (float64 internally). See the module docstring."""
+    """Reference backend (float64 throughout; results are float64). It holds no state: a
+    prepared handle is the tables themselves, an uploaded frame is a float64 copy."""
 
     name = "numpy"
+    result_dtype = np.float64
 
-    def __init__(self):
-        self.tables: ModelTables | None = None
+    def __repr__(self):
+        return "NumpyBackend()"
 
-    def prepare(self, tables: ModelTables) -> None:
-        self.tables = tables
+    def _prepare_warp(self, warp: WarpTables):
+        return None
 
-    def upload(self, frame: np.ndarray):
+    def _prepare_model(self, tables: ModelTables, warp: PreparedWarp):
+        return None
+
+    def _upload(self, frame):
         return np.asarray(frame, dtype=np.float64)
 
-    def _chunks(self, n: int):
-        m = self.tables.n_pixels
-        step = max(1, _CHUNK_ELEMENTS // (6 * m))
-        for start in range(0, n, step):
-            yield slice(start, min(n, start + step))
+    def _upload_edges(self, edges):
+        return edges
 
-    def _sample_chunk(self, frame, shapes):
-        t = self.tables
-        v = shapes[:, t.pixel_vertices, :]  # (N, m, 3, 2)
-        pos = np.einsum("nmkd,mk->nmd", v, t.pixel_weights)
-        values, outside = bilinear(frame, pos[..., 0], pos[..., 1])
+    @staticmethod
+    def _sample_chunk(warp: WarpTables, image, shapes):
+        pos = warp_positions(shapes, warp.pixel_vertices, warp.pixel_weights)
+        values, outside = bilinear(image, pos[..., 0], pos[..., 1])
         return values, outside.sum(axis=1).astype(np.int32)
 
-    def sample(self, frame, shapes) -> SampleResult:
+    def _sample(self, warp: PreparedWarp, frame: UploadedImage, shapes) -> SampleResult:
         shapes = np.asarray(shapes, dtype=np.float64)
-        n = shapes.shape[0]
-        tex = np.empty((n, self.tables.n_pixels))
+        n, m = shapes.shape[0], warp.tables.n_pixels
+        tex = np.empty((n, m))
         nout = np.empty(n, dtype=np.int32)
-        for sl in self._chunks(n):
-            tex[sl], nout[sl] = self._sample_chunk(frame, shapes[sl])
+        for sl in _chunks(n, m):
+            tex[sl], nout[sl] = self._sample_chunk(warp.tables, frame.data, shapes[sl])
         return SampleResult(tex, nout)
 
-    def score(self, frame, shapes, c, sigma_s) -> ScoreResult:
-        t = self.tables
+    def _score(self, model: PreparedModel, frame: UploadedImage, shapes, c, sigma_s) -> ScoreResult:
+        t = model.tables
         shapes = np.asarray(shapes, dtype=np.float64)
-        c = np.asarray(c, dtype=np.float64).reshape(shapes.shape[0], t.n_modes)
+        c = np.asarray(c, dtype=np.float64)
         n = shapes.shape[0]
         E = np.empty(n)
         nout = np.empty(n, dtype=np.int32)
-        for sl in self._chunks(n):
-            values, nout[sl] = self._sample_chunk(frame, shapes[sl])
+        for sl in _chunks(n, t.n_pixels):
+            values, nout[sl] = self._sample_chunk(t.warp, frame.data, shapes[sl])
             g_model = t.mean_texture[None, :] + c[sl] @ t.texture_basis.T
             E[sl] = np.sum((g_model - standardise(values)) ** 2, axis=1)
         return ScoreResult(E, lorentzian(E, sigma_s), nout)
 
-    def upload_edges(self, edges: np.ndarray):
-        e = np.asarray(edges)
-        if e.ndim != 2:
-            raise ValueError(f"edges must be a (rows, cols) map, got shape {e.shape}")
-        return e != 0
-
-    def edge_search(self, edges, points, normals, length) -> EdgeResult:
-        return edge_search(edges, points, normals, length)
+    def _edge_search(self, edges: UploadedImage, points, normals, length) -> EdgeResult:
+        return edge_search(edges.data, points, normals, length)
 
 
 def edge_search(edges: np.ndarray, points: np.ndarray, normals: np.ndarray, length: int) -> EdgeResult:

@@ -1,14 +1,13 @@
-"""The OpenCL backend: device selection, program builds, constant uploads and kernel launches.
+"""The OpenCL backend: device selection, the kernel variant, program builds, uploads and launches.
 
 Device selection follows pyopencl's conventions: ``device`` (the CLI's ``--device``) or, when it
 is not given, ``$PYOPENCL_CTX`` (``"0"``, ``"0:1"``: platform, then device), else the first
-device found; never an interactive prompt. Programs are built once per (source, options,
-device) and their kernel objects kept. Model constants are uploaded once per model
-(:meth:`OpenCLBackend.prepare`), frames once per frame (:meth:`OpenCLBackend.upload`).
+device found; never an interactive prompt. Each backend owns one context; its programs are
+built once per (source, options) and cached on the backend, so they live and die with its
+context. Model constants are uploaded by :meth:`OpenCLBackend.prepare`, which returns a handle;
+nothing about a model is kept on the backend itself.
 
-The kernel variant is chosen per device type: ``aam_score_runs`` (one work-item per particle,
-the texture pixels triangle by triangle in explicit vectors) on CPU devices,
-``aam_score_group`` (one work-group per particle) elsewhere.
+The kernel variant is one decision, :func:`choose_variant`.
 """
 
 from __future__ import annotations
@@ -16,13 +15,16 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
 from ..errors import BackendUnavailable
-from .base import Backend, EdgeResult, ModelTables, SampleResult, ScoreResult
+from .base import (Backend, EdgeResult, ModelTables, PreparedModel, PreparedWarp, SampleResult, ScoreResult,
+                   UploadedImage, WarpTables)
 
 log = logging.getLogger(__name__)
 
@@ -30,7 +32,17 @@ NO_PLATFORM_HELP = ('install an OpenCL platform: pip install "pyopencl[pocl]" gi
                     "choose a device with --device or PYOPENCL_CTX (e.g. PYOPENCL_CTX=0:0), "
                     "or run the NumPy reference with --backend numpy")
 
-KERNEL_FILES = ("aam_sample.cl", "aam_score.cl", "aam_edges.cl")
+KERNEL_FILES = ("aam_sample.cl", "aam_score.cl", "aam_edges.cl", "aam_ceiling.cl")
+
+#: Pixels per vector of ``aam_score_runs`` (fixed in the kernel: its lane macros spell out 8).
+RUNS_VECTOR = 8
+
+#: Work-items (particles) per work-group of aam_score_runs: on a CPU device a work-group runs on
+#: one core, so a small one spreads 1000 particles evenly over the cores.
+RUNS_LOCAL_SIZE = 8
+
+#: Work-items per work-group of the edge search (one point each).
+EDGE_LOCAL_SIZE = 64
 
 
 def kernel_dir() -> Path:
@@ -94,48 +106,75 @@ def choose_device(spec: str | None = None):
     raise BackendUnavailable(f"no OpenCL device {pi}:{di}; found: " + "; ".join(f"{a}:{b} {d.name}" for a, b, _, d in devices))
 
 
-def vector_width(device) -> int:
-    """Pixels per vector of ``aam_score_runs``: 8 on CPU devices, else 1 (the kernel is not
-    built). bench/kernels.py measured float16 slower than float8 on PoCL 3.1, and PyPI's PoCL 3.0
-    hung compiling float16 kernels."""
-    cl = _cl()
-    return 8 if device.type & cl.device_type.CPU else 1
-
-
 def pocl_version(device) -> tuple[int, int] | None:
     """``(major, minor)`` of a PoCL platform, else ``None``."""
-    import re
-
     m = re.search(r"PoCL (\d+)\.(\d+)", device.platform.version)
     return (int(m.group(1)), int(m.group(2))) if m else None
 
 
-def default_pair_loads(device) -> bool:
-    """Whether aam_score_runs reads each pixel with its right neighbour as one 8-byte load
-    (else as two 4-byte loads). bench/kernels.py measured pair loads 1.2x faster on PoCL 3.1
-    (LLVM 15) and 4-byte loads 1.15x faster on the PoCL 3.0 (LLVM 14) that PyPI ships."""
+@dataclass(frozen=True)
+class KernelVariant:
+    """Which score kernel runs, and how it reads the frame.
+
+    kernel : ``"runs"`` (``aam_score_runs``) or ``"group"`` (``aam_score_group``).
+    pair_loads : for ``runs``: each pixel with its right neighbour as one 8-byte load (else
+        two 4-byte loads); ``None`` for ``group``.
+    reason : why it was chosen, for ``aamtrack devices``.
+    """
+
+    kernel: str
+    pair_loads: bool | None
+    reason: str
+
+    @property
+    def name(self) -> str:
+        """``runs-pairs``, ``runs-4byte`` or ``group``: the names ``variant=`` takes."""
+        return "group" if self.kernel == "group" else "runs-pairs" if self.pair_loads else "runs-4byte"
+
+
+VARIANTS = ("runs", "runs-pairs", "runs-4byte", "group")
+
+
+def choose_variant(device, variant: str | None = None) -> KernelVariant:
+    """The score kernel for ``device``, by one table (``variant`` as :data:`VARIANTS`, or ``None``).
+
+    ======================================  =================  ==============================
+    device                                  variant asked      result
+    ======================================  =================  ==============================
+    CPU, buffers aligned to >= 32 bytes     ``None``/``runs``  runs; pair loads on PoCL >= 3.1
+                                                               and on other CPU platforms,
+                                                               4-byte loads on PoCL < 3.1
+    CPU, buffers aligned to >= 32 bytes     ``runs-pairs``,    runs, with the loads asked
+                                            ``runs-4byte``
+    any other device                        ``None``           group
+    any other device                        ``runs*``          :class:`BackendUnavailable`
+    any                                     ``group``          group
+    ======================================  =================  ==============================
+
+    The runs kernel reads its tables as ``float8`` (32-byte aligned rows) in 8-wide vectors:
+    the shape that wins on CPU devices. bench/kernels.py measured 8-byte pair loads 1.2x faster
+    on PoCL 3.1 (LLVM 15) and 4-byte loads 1.15x faster on PyPI's PoCL 3.0 (LLVM 14).
+    """
+    if variant is not None and variant not in VARIANTS:
+        raise ValueError(f"variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
+    cl = _cl()
+    is_cpu = bool(device.type & cl.device_type.CPU)
+    aligned = device.mem_base_addr_align >= 256  # bits
+    if variant == "group":
+        return KernelVariant("group", None, "asked for")
+    runs_ok = is_cpu and aligned
+    if variant is None and not runs_ok:
+        return KernelVariant("group", None, "one work-group per particle: not a CPU device" if not is_cpu
+                             else "the device's buffers are not 32-byte aligned")
+    if not runs_ok:
+        why = "it is not a CPU device" if not is_cpu else "its buffers are not 32-byte aligned"
+        raise BackendUnavailable(f"kernel variant {variant!r} cannot run on {device.name}: {why}; use 'group'")
+    if variant in ("runs-pairs", "runs-4byte"):
+        return KernelVariant("runs", variant == "runs-pairs", "asked for")
     v = pocl_version(device)
-    return v is None or v >= (3, 1)
-
-
-#: Work-items (particles) per work-group of aam_score_runs: on a CPU device a work-group runs on
-#: one core, so a small one spreads 1000 particles evenly over the cores.
-RUNS_LOCAL_SIZE = 8
-
-
-def build_options(tables: ModelTables, device, runs: "TriangleRuns | None", local_size: int = 64,
-                  pair_loads: bool = True) -> list[str]:
-    """The ``-D`` list of a model on a device; it is the program cache key (with the sources)."""
-    d = kernel_dir()
-    # The header's hash among the options: a changed header is a new cache key for every cache
-    # (ours, pyopencl's and PoCL's), so no stale build of it is ever reused.
-    header_hash = hashlib.sha256((d / "aam_common.h").read_bytes()).hexdigest()[:16]
-    opts = [f"-DN_POINTS={tables.n_points}", f"-DN_PIXELS={tables.n_pixels}", f"-DN_MODES={tables.n_modes}",
-            f"-DLOCAL_SIZE={local_size}", f"-DAAM_VEC={vector_width(device)}", f"-DAAM_PAIR_LOADS={int(bool(pair_loads))}",
-            f"-DAAM_HEADER_HASH=0x{header_hash}", f"-I{d}"]
-    if runs is not None:  # the runs kernel's sizes (it is built only on devices with vectors)
-        opts += [f"-DN_TRIS={len(runs.tri_vert)}", f"-DN_RUN_PIXELS={runs.n_run_pixels}"]
-    return opts
+    pairs = v is None or v >= (3, 1)
+    why = f"CPU device; {'8-byte pair' if pairs else '4-byte'} loads on " + (f"PoCL {v[0]}.{v[1]}" if v else device.platform.name)
+    return KernelVariant("runs", pairs, why + (" (asked for runs)" if variant == "runs" else ""))
 
 
 @dataclass(frozen=True)
@@ -161,7 +200,7 @@ class TriangleRuns:
         return int(self.run_mean.shape[0])
 
 
-def triangle_runs(tables: ModelTables, vec: int) -> TriangleRuns:
+def triangle_runs(tables: ModelTables, vec: int = RUNS_VECTOR) -> TriangleRuns:
     """Group a model's texture pixels by triangle (see :class:`TriangleRuns`)."""
     vec = max(int(vec), 1)
     verts = np.asarray(tables.pixel_vertices, dtype=np.int64)
@@ -187,126 +226,152 @@ def triangle_runs(tables: ModelTables, vec: int) -> TriangleRuns:
                         run_basis, order)
 
 
-@dataclass(frozen=True)
-class Kernels:
-    sample: object
-    score_runs: object | None
-    score_group: object
+def header_hash() -> str:
+    """The shared header's hash. It goes into every build's options: a changed header is a new
+    cache key for every cache (ours, pyopencl's and PoCL's), so no stale build is ever reused."""
+    return hashlib.sha256((kernel_dir() / "aam_common.h").read_bytes()).hexdigest()[:16]
 
 
-_PROGRAMS: dict = {}
-
-
-def build_program(context, device, filename: str, options: list[str]):
-    """Build (once per source, options and device) one ``.cl`` file; errors name the file, the
-    options and the device, with the compiler's log."""
-    cl = _cl()
-    d = kernel_dir()
-    src = (d / filename).read_text()
-    key = (hashlib.sha256(src.encode()).hexdigest(), tuple(options), device.int_ptr, context.int_ptr)
-    prg = _PROGRAMS.get(key)
-    if prg is None:
-        try:
-            prg = cl.Program(context, src).build(options=options, devices=[device])
-        except cl.RuntimeError as e:
-            raise BackendUnavailable(f"building {d / filename} failed on {device.name} with options {' '.join(options)}:\n{e}") from None
-        _PROGRAMS[key] = prg
-    return prg
+def build_options(tables: ModelTables | WarpTables | None, variant: KernelVariant | None, runs: TriangleRuns | None = None,
+                  local_size: int = 64) -> list[str]:
+    """The ``-D`` list of a build: the model's sizes (none for the edge and ceiling kernels),
+    the work-group size and the kernel variant. With the sources it is the program cache key."""
+    opts = [f"-DLOCAL_SIZE={local_size}", f"-DAAM_HEADER_HASH=0x{header_hash()}", f"-I{kernel_dir()}"]
+    if tables is not None:
+        opts += [f"-DN_POINTS={tables.n_points}", f"-DN_PIXELS={tables.n_pixels}"]
+    if isinstance(tables, ModelTables):
+        opts.append(f"-DN_MODES={tables.n_modes}")
+    if variant is not None:
+        opts += [f"-DAAM_RUNS={int(variant.kernel == 'runs')}", f"-DAAM_PAIR_LOADS={int(bool(variant.pair_loads))}"]
+    if runs is not None:
+        opts += [f"-DN_TRIS={len(runs.tri_vert)}", f"-DN_RUN_PIXELS={runs.n_run_pixels}"]
+    return opts
 
 
 class OpenCLBackend(Backend):
-    """Backend running the kernels of ``kernels/`` on one OpenCL device (see the module docstring)."""
+    """Backend running the kernels of ``kernels/`` on one OpenCL device (see the module docstring).
+
+    ``variant``: one of :data:`VARIANTS` or ``None`` (:func:`choose_variant`); a variant that
+    cannot run on the device raises :class:`BackendUnavailable`. ``profile``: record kernel
+    events (:meth:`profile_times`). Results are float32.
+    """
 
     name = "opencl"
+    result_dtype = np.float32
 
     def __init__(self, device: str | None = None, profile: bool = False, local_size: int = 64,
-                 variant: str | None = None, pair_loads: bool | None = None):
+                 variant: str | None = None):
         cl = _cl()
         self.cl = cl
         self.device = choose_device(device)
-        self.context = cl.Context([self.device])
         props = cl.command_queue_properties.PROFILING_ENABLE if profile else 0
-        self.queue = cl.CommandQueue(self.context, properties=props)
+        try:
+            self.context = cl.Context([self.device])
+            self.queue = cl.CommandQueue(self.context, properties=props)
+        except cl.Error as e:
+            raise BackendUnavailable(f"cannot open OpenCL device {self.device.name}: {e}; {NO_PLATFORM_HELP}") from None
         self.profile = profile
         self.events: list = []
-        if local_size & (local_size - 1):
+        if local_size < 1 or local_size & (local_size - 1):
             raise ValueError(f"local_size must be a power of two, got {local_size}")
         self.local_size = min(local_size, self.device.max_work_group_size)
-        is_cpu = bool(self.device.type & cl.device_type.CPU)
-        if variant not in (None, "runs", "group"):
-            raise ValueError(f"variant must be 'runs' or 'group', got {variant!r}")
-        self.variant = variant or ("runs" if is_cpu else "group")
-        self.pair_loads = default_pair_loads(self.device) if pair_loads is None else bool(pair_loads)
-        self.tables = None
+        self.variant = choose_variant(self.device, variant)
+        self._programs: dict = {}  # (source hash, options) -> Program, for this backend's context only
+        self._kernels: dict = {}  # (file, options, name) -> Kernel
         self._bufs: dict = {}
         #: Tests set this: outputs are pre-filled with NaN (ints with -1) so an unwritten one shows.
         self.prefill_outputs = False
-        self._edge_knl = None
 
     def __repr__(self):
-        return f"OpenCLBackend({self.device.name!r}, {self.device.platform.name!r}, variant={self.variant!r})"
+        return f"OpenCLBackend({self.device.name!r}, {self.device.platform.name!r}, variant={self.variant.name!r})"
 
-    # -- set-up ----------------------------------------------------------------------------------
-    def prepare(self, tables: ModelTables) -> None:
-        if self.tables is tables:
-            return
+    # -- programs ------------------------------------------------------------------------------
+    def kernel(self, filename: str, options: list[str], name: str):
+        """Kernel ``name`` of :meth:`program` ``(filename, options)``, retrieved once and kept
+        (each retrieval would make a new kernel object)."""
+        key = (filename, tuple(options), name)
+        knl = self._kernels.get(key)
+        if knl is None:
+            knl = self._kernels[key] = self.cl.Kernel(self.program(filename, options), name)
+        return knl
+
+    def program(self, filename: str, options: list[str]):
+        """Build one ``.cl`` file of ``kernels/`` (once per source and options on this backend's
+        context); errors name the file, the options and the device, with the compiler's log."""
         cl = self.cl
-        # the runs kernel reads its tables as float8: it needs 32-byte aligned buffers
-        vec_ok = vector_width(self.device) > 1 and self.device.mem_base_addr_align >= 256
-        runs = triangle_runs(tables, vector_width(self.device)) if vec_ok else None
-        opts = build_options(tables, self.device, runs, self.local_size, self.pair_loads)
-        self.options = opts
-        psample = build_program(self.context, self.device, "aam_sample.cl", opts)
-        pscore = build_program(self.context, self.device, "aam_score.cl", opts)
-        self.kernels = Kernels(
-            sample=psample.aam_sample,
-            score_runs=pscore.aam_score_runs if vec_ok else None,
-            score_group=pscore.aam_score_group,
-        )
-        if self.kernels.score_runs is None and self.variant == "runs":
-            self.variant = "group"
-        mf = cl.mem_flags
-        ro = mf.READ_ONLY | mf.COPY_HOST_PTR
+        path = kernel_dir() / filename
+        src = path.read_text()
+        key = (hashlib.sha256(src.encode()).hexdigest(), tuple(options))
+        prg = self._programs.get(key)
+        if prg is None:
+            try:
+                prg = cl.Program(self.context, src).build(options=list(options), devices=[self.device])
+            except cl.RuntimeError as e:
+                raise BackendUnavailable(f"building {path} failed on {self.device.name} with options {' '.join(options)}:\n{e}") from None
+            self._programs[key] = prg
+        return prg
 
-        def const(a, dt):
-            return cl.Buffer(self.context, ro, hostbuf=np.ascontiguousarray(a, dtype=dt))
+    def _const(self, a, dtype):
+        mf = self.cl.mem_flags
+        return self.cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(a, dtype=dtype))
 
-        self.pix_vert = const(tables.pixel_vertices.T, np.int32)  # [3][m]
-        self.pix_w = const(tables.pixel_weights.T, np.float32)  # [3][m]
-        self.mean_tex = const(tables.mean_texture, np.float32)
-        self.basis = const(tables.texture_basis.T, np.float32)  # [k][m]
+    # -- handles -------------------------------------------------------------------------------
+    def _prepare_warp(self, warp: WarpTables):
+        knl = self.kernel("aam_sample.cl", build_options(warp, None, local_size=self.local_size), "aam_sample")
+        return SimpleNamespace(kernel=knl, pix_vert=self._const(warp.pixel_vertices.T, np.int32),  # [3][m]
+                               pix_w=self._const(warp.pixel_weights.T, np.float32))  # [3][m]
+
+    def _prepare_model(self, tables: ModelTables, warp: PreparedWarp):
+        runs = triangle_runs(tables) if self.variant.kernel == "runs" else None
+        opts = build_options(tables, self.variant, runs, self.local_size)
         if runs is not None:
-            self.tri_vert = const(runs.tri_vert, np.int32)
-            self.tri_run = const(runs.tri_run, np.int32)
-            self.run_ab = const(runs.run_ab, np.float32)
-            self.run_mean = const(runs.run_mean, np.float32)
-            self.run_basis = const(runs.run_basis, np.float32)
-        self.tables = tables
+            return SimpleNamespace(options=opts, kernel=self.kernel("aam_score.cl", opts, "aam_score_runs"), tri_vert=self._const(runs.tri_vert, np.int32),
+                                   tri_run=self._const(runs.tri_run, np.int32), run_ab=self._const(runs.run_ab, np.float32),
+                                   run_mean=self._const(runs.run_mean, np.float32),
+                                   run_basis=self._const(runs.run_basis, np.float32))
+        return SimpleNamespace(options=opts, kernel=self.kernel("aam_score.cl", opts, "aam_score_group"), mean_tex=self._const(tables.mean_texture, np.float32),
+                               basis=self._const(tables.texture_basis.T, np.float32))  # [k][m]
 
-    def upload(self, frame: np.ndarray):
-        f = np.ascontiguousarray(frame, dtype=np.float32)
-        if f.ndim != 2 or f.shape[0] < 2 or f.shape[1] < 2:
-            raise ValueError(f"frame must be a (rows, cols) array of at least 2 x 2, got {f.shape}")
-        buf = self.cl.Buffer(self.context, self.cl.mem_flags.READ_ONLY | self.cl.mem_flags.COPY_HOST_PTR, hostbuf=f)
-        return _Frame(buf, f.shape[1], f.shape[0])
+    def _upload(self, frame):
+        return self._const(frame, np.float32)
 
+    def _upload_edges(self, edges):
+        return self._const(edges, np.uint8)
+
+    # -- scratch and profiling ------------------------------------------------------------------
     def _buffer(self, name: str, nbytes: int):
-        """A grow-only scratch buffer."""
+        """A grow-only scratch buffer (every copy back is blocking, so one at a time suffices)."""
         buf = self._bufs.get(name)
         if buf is None or buf.size < nbytes:
             buf = self.cl.Buffer(self.context, self.cl.mem_flags.READ_WRITE, size=max(nbytes, 4))
             self._bufs[name] = buf
         return buf
 
-    def _prefill(self, *bufs_and_sizes):
-        if self.prefill_outputs:
-            for buf, nbytes, is_int in bufs_and_sizes:
-                pattern = np.int32(-1) if is_int else np.float32(np.nan)
-                self.cl.enqueue_fill_buffer(self.queue, buf, pattern, 0, nbytes)
+    def _to_device(self, name: str, a, dtype):
+        a = np.ascontiguousarray(a, dtype=dtype)
+        buf = self._buffer(name, a.nbytes)
+        self.cl.enqueue_copy(self.queue, buf, a)
+        return buf
 
-    def _record(self, label, event):
+    def _outputs(self, *specs):
+        """Host arrays and scratch buffers for outputs ``(name, shape, dtype)``, NaN/-1-prefilled
+        when :attr:`prefill_outputs` is set."""
+        out = []
+        for name, shape, dtype in specs:
+            host = np.empty(shape, dtype=dtype)
+            buf = self._buffer(name, host.nbytes)
+            if self.prefill_outputs:
+                pattern = np.int32(-1) if np.issubdtype(dtype, np.integer) else np.float32(np.nan)
+                self.cl.enqueue_fill_buffer(self.queue, buf, pattern, 0, host.nbytes)
+            out.append((host, buf))
+        return out
+
+    def _finish(self, label, event, outputs):
         if self.profile:
             self.events.append((label, event))
+        for host, buf in outputs:
+            self.cl.enqueue_copy(self.queue, host, buf)
+        return [host for host, _ in outputs]
 
     def profile_times(self) -> dict:
         """Seconds per kernel label from the recorded events (profiling must be on)."""
@@ -317,107 +382,44 @@ class OpenCLBackend(Backend):
         self.events.clear()
         return out
 
-    def _upload_shapes(self, shapes):
-        s = np.ascontiguousarray(shapes, dtype=np.float32)
-        if s.ndim != 3 or s.shape[1:] != (self.tables.n_points, 2):
-            raise ValueError(f"shapes must have shape (N, {self.tables.n_points}, 2), got {s.shape}")
-        buf = self._buffer("shapes", s.nbytes)
-        self.cl.enqueue_copy(self.queue, buf, s)
-        return s.shape[0], buf
-
     # -- operations ----------------------------------------------------------------------------------
-    def sample(self, frame, shapes) -> SampleResult:
-        cl = self.cl
-        n, sbuf = self._upload_shapes(shapes)
-        m = self.tables.n_pixels
-        if n == 0:
-            return SampleResult(np.zeros((0, m)), np.zeros(0, np.int32))
-        tex = np.empty((n, m), dtype=np.float32)
-        nout = np.empty(n, dtype=np.int32)
-        tbuf = self._buffer("textures", tex.nbytes)
-        obuf = self._buffer("n_outside", nout.nbytes)
-        self._prefill((tbuf, tex.nbytes, False), (obuf, nout.nbytes, True))
-        ev = self.kernels.sample(self.queue, (self.local_size, n), (self.local_size, 1), frame.buf, np.int32(frame.w),
-                                 np.int32(frame.h), sbuf, np.int32(n), self.pix_vert, self.pix_w, tbuf, obuf)
-        self._record("sample", ev)
-        cl.enqueue_copy(self.queue, tex, tbuf)
-        cl.enqueue_copy(self.queue, nout, obuf)
-        return SampleResult(tex, nout)
+    def _sample(self, warp: PreparedWarp, frame: UploadedImage, shapes) -> SampleResult:
+        n, m = len(shapes), warp.tables.n_pixels
+        sbuf = self._to_device("shapes", shapes, np.float32)
+        outs = self._outputs(("textures", (n, m), np.float32), ("n_outside", n, np.int32))
+        d = warp.data
+        ev = d.kernel(self.queue, (self.local_size, n), (self.local_size, 1), frame.data, np.int32(frame.width),
+                      np.int32(frame.height), sbuf, np.int32(n), d.pix_vert, d.pix_w, outs[0][1], outs[1][1])
+        return SampleResult(*self._finish("sample", ev, outs))
 
-    def score(self, frame, shapes, c, sigma_s) -> ScoreResult:
-        cl = self.cl
-        n, sbuf = self._upload_shapes(shapes)
-        k = self.tables.n_modes
-        cc = np.ascontiguousarray(np.asarray(c, dtype=np.float32).reshape(n, k))
-        if n == 0:
-            z = np.zeros(0, np.float32)
-            return ScoreResult(z, z, np.zeros(0, np.int32))
-        cbuf = self._buffer("c", cc.nbytes)
-        cl.enqueue_copy(self.queue, cbuf, cc)
-        E = np.empty(n, dtype=np.float32)
-        rho = np.empty(n, dtype=np.float32)
-        nout = np.empty(n, dtype=np.int32)
-        ebuf, rbuf, obuf = self._buffer("E", E.nbytes), self._buffer("rho", rho.nbytes), self._buffer("n_outside", nout.nbytes)
-        self._prefill((ebuf, E.nbytes, False), (rbuf, rho.nbytes, False), (obuf, nout.nbytes, True))
-        inv = np.float32(1.0 / (2.0 * float(sigma_s) ** 2))
-        head = (frame.buf, np.int32(frame.w), np.int32(frame.h), sbuf, cbuf, np.int32(n))
-        tail = (inv, ebuf, rbuf, obuf)
-        if self.variant == "runs":
-            ls = RUNS_LOCAL_SIZE
-            gs = ((n + ls - 1) // ls) * ls
-            ev = self.kernels.score_runs(self.queue, (gs,), (ls,), *head, self.tri_vert, self.tri_run, self.run_ab,
-                                         self.run_mean, self.run_basis, *tail)
+    def _score(self, model: PreparedModel, frame: UploadedImage, shapes, c, sigma_s) -> ScoreResult:
+        n = len(shapes)
+        sbuf = self._to_device("shapes", shapes, np.float32)
+        cbuf = self._to_device("c", c, np.float32)
+        outs = self._outputs(("E", n, np.float32), ("rho", n, np.float32), ("n_outside", n, np.int32))
+        inv = np.float32(1.0 / (2.0 * sigma_s**2))
+        head = (frame.data, np.int32(frame.width), np.int32(frame.height), sbuf, cbuf, np.int32(n))
+        tail = (inv, *(buf for _, buf in outs))
+        d = model.data
+        if self.variant.kernel == "runs":
+            gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
+            ev = d.kernel(self.queue, (gs,), (RUNS_LOCAL_SIZE,), *head, d.tri_vert, d.tri_run, d.run_ab, d.run_mean,
+                          d.run_basis, *tail)
         else:
-            ev = self.kernels.score_group(self.queue, (self.local_size, n), (self.local_size, 1), *head, self.pix_vert,
-                                          self.pix_w, self.mean_tex, self.basis, *tail)
-        self._record("score", ev)
-        cl.enqueue_copy(self.queue, E, ebuf)
-        cl.enqueue_copy(self.queue, rho, rbuf)
-        cl.enqueue_copy(self.queue, nout, obuf)
-        return ScoreResult(E, rho, nout)
+            w = model.warp.data
+            ev = d.kernel(self.queue, (self.local_size, n), (self.local_size, 1), *head, w.pix_vert, w.pix_w, d.mean_tex,
+                          d.basis, *tail)
+        return ScoreResult(*self._finish("score", ev, outs))
 
-
-    # -- the active-contour measurement ----------------------------------------------------------
-    def upload_edges(self, edges):
-        e = np.ascontiguousarray(np.asarray(edges) != 0, dtype=np.uint8)
-        if e.ndim != 2:
-            raise ValueError(f"edges must be a (rows, cols) map, got shape {e.shape}")
-        buf = self.cl.Buffer(self.context, self.cl.mem_flags.READ_ONLY | self.cl.mem_flags.COPY_HOST_PTR, hostbuf=e)
-        return _Frame(buf, e.shape[1], e.shape[0])
-
-    def edge_search(self, edges, points, normals, length) -> EdgeResult:
-        cl = self.cl
-        if self._edge_knl is None:  # needs no model sizes: built on first use
-            prg = build_program(self.context, self.device, "aam_edges.cl", [f"-I{kernel_dir()}"])
-            self._edge_knl = prg.aam_edge_search
-        p = np.ascontiguousarray(points, dtype=np.float32)
-        nrm = np.ascontiguousarray(normals, dtype=np.float32)
-        if p.shape != nrm.shape or p.shape[-1] != 2:
-            raise ValueError(f"points and normals must both be (..., 2), got {p.shape} and {nrm.shape}")
-        shape = p.shape[:-1]
+    def _edge_search(self, edges: UploadedImage, points, normals, length) -> EdgeResult:
+        knl = self.kernel("aam_edges.cl", build_options(None, None, local_size=EDGE_LOCAL_SIZE), "aam_edge_search")
+        shape = points.shape[:-1]
         total = int(np.prod(shape))
-        dist = np.empty(shape, np.float32)
-        found = np.empty(shape, np.int32)
-        if total == 0:
-            return EdgeResult(dist, found.astype(bool))
-        pb, nb = self._buffer("edge_points", p.nbytes), self._buffer("edge_normals", nrm.nbytes)
-        cl.enqueue_copy(self.queue, pb, p)
-        cl.enqueue_copy(self.queue, nb, nrm)
-        db, fb = self._buffer("edge_dist", dist.nbytes), self._buffer("edge_found", found.nbytes)
-        self._prefill((db, dist.nbytes, False), (fb, found.nbytes, True))
-        ls = 64
-        gs = ((total + ls - 1) // ls) * ls
-        ev = self._edge_knl(self.queue, (gs,), (ls,), edges.buf, np.int32(edges.w), np.int32(edges.h), pb, nb,
-                            np.int32(total), np.int32(length), db, fb)
-        self._record("edge_search", ev)
-        cl.enqueue_copy(self.queue, dist, db)
-        cl.enqueue_copy(self.queue, found, fb)
+        pb = self._to_device("edge_points", points, np.float32)
+        nb = self._to_device("edge_normals", normals, np.float32)
+        outs = self._outputs(("edge_dist", shape, np.float32), ("edge_found", shape, np.int32))
+        gs = -(-total // EDGE_LOCAL_SIZE) * EDGE_LOCAL_SIZE
+        ev = knl(self.queue, (gs,), (EDGE_LOCAL_SIZE,), edges.data, np.int32(edges.width), np.int32(edges.height), pb, nb,
+                 np.int32(total), np.int32(length), *(buf for _, buf in outs))
+        dist, found = self._finish("edge_search", ev, outs)
         return EdgeResult(dist, found.astype(bool))
-
-
-@dataclass(frozen=True)
-class _Frame:
-    buf: object
-    w: int
-    h: int
-

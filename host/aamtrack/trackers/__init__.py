@@ -3,25 +3,37 @@
 from __future__ import annotations
 
 from .aam import AAMTracker
+from .aam_pf import AAMParticleFilter, PFOptions
 from .ac import ACOptions, ACTracker
 from .ac_aam import ACAAMTracker
-from .aam_pf import AAMParticleFilter, PFOptions
 from .base import FrameResult, Tracker
 
 TRACKERS = {"aam": AAMTracker, "ac": ACTracker, "ac-aam": ACAAMTracker, "aam-pf": AAMParticleFilter}
 
+#: The options dataclass of each tracker that has one (the command line builds its flags from these).
+TRACKER_OPTIONS = {"ac": ACOptions, "ac-aam": ACOptions, "aam-pf": PFOptions}
 
-def make_tracker(name: str, model, backend=None, **options) -> Tracker:
-    """Build a tracker by its command-line name (``aam``, ...)."""
+#: The trackers that run the AAM search, and so take ``max_iter``.
+AAM_SEARCHING = ("aam", "ac-aam", "aam-pf")
+
+
+def make_tracker(name: str, model, backend=None, max_iter: int | None = None, **options) -> Tracker:
+    """Build a tracker by its command-line name (``aam``, ``ac``, ``ac-aam``, ``aam-pf``).
+
+    ``options``: fields of the tracker's options dataclass (:data:`TRACKER_OPTIONS`); a name
+    that is not one of them is a ``TypeError``. ``max_iter``: for the trackers that search.
+    """
     from ..errors import InputError
 
     try:
         cls = TRACKERS[name]
     except KeyError:
         raise InputError(f"unknown tracker {name!r}; choose one of {', '.join(TRACKERS)}") from None
-    if cls is ACTracker:
-        options.pop("max_iter", None)
-    return cls(model, backend, **options)
+    if name not in TRACKER_OPTIONS and options:
+        raise TypeError(f"the {name} tracker takes no options, got {', '.join(map(repr, sorted(options)))}")
+    kw = {} if max_iter is None or name not in AAM_SEARCHING else {"max_iter": max_iter}
+    return cls(model, backend, **kw, **options)
 
 
-__all__ = ["ACAAMTracker", "ACOptions", "ACTracker", "AAMParticleFilter", "PFOptions", "AAMTracker", "FrameResult", "Tracker", "TRACKERS", "make_tracker"]
+__all__ = ["ACAAMTracker", "ACOptions", "ACTracker", "AAMParticleFilter", "PFOptions", "AAMTracker", "FrameResult", "Tracker",
+           "TRACKERS", "TRACKER_OPTIONS", "make_tracker"]

@@ -5,7 +5,7 @@ previous frame's result. No occlusion detection: it is the baseline that fails u
 from __future__ import annotations
 
 from ..backends import Backend
-from ..fitting import Fitter
+from ..fitting import DEFAULT_MAX_ITER, Fitter
 from ..model import AppearanceModel
 from .base import FrameResult, Tracker
 
@@ -15,7 +15,7 @@ class AAMTracker(Tracker):
 
     name = "aam"
 
-    def __init__(self, model: AppearanceModel, backend: Backend | None = None, max_iter: int = 30):
+    def __init__(self, model: AppearanceModel, backend: Backend | None = None, max_iter: int = DEFAULT_MAX_ITER):
         self.model = model
         self.fitter = Fitter(model, backend, max_iter=max_iter)
         self.backend = self.fitter.backend
@@ -30,10 +30,8 @@ class AAMTracker(Tracker):
 
     def start(self, frame, init_shape) -> FrameResult:
         self.index = 0
-        fh = self.backend.upload(frame)
-        return self._result(self.fitter.fit_from_shape(fh, init_shape))
+        return self._result(self.fitter.fit_from_shape(frame, init_shape))
 
     def step(self, frame) -> FrameResult:
         self.index += 1
-        fh = self.backend.upload(frame)
-        return self._result(self.fitter.fit(fh, self.pose, self.appearance))
+        return self._result(self.fitter.fit(frame, self.pose, self.appearance))

@@ -30,9 +30,11 @@ import numpy as np
 from .. import particles as pf
 from .. import shapes as sh
 from ..backends import Backend
-from ..errors import InputError
-from ..fitting import Fitter
+from ..checks import check_memory
+from ..fitting import DEFAULT_MAX_ITER, Fitter
 from ..model import AppearanceModel, apply_update
+from ..options import AT_LEAST_ONE, COUNT, ITERATIONS, NON_NEGATIVE, POSITIVE, SEED, check_fields, option, with_overrides
+from ..particles import RESAMPLERS
 from .base import FrameResult, Tracker
 
 
@@ -40,103 +42,120 @@ from .base import FrameResult, Tracker
 class PFOptions:
     """Options of the AAM particle filter; ``None`` means the default derived from the model.
 
-    n_particles : particles per frame.
-    resampler : a name of :data:`aamtrack.particles.RESAMPLERS`.
-    translation_noise : std of the translation noise, image pixels (default: 2% of the object's
-        current size in the image).
-    scale_noise : std of the relative scale noise (default 0.01).
-    rotation_noise : std of the rotation noise, radians (default 0.01).
-    appearance_noise : std of each appearance parameter's noise, in its training std (default 0.1).
-    sigma_s : Lorentzian scale of eq. 16 (default ``sqrt(E_ref / 2)``, ``E_ref`` the median error
-        of small perturbations of the training images, so ``rho = log 2`` there).
-    sigma : weight temperature of eq. 17 (default 0.2: ``sigma^2 = 0.04``).
-    occlusion_threshold : the ``rho`` above which a particle fits badly (default: ``rho`` at
-        ``E = 0.8 m``, i.e. a normalised correlation of about 0.6 with the model texture).
-    estimate : ``"mean"`` (weighted mean) or ``"best"`` (largest weight).
-    refine_iterations : AAM search iterations refining the estimate when not occluded (default 3;
-        0: the paper's plain filter). bench/tracking.py: it cuts the median error about 3x for
-        about 20% of the frame rate.
-    occlusion_spread : while occluded, the process noise grows by this much per occluded frame
-        (factor ``1 + occlusion_spread * frames``, at most ``max_spread``), so that the cloud
-        keeps covering where a hidden object may have moved (0: the paper's fixed eq. 15 noise).
-    max_spread : the largest noise factor while occluded.
-    recovery_updates : while occluded, this many of the best-fitting particles also take one AAM
-        update step and replace the worst ones, so that particles near a reappearing object are
-        pulled onto it (0: the paper's pure random walk).
-    seed : seed of the tracker's random generator.
+    The defaults of ``sigma_s`` and ``occlusion_threshold``: ``sigma_s = sqrt(E_ref / 2)``, with
+    ``E_ref`` the median error of small perturbations of the training images (so ``rho = log 2``
+    there); the threshold is ``rho`` at ``E = 0.8 m``, a normalised correlation of about 0.6
+    with the model texture. ``refine_iterations``: bench/tracking.py measured that refining
+    cuts the median error about 3x for about 20% of the frame rate. Each field's help says the
+    rest; values are checked when the options are made.
     """
 
-    n_particles: int = 1000
-    resampler: str = "systematic"
-    translation_noise: float | None = None
-    scale_noise: float | None = None
-    rotation_noise: float | None = None
-    appearance_noise: float | None = None
-    sigma_s: float | None = None
-    sigma: float | None = None
-    occlusion_threshold: float | None = None
-    estimate: str = "mean"
-    refine_iterations: int = 3
-    occlusion_spread: float = 0.25
-    max_spread: float = 4.0
-    recovery_updates: int = 20
-    seed: int = 0
+    n_particles: int = option(1000, "particles per frame", COUNT, flag="--particles", metavar="N")
+    resampler: str = option("systematic", "resampling scheme", choices=tuple(RESAMPLERS))
+    translation_noise: float | None = option(None, "process noise std of the translation, image pixels", NON_NEGATIVE,
+                                             metavar="PX", default_text="2% of the object size")
+    scale_noise: float = option(0.01, "process noise std of the scale, relative", NON_NEGATIVE, metavar="REL")
+    rotation_noise: float = option(0.01, "process noise std of the rotation, radians", NON_NEGATIVE, metavar="RAD")
+    appearance_noise: float = option(0.1, "process noise std of each appearance parameter, in its training std",
+                                     NON_NEGATIVE, metavar="SD")
+    sigma_s: float | None = option(None, "Lorentzian scale sigma_s of eq. 16", POSITIVE,
+                                   default_text="from the training residuals")
+    sigma: float = option(0.2, "weight temperature sigma of eq. 17", POSITIVE)
+    occlusion_threshold: float | None = option(None, "rho above which a particle fits badly; occlusion when more "
+                                               "than half do", POSITIVE, metavar="RHO", default_text="rho at E = 0.8 m")
+    estimate: str = option("mean", "the estimate: the weighted mean or the best particle", choices=("mean", "best"))
+    refine_iterations: int = option(3, "AAM search iterations refining the estimate when not occluded, each "
+                                    "refinement ending with the search's 2 Levenberg-Marquardt steps (0: off)",
+                                    ITERATIONS, flag="--refine", metavar="ITER")
+    occlusion_spread: float = option(0.25, "while occluded, the process noise grows by this factor per occluded "
+                                     "frame (0: the paper's fixed eq. 15 noise)", NON_NEGATIVE)
+    max_spread: float = option(4.0, "the largest growth factor of the noise while occluded", AT_LEAST_ONE)
+    recovery_updates: int = option(20, "while occluded, this many of the best particles take an AAM update step "
+                                   "and replace the worst (0: the paper's pure random walk)", ITERATIONS, metavar="K")
+    seed: int = option(0, "seed of the random generator (the same seed gives the same track)", SEED)
+
+    def __post_init__(self):
+        check_fields(self)
 
 
 def resolve_options(model: AppearanceModel, opt: PFOptions) -> PFOptions:
-    """Fill every ``None`` of ``opt`` with its model-derived default; check the values."""
-    if opt.n_particles < 1:
-        raise InputError(f"--particles must be at least 1, got {opt.n_particles}")
-    if opt.resampler not in pf.RESAMPLERS:
-        raise InputError(f"unknown resampler {opt.resampler!r}; choose one of {', '.join(pf.RESAMPLERS)}")
-    if opt.estimate not in ("mean", "best"):
-        raise InputError(f"estimate must be 'mean' or 'best', got {opt.estimate!r}")
-    for name in ("sigma_s", "sigma", "occlusion_threshold"):
-        v = getattr(opt, name)
-        if v is not None and not (np.isfinite(v) and v > 0):
-            raise InputError(f"{name} must be a positive number, got {v}")
-    for name in ("seed", "recovery_updates"):
-        if getattr(opt, name) < 0:
-            raise InputError(f"{name} must be non-negative, got {getattr(opt, name)}")
+    """``opt`` with ``sigma_s`` and ``occlusion_threshold`` filled from the model where ``None``."""
     m = model.n_pixels
     e_ref = float(model.stats.get("E_small_perturbation_median", 0.4 * m)) or 0.4 * m
     sigma_s = opt.sigma_s if opt.sigma_s is not None else float(np.sqrt(e_ref / 2))
     thr = opt.occlusion_threshold if opt.occlusion_threshold is not None else float(np.log1p(0.8 * m / (2 * sigma_s**2)))
-    out = replace(
-        opt,
-        scale_noise=0.01 if opt.scale_noise is None else opt.scale_noise,
-        rotation_noise=0.01 if opt.rotation_noise is None else opt.rotation_noise,
-        appearance_noise=0.1 if opt.appearance_noise is None else opt.appearance_noise,
-        sigma_s=sigma_s,
-        sigma=0.2 if opt.sigma is None else opt.sigma,
-        occlusion_threshold=thr,
-    )
-    for name in ("translation_noise", "scale_noise", "rotation_noise", "appearance_noise"):
-        if getattr(out, name) is not None and not getattr(out, name) >= 0:
-            raise InputError(f"{name} must be non-negative, got {getattr(out, name)}")
-    return out
+    return replace(opt, sigma_s=sigma_s, occlusion_threshold=thr)
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """The particles of one frame as measured.
+
+    P ``(N, 4)`` poses and C ``(N, k)`` appearance (clipped to the training range); E ``(N,)``
+    (eq. 4) and rho ``(N,)`` (eq. 16), float64; logw ``(N,)`` log-weights (eq. 17; ``-inf`` for
+    a particle mostly off the image or not finite); bad ``(N,) bool``: the particle fits badly
+    (rho above the threshold), is mostly off the image or not finite; n_outside ``(N,) int32``.
+    """
+
+    P: np.ndarray
+    C: np.ndarray
+    E: np.ndarray
+    rho: np.ndarray
+    logw: np.ndarray
+    bad: np.ndarray
+    n_outside: np.ndarray
+
+    def with_rows(self, rows: np.ndarray, other: "Measurement") -> "Measurement":
+        """A copy whose particles ``rows`` are replaced by all of ``other``'s, in order."""
+        out = {}
+        for name in ("P", "C", "E", "rho", "logw", "bad", "n_outside"):
+            a = getattr(self, name).copy()
+            a[rows] = getattr(other, name)
+            out[name] = a
+        return Measurement(**out)
+
+    def take(self, rows) -> "Measurement":
+        return Measurement(*(getattr(self, name)[rows] for name in ("P", "C", "E", "rho", "logw", "bad", "n_outside")))
+
+
+def bytes_per_particle(model: AppearanceModel) -> int:
+    """Host memory a particle costs per frame (its state and noise in a few float64 copies, its
+    shape in float64 and float32, its scores), for the check before a run."""
+    return 8 * (8 * model.n_params + 5 * 2 * model.n_points + 16)
 
 
 class AAMParticleFilter(Tracker):
-    """The AAM-based particle filter; see the module docstring."""
+    """The AAM-based particle filter; see the module docstring.
+
+    ``options`` (:class:`PFOptions`) and keyword ``overrides`` of its fields; an unknown name
+    is a ``TypeError``. ``max_iter``: the AAM search's iteration limit (the first frame's fit).
+    """
 
     name = "aam-pf"
 
     def __init__(self, model: AppearanceModel, backend: Backend | None = None, options: PFOptions | None = None,
-                 max_iter: int = 30, **kwargs):
-        opt = options or PFOptions(**{k: v for k, v in kwargs.items() if k in PFOptions.__dataclass_fields__})
+                 max_iter: int = DEFAULT_MAX_ITER, **overrides):
         self.model = model
-        self.opt = resolve_options(model, opt)
+        self.opt = resolve_options(model, with_overrides(options, PFOptions, overrides))
+        check_memory(self.opt.n_particles * bytes_per_particle(model), f"a particle filter of {self.opt.n_particles} particles")
         self.fitter = Fitter(model, backend, max_iter=max_iter)
         self.backend = self.fitter.backend
-        self.R = model.update_matrix()
+        self.prepared = self.fitter.prepared
         self.rng = np.random.default_rng(self.opt.seed)
         self.index = -1
+        #: the particles after resampling, ``(N, 4)`` and ``(N, k)``; set by :meth:`start`
+        self.P: np.ndarray | None = None
+        self.C: np.ndarray | None = None
+        #: the last estimate, ``(4,)`` and ``(k,)``
+        self.p_est: np.ndarray | None = None
+        self.c_est: np.ndarray | None = None
         self.occluded = False
+        #: frames in a row on which no particle fitted (the random walk widens with it)
         self.occluded_frames = 0
+        #: whether the last estimate fits the frame (then the next prediction uses eq. 14)
         self.estimate_fits = True
 
-    # -- helpers ------------------------------------------------------------------------------------
+    # -- prediction -------------------------------------------------------------------------------
     def _noise(self, n: int, pose_scale: np.ndarray, factor: float = 1.0):
         """Reference-frame pose steps ``(n, 4)`` and appearance steps ``(n, k)``.
 
@@ -154,127 +173,118 @@ class AAMParticleFilter(Tracker):
         dc = o.appearance_noise * self.model.appearance_sd * u[:, 4:]
         return dp, dc
 
-    def _measure(self, fh, P, C):
+    def _around(self, p: np.ndarray, c: np.ndarray, factor: float = 1.0):
+        """``N`` particles: the state ``p (4,)``, ``c (k,)`` plus process noise."""
+        n = self.opt.n_particles
+        dp, dc = self._noise(n, sh.pose_scale_angle(p)[0], factor)
+        return apply_update(np.broadcast_to(p, (n, 4)), np.broadcast_to(c, (n, self.model.n_modes)), np.hstack([dp, dc]))
+
+    def _predict(self, frame):
+        if self.estimate_fits:
+            # eq. 14: the previous estimate moved by one AAM update on the new frame, plus noise
+            step = self.fitter.damped_step(frame, self.p_est[None], self.c_est[None])
+            return self._around(step.P[0], step.C[0])
+        # eq. 15: a random walk of every particle, its spread growing while the object is hidden
+        factor = min(1.0 + self.opt.occlusion_spread * self.occluded_frames, self.opt.max_spread)
+        dp, dc = self._noise(self.opt.n_particles, sh.pose_scale_angle(self.P)[0], factor)
+        return apply_update(self.P, self.C, np.hstack([dp, dc]))
+
+    # -- measurement ------------------------------------------------------------------------------
+    def _measure(self, frame, P, C) -> Measurement:
         m = self.model
         C = m.clip_appearance(C)
-        res = self.backend.score(fh, m.image_shape(P, C), C, self.opt.sigma_s)
+        res = self.backend.score(self.prepared, frame, m.image_shape(P, C), C, self.opt.sigma_s)
+        E = np.asarray(res.E, dtype=np.float64)
         rho = np.asarray(res.rho, dtype=np.float64)
-        off = res.n_outside > 0.5 * m.n_pixels
-        bad = (rho > self.opt.occlusion_threshold) | off | ~np.isfinite(rho)
-        logw = -rho / self.opt.sigma**2
-        logw[off | ~np.isfinite(rho)] = -np.inf
-        return C, rho, logw, bad, res
+        implausible = (res.n_outside > 0.5 * m.n_pixels) | ~np.isfinite(rho)
+        logw = np.where(implausible, -np.inf, -rho / self.opt.sigma**2)
+        bad = implausible | (rho > self.opt.occlusion_threshold)
+        return Measurement(np.asarray(P, dtype=np.float64), C, E, rho, logw, bad, np.asarray(res.n_outside, np.int32))
 
-    def _estimate(self, P, C, w):
-        x = np.hstack([P, C])
-        est = pf.weighted_mean(x, w) if self.opt.estimate == "mean" else pf.best_particle(x, w)
-        return est[:4], est[4:]
-
-    def _damped_update(self, fh, P, C):
-        """One AAM update of each state ``P (K, 4)``, ``C (K, k)`` with the damping schedule
-        (the first step that lowers E is taken); all candidates sampled in one backend call."""
-        m = self.model
-        K = len(P)
-        r, E, _ = self.fitter.residuals(fh, P, C)
-        delta = r @ self.R.T  # (K, 4 + k)
-        D = self.fitter.damping
-        Pk, Ck = apply_update(np.repeat(P, len(D), axis=0), np.repeat(C, len(D), axis=0), np.tile(D, K)[:, None] * np.repeat(delta, len(D), axis=0))
-        Ck = m.clip_appearance(Ck)
-        _, Ek, _ = self.fitter.residuals(fh, Pk, Ck)
-        Ek = Ek.reshape(K, len(D))
-        better = Ek < E[:, None]
-        first = np.where(better.any(axis=1), np.argmax(better, axis=1), -1)
-        rows = np.arange(K) * len(D) + np.maximum(first, 0)
-        keep = first >= 0
-        return np.where(keep[:, None], Pk[rows], P), np.where(keep[:, None], Ck[rows], C)
-
-    def _recover(self, fh, P, C, rho, logw, bad, res):
+    def _recover(self, frame, meas: Measurement) -> Measurement:
         """While occluded: the best particles take one AAM update and replace the worst."""
-        K = min(self.opt.recovery_updates, len(P) // 2)
+        K = min(self.opt.recovery_updates, len(meas.P) // 2)
         if K <= 0:
-            return P, C, rho, logw, bad, res
-        order = np.argsort(rho)
+            return meas
+        order = np.argsort(meas.rho)
         best, worst = order[:K], order[-K:]
-        Pu, Cu = self._damped_update(fh, P[best], C[best])
-        Cu, rho_u, logw_u, bad_u, res_u = self._measure(fh, Pu, Cu)
+        step = self.fitter.damped_step(frame, meas.P[best], meas.C[best])
+        updated = self._measure(frame, step.P, step.C)
         # Only updates that reach a good fit replace particles: on an occluder the update steps
         # follow its texture, and letting them in would drag the cloud along with it.
-        good = ~bad_u
-        if not np.any(good):
-            return P, C, rho, logw, bad, res
-        Pu, Cu, rho_u, logw_u, bad_u = Pu[good], Cu[good], rho_u[good], logw_u[good], bad_u[good]
-        worst = worst[: int(good.sum())]
-        P, C, rho, logw, bad = P.copy(), C.copy(), rho.copy(), logw.copy(), bad.copy()
-        P[worst], C[worst], rho[worst], logw[worst], bad[worst] = Pu, Cu, rho_u, logw_u, bad_u
-        n_out = np.asarray(res.n_outside).copy()
-        n_out[worst] = res_u.n_outside[good]
-        return P, C, rho, logw, bad, type(res)(res.E, rho, n_out)
+        good = np.flatnonzero(~updated.bad)
+        if good.size == 0:
+            return meas
+        return meas.with_rows(worst[:good.size], updated.take(good))
 
-    def _finish(self, fh, P, C, rho, logw, bad, res) -> FrameResult:
-        if self.occluded:
-            P, C, rho, logw, bad, res = self._recover(fh, P, C, rho, logw, bad, res)
-        if np.all(bad):
+    def _weights(self, meas: Measurement) -> pf.Weights:
+        if np.all(meas.bad):
             # Every particle is an outlier: the frame says nothing about where the object is
             # (the differences in rho are the occluder's texture), so the weights stay uniform
             # and the cloud keeps random-walking around where the object was last seen.
-            logw = np.where(np.isfinite(logw), 0.0, logw)
-        weights = pf.normalise(logw)
-        n_bad = int(np.sum(bad))
-        self.occluded = n_bad > self.opt.n_particles / 2
+            return pf.normalise(np.where(np.isfinite(meas.logw), 0.0, meas.logw))
+        return pf.normalise(meas.logw)
+
+    def _update_occlusion(self, meas: Measurement) -> None:
+        n_bad = int(np.sum(meas.bad))
+        self.occluded = n_bad > len(meas.bad) / 2
         # The spread grows while nothing fits; once a particle fits again it restarts, so the
         # cloud gathers around the object and the next frame can end the occlusion.
-        self.occluded_frames = self.occluded_frames + 1 if self.occluded and n_bad == len(bad) else 0
-        p_est, c_est = self._estimate(P, C, weights.w)
+        self.occluded_frames = self.occluded_frames + 1 if self.occluded and n_bad == len(meas.bad) else 0
+
+    # -- estimate -----------------------------------------------------------------------------------
+    def _estimate(self, frame, meas: Measurement, w: np.ndarray):
+        """The weighted mean (or best particle), refined by a short search when not occluded;
+        ``(p, c, E or None)``."""
+        x = np.hstack([meas.P, meas.C])
+        est = pf.weighted_mean(x, w) if self.opt.estimate == "mean" else pf.best_particle(x, w)
+        p, c = est[:4], est[4:]
         error = None
         if self.opt.refine_iterations > 0 and not self.occluded:
-            fit = self.fitter.fit(fh, p_est, c_est, max_iter=self.opt.refine_iterations)
-            p_est, c_est, error = fit.pose, fit.appearance, fit.error
-        scale, _ = sh.pose_scale_angle(p_est)
-        if not (np.all(np.isfinite(p_est)) and np.all(np.isfinite(c_est)) and scale > 1e-6):
+            fit = self.fitter.fit(frame, p, c, max_iter=self.opt.refine_iterations)
+            p, c, error = fit.pose, fit.appearance, fit.error
+        scale, _ = sh.pose_scale_angle(p)
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(c)) and scale > 1e-6) and self.p_est is not None:
             # every particle was implausible and the estimate degenerated: keep the last one
-            p_est, c_est = self.p_est, self.c_est
-        self.p_est, self.c_est = p_est, c_est
-        # The next prediction uses the AAM update (eq. 14) when not occluded, and also while the
-        # occlusion flag is still up but the estimate itself fits again (the object reappears).
+            p, c, error = self.p_est, self.c_est, None
+        return p, c, error
+
+    def _estimate_fits(self, frame, p, c) -> bool:
+        """Whether the estimate fits the frame; the next prediction uses the AAM update (eq. 14)
+        when not occluded, and also while the occlusion flag is still up but the estimate itself
+        fits again (the object reappears)."""
+        if not self.occluded:
+            return True
+        est = self._measure(frame, p[None], c[None])
+        return not bool(est.bad[0])
+
+    def _finish(self, frame, meas: Measurement) -> FrameResult:
         if self.occluded:
-            est = self.backend.score(fh, self.model.image_shape(p_est, c_est)[None], c_est[None], self.opt.sigma_s)
-            self.estimate_fits = bool(est.rho[0] <= self.opt.occlusion_threshold and est.n_outside[0] <= 0.5 * self.model.n_pixels)
-        else:
-            self.estimate_fits = True
+            meas = self._recover(frame, meas)
+        weights = self._weights(meas)
+        self._update_occlusion(meas)
+        p_est, c_est, error = self._estimate(frame, meas, weights.w)
+        self.p_est, self.c_est = p_est, c_est
+        self.estimate_fits = self._estimate_fits(frame, p_est, c_est)
         idx = pf.resample(weights.w, self.rng, self.opt.resampler)
-        self.P, self.C = P[idx], C[idx]
-        info = {"n_bad": n_bad, "ess": weights.ess, "degenerate": weights.degenerate, "min_rho": float(np.min(rho)),
-                "median_rho": float(np.median(rho)), "n_outside_median": int(np.median(res.n_outside))}
-        shape = self.model.image_shape(p_est, c_est)
-        return FrameResult(self.index, shape, self.occluded, error, p_est, c_est, info)
+        self.P, self.C = meas.P[idx], meas.C[idx]
+        info = {"n_bad": int(np.sum(meas.bad)), "ess": weights.ess, "degenerate": weights.degenerate,
+                "min_rho": float(np.min(meas.rho)), "median_rho": float(np.median(meas.rho)),
+                "n_outside_median": int(np.median(meas.n_outside))}
+        return FrameResult(self.index, self.model.image_shape(p_est, c_est), self.occluded, error, p_est, c_est, info)
 
     # -- the tracker ------------------------------------------------------------------------------
     def start(self, frame, init_shape) -> FrameResult:
         self.index = 0
-        fh = self.backend.upload(frame)
+        self.occluded, self.occluded_frames, self.estimate_fits = False, 0, True
+        fh = self.backend.as_frame(frame)
         fit = self.fitter.fit_from_shape(fh, init_shape)
         self.p_est, self.c_est = fit.pose, fit.appearance
-        n = self.opt.n_particles
-        dp, dc = self._noise(n, sh.pose_scale_angle(fit.pose)[0])
-        P, C = apply_update(np.broadcast_to(fit.pose, (n, 4)), np.broadcast_to(fit.appearance, (n, self.model.n_modes)), np.hstack([dp, dc]))
-        C, rho, logw, bad, res = self._measure(fh, P, C)
-        return self._finish(fh, P, C, rho, logw, bad, res)
+        P, C = self._around(fit.pose, fit.appearance)
+        return self._finish(fh, self._measure(fh, P, C))
 
     def step(self, frame) -> FrameResult:
         self.index += 1
-        fh = self.backend.upload(frame)
-        n = self.opt.n_particles
-        m = self.model
-        if self.estimate_fits:
-            # eq. 14: the previous estimate moved by one AAM update on the new frame, plus noise
-            Pu, Cu = self._damped_update(fh, self.p_est[None], self.c_est[None])
-            base_p, base_c = Pu[0], Cu[0]
-            dp, dc = self._noise(n, sh.pose_scale_angle(base_p)[0])
-            P, C = apply_update(np.broadcast_to(base_p, (n, 4)), np.broadcast_to(base_c, (n, m.n_modes)), np.hstack([dp, dc]))
-        else:
-            # eq. 15: a random walk of every particle, its spread growing while the object is hidden
-            factor = min(1.0 + self.opt.occlusion_spread * self.occluded_frames, self.opt.max_spread)
-            dp, dc = self._noise(n, sh.pose_scale_angle(self.P)[0], factor)
-            P, C = apply_update(self.P, self.C, np.hstack([dp, dc]))
-        C, rho, logw, bad, res = self._measure(fh, P, C)
-        return self._finish(fh, P, C, rho, logw, bad, res)
+        fh = self.backend.as_frame(frame)
+        P, C = self._predict(fh)
+        return self._finish(fh, self._measure(fh, P, C))

@@ -19,98 +19,67 @@ import numpy as np
 from .. import particles as pf
 from .. import shapes as sh
 from ..backends import Backend, NumpyBackend
-from ..contours import BSpline, ShapeSpace
+from ..checks import check_memory
+from ..contours import BSpline, ShapeSpace, unit_normals
 from ..edgemap import edge_map
-from ..errors import InputError
 from ..model import AppearanceModel
+from ..options import COUNT, FRACTION, NON_NEGATIVE, POSITIVE, SEED, check_fields, option, with_overrides
+from ..particles import RESAMPLERS
 from .base import FrameResult, Tracker
 
 
 @dataclass(frozen=True)
 class ACOptions:
-    """Options of the AC tracker; ``None``: a default derived from the object's size.
+    """Options of the AC tracker; ``None``: a default derived from the object's size. Each
+    field's help says what it is; values are checked when the options are made."""
 
-    n_particles : contour particles.
-    shape_space : ``"similarity"`` (4 dims, the paper's simplified space) or ``"affine"`` (6).
-    degree : B-spline degree, 2 or 3. samples_per_span : measurement points per span.
-    normal_length : search length along each normal, pixels (default 8% of the object size, >= 5).
-    translation_noise : std of the translation noise, pixels (default 2.5% of the object size).
-    scale_noise, rotation_noise : std of the relative scale and of the rotation (radians), 0.02.
-    affine_noise : std of the other linear terms of the affine space, 0.02.
-    sigma : eq. 12's sigma, pixels (default: the number of measurement points, i.e. 1 pixel each).
-    occlusion_fraction : occlusion when misses exceed this fraction of N x points (default 0.5).
-    dynamics : ``"random-walk"`` (eq. 11) or ``"constant-velocity"``.
-    canny_low, canny_high : Canny thresholds (default: from each frame's median gradient).
-    resampler : a name of :data:`aamtrack.particles.RESAMPLERS`. seed : the random seed.
-    """
+    n_particles: int = option(500, "particles per frame", COUNT, flag="--particles", metavar="N")
+    shape_space: str = option("similarity", "contour shape space: similarity (4 dimensions, the paper's) or affine (6)",
+                              choices=("similarity", "affine"))
+    degree: int = option(3, "B-spline degree", choices=(2, 3), flag="--spline-degree")
+    samples_per_span: int = option(2, "measurement points per B-spline span", COUNT)
+    normal_length: float | None = option(None, "edge search length along each normal, pixels", POSITIVE, metavar="PX",
+                                         default_text="8% of the object size, at least 5")
+    translation_noise: float | None = option(None, "process noise std of the translation, image pixels", NON_NEGATIVE,
+                                             metavar="PX", default_text="2.5% of the object size")
+    scale_noise: float = option(0.02, "process noise std of the scale, relative", NON_NEGATIVE, metavar="REL")
+    rotation_noise: float = option(0.02, "process noise std of the rotation, radians", NON_NEGATIVE, metavar="RAD")
+    affine_noise: float = option(0.02, "process noise std of the other linear terms of the affine shape space",
+                                 NON_NEGATIVE, metavar="REL")
+    sigma: float | None = option(None, "sigma of eq. 12, pixels", POSITIVE, flag="--contour-sigma", metavar="PX",
+                                 default_text="the number of measurement points")
+    occlusion_fraction: float = option(0.5, "occlusion when the normals that find no edge exceed this fraction of all",
+                                       FRACTION)
+    dynamics: str = option("random-walk", "contour process model: random-walk (eq. 11) or constant-velocity",
+                           choices=("random-walk", "constant-velocity"))
+    canny_low: float | None = option(None, "Canny low threshold", NON_NEGATIVE, default_text="half the high one")
+    canny_high: float | None = option(None, "Canny high threshold", NON_NEGATIVE,
+                                      default_text="4x the frame's median gradient magnitude")
+    resampler: str = option("systematic", "resampling scheme", choices=tuple(RESAMPLERS))
+    seed: int = option(0, "seed of the random generator (the same seed gives the same track)", SEED)
 
-    n_particles: int = 500
-    shape_space: str = "similarity"
-    degree: int = 3
-    samples_per_span: int = 2
-    normal_length: float | None = None
-    translation_noise: float | None = None
-    scale_noise: float = 0.02
-    rotation_noise: float = 0.02
-    affine_noise: float = 0.02
-    sigma: float | None = None
-    occlusion_fraction: float = 0.5
-    dynamics: str = "random-walk"
-    canny_low: float | None = None
-    canny_high: float | None = None
-    resampler: str = "systematic"
-    seed: int = 0
-
-
-def contour_points_of(model: AppearanceModel, shape: np.ndarray) -> np.ndarray:
-    """The model's contour landmarks ``(n_contour, 2)`` of a full shape ``(n, 2)``."""
-    return np.asarray(shape, dtype=np.float64)[list(model.contour.indices)]
-
-
-def shape_from_contour(model: AppearanceModel, points: np.ndarray) -> np.ndarray:
-    """A full model shape ``(n, 2)`` from its contour landmarks ``(n_contour, 2)``: the contour
-    points where the contour covers the model, the rest from the pose and shape parameters that
-    best explain the contour points (least squares on those rows, shape parameters within 3 sd)."""
-    idx = np.array(model.contour.indices)
-    n = model.n_points
-    if len(idx) == n and np.array_equal(np.sort(idx), np.arange(n)):
-        out = np.empty((n, 2))
-        out[idx] = points
-        return out
-    mean = model.mean_shape
-    p = sh.fit_pose(mean[idx], points)
-    ref = sh.apply_pose(sh.invert_pose(p), points)
-    rows = np.concatenate([idx, idx + n])
-    Phi = model.shape_modes[rows]
-    d = sh.to_vector(ref) - sh.to_vector(mean[idx])
-    lam = 1e-3 * np.trace(Phi.T @ Phi) / max(Phi.shape[1], 1)
-    b = np.linalg.solve(Phi.T @ Phi + lam * np.eye(Phi.shape[1]), Phi.T @ d)
-    lim = 3 * np.sqrt(model.shape_variances)
-    b = np.clip(b, -lim, lim)
-    full = sh.to_points(sh.to_vector(mean) + model.shape_modes @ b)
-    return sh.apply_pose(p, full)
+    def __post_init__(self):
+        check_fields(self)
 
 
 class ACTracker(Tracker):
-    """The AC tracker; its estimate is the model shape that fits the estimated contour."""
+    """The AC tracker; its estimate is the model shape that fits the estimated contour.
+
+    ``options`` (:class:`ACOptions`) and keyword ``overrides`` of its fields; an unknown name
+    is a ``TypeError``.
+    """
 
     name = "ac"
 
-    def __init__(self, model: AppearanceModel, backend: Backend | None = None, options: ACOptions | None = None, **kwargs):
-        opt = options or ACOptions(**{k: v for k, v in kwargs.items() if k in ACOptions.__dataclass_fields__})
-        if opt.n_particles < 1:
-            raise InputError(f"--particles must be at least 1, got {opt.n_particles}")
-        if opt.dynamics not in ("random-walk", "constant-velocity"):
-            raise InputError(f"dynamics must be 'random-walk' or 'constant-velocity', got {opt.dynamics!r}")
-        if opt.resampler not in pf.RESAMPLERS:
-            raise InputError(f"unknown resampler {opt.resampler!r}; choose one of {', '.join(pf.RESAMPLERS)}")
-        if not 0 < opt.occlusion_fraction <= 1:
-            raise InputError(f"occlusion fraction must lie in (0, 1], got {opt.occlusion_fraction}")
+    def __init__(self, model: AppearanceModel, backend: Backend | None = None, options: ACOptions | None = None, **overrides):
+        opt = with_overrides(options, ACOptions, overrides)
         self.model = model
         self.opt = opt
         self.backend = backend or NumpyBackend()
         self.spline = BSpline(len(model.contour.indices), opt.degree, model.contour.closed)
         self.params = self.spline.sample_parameters(max(1, int(opt.samples_per_span)))
+        # per particle and frame: the state with its noise, and points, normals and distances
+        check_memory(opt.n_particles * 8 * (12 + 12 * len(self.params)), f"a contour tracker of {opt.n_particles} particles")
         # The measurement points' basis rows, computed once: points = B Q, tangents = dB Q.
         self.B = self.spline.basis(self.params)
         self.dB = self.spline.basis_derivative(self.params)
@@ -120,7 +89,7 @@ class ACTracker(Tracker):
     # -- set-up and re-initialisation ----------------------------------------------------------------
     def reset(self, shape: np.ndarray, keep_template: bool = False) -> None:
         """Put every particle on the contour of a full shape ``(n, 2)`` (the AAM's result)."""
-        Q = self.spline.control_points_through(contour_points_of(self.model, shape))
+        Q = self.spline.control_points_through(self.model.contour_points(shape))
         if not keep_template or not hasattr(self, "space"):
             self.space = ShapeSpace(Q, self.opt.shape_space)
             size = float(sh.shape_size(shape))
@@ -158,10 +127,9 @@ class ACTracker(Tracker):
         pv = self._P0 + X @ self._G.T  # (N, 2M): [x..., y...]
         tv = self._T0 + X @ self._H.T
         pts = np.stack([pv[:, :M], pv[:, M:]], axis=-1)
-        nrm = np.stack([-tv[:, M:], tv[:, :M]], axis=-1)
-        nrm /= np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
+        nrm = unit_normals(np.stack([tv[:, :M], tv[:, M:]], axis=-1))
         edges = edge_map(frame, self.opt.canny_low, self.opt.canny_high)
-        res = self.backend.edge_search(self.backend.upload_edges(edges), pts, nrm, self.length)
+        res = self.backend.edge_search(edges, pts, nrm, self.length)
         return res.dist.sum(axis=1, dtype=np.float64), (~res.found).sum(axis=1)
 
     def advance(self, frame) -> tuple[np.ndarray, bool, dict]:
@@ -195,4 +163,4 @@ class ACTracker(Tracker):
 
     def _result(self, X, occluded, info) -> FrameResult:
         info["contour"] = self.curve(X)
-        return FrameResult(self.index, shape_from_contour(self.model, self.contour(X)), occluded, None, None, None, info)
+        return FrameResult(self.index, self.model.shape_from_contour(self.contour(X)), occluded, None, None, None, info)

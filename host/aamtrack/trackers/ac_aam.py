@@ -15,31 +15,35 @@ from __future__ import annotations
 import numpy as np
 
 from ..backends import Backend
-from ..fitting import Fitter
+from ..fitting import DEFAULT_MAX_ITER, Fitter
 from ..model import AppearanceModel
-from .ac import ACOptions, ACTracker, shape_from_contour
+from .ac import ACOptions, ACTracker
 from .base import FrameResult, Tracker
 
 
 class ACAAMTracker(Tracker):
-    """AC-AAM; ``info["contour"]`` holds the AC contour of every frame for drawing."""
+    """AC-AAM; ``info["contour"]`` holds the AC contour of every frame for drawing.
+
+    ``options`` (:class:`ACOptions`) and keyword ``overrides`` of its fields go to the contour
+    tracker; ``max_iter``: the AAM search's iteration limit; ``restarts``: the AC particles
+    that also start a search on the frame an occlusion ends.
+    """
 
     name = "ac-aam"
 
     def __init__(self, model: AppearanceModel, backend: Backend | None = None, options: ACOptions | None = None,
-                 max_iter: int = 30, restarts: int = 5, **kwargs):
+                 max_iter: int = DEFAULT_MAX_ITER, restarts: int = 5, **overrides):
         self.model = model
         self.fitter = Fitter(model, backend, max_iter=max_iter)
         self.backend = self.fitter.backend
-        self.ac = ACTracker(model, self.backend, options, **kwargs)
+        self.ac = ACTracker(model, self.backend, options, **overrides)
         self.restarts = int(restarts)
         self.index = -1
         self.was_occluded = False
 
     def start(self, frame, init_shape) -> FrameResult:
         self.index = 0
-        fh = self.backend.upload(frame)
-        fit = self.fitter.fit_from_shape(fh, init_shape)
+        fit = self.fitter.fit_from_shape(frame, init_shape)
         self.ac.reset(fit.shape)
         return FrameResult(0, fit.shape, False, fit.error, fit.pose, fit.appearance,
                            {"contour": self.ac.curve(self.ac.estimate), "iterations": fit.iterations})
@@ -52,12 +56,12 @@ class ACAAMTracker(Tracker):
         if occluded:
             self.was_occluded = True
             return FrameResult(self.index, None, True, None, None, None, info)
-        fh = self.backend.upload(frame)
-        fit = self.fitter.fit_from_shape(fh, shape_from_contour(self.model, contour))
+        fh = self.backend.as_frame(frame)
+        fit = self.fitter.fit_from_shape(fh, self.model.shape_from_contour(contour))
         if self.was_occluded and self.restarts > 0:
             best = np.argsort(self.ac.last_weights)[::-1][: self.restarts]
             for X_i in self.ac.last_particles[best]:
-                cand = self.fitter.fit_from_shape(fh, shape_from_contour(self.model, self.ac.contour(X_i)))
+                cand = self.fitter.fit_from_shape(fh, self.model.shape_from_contour(self.ac.contour(X_i)))
                 if cand.error < fit.error:
                     fit = cand
         self.was_occluded = False

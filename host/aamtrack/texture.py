@@ -1,0 +1,35 @@
+"""Photometric normalisation of textures and the Lorentzian of the texture error.
+
+A texture is a vector of ``m`` grey levels sampled at the model's texture pixels. It is
+standardised over its pixels (zero mean, unit population variance); a texture whose standard
+deviation is at most :data:`FLAT_TEXTURE_STD` grey levels is *flat* and standardises to all
+zeros, a defined case rather than a division by zero. The model's mean texture and modes live in
+that standardised space (Cootes, Edwards, Taylor 1998; Hoffmann, Herbst, Hunter 2007, eq. 3).
+
+The OpenCL kernels compute the same functions (``kernels/aam_common.h``: ``AAM_FLAT_STD``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: A texture whose standard deviation (grey levels, 0..255 scale) is at most this is flat.
+FLAT_TEXTURE_STD = 1e-3
+
+
+def standardise(textures: np.ndarray) -> np.ndarray:
+    """Zero-mean, unit-variance textures over the last axis (population std); flat ones -> 0.
+
+    ``textures (..., m)`` any real dtype; returns ``(..., m) float64``.
+    """
+    t = np.asarray(textures, dtype=np.float64)
+    mu = t.mean(axis=-1, keepdims=True)
+    d = t - mu
+    sd = np.sqrt(np.mean(d * d, axis=-1, keepdims=True))
+    flat = sd <= FLAT_TEXTURE_STD
+    return np.where(flat, 0.0, d / np.where(flat, 1.0, sd))
+
+
+def lorentzian(E: np.ndarray, sigma_s: float) -> np.ndarray:
+    """Eq. 16 of Hoffmann et al. 2007: ``rho = log(1 + E / (2 sigma_s^2))``, float64."""
+    return np.log1p(np.asarray(E, dtype=np.float64) / (2.0 * float(sigma_s) ** 2))
