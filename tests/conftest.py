@@ -22,6 +22,15 @@ def model(sequence):
 
 
 @pytest.fixture(scope="session")
+def model_file(model, tmp_path_factory):
+    from aamtrack.modelfile import save_model
+
+    p = tmp_path_factory.mktemp("m") / "model.npz"
+    save_model(model, p)
+    return p
+
+
+@pytest.fixture(scope="session")
 def sequence_files(sequence, tmp_path_factory):
     return sequence.write(tmp_path_factory.mktemp("sequence"))
 

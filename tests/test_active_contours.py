@@ -1,10 +1,12 @@
 import numpy as np
+import pytest
 
 from aamtrack.backends import get_backend
 from aamtrack.evaluation import score_track
 from aamtrack.trackers import ACAAMTracker, ACOptions, ACTracker
 
 
+@pytest.mark.slow
 def test_ac_aam_switches_the_aam_off_under_occlusion_and_resumes(model, sequence):
     tracker = ACAAMTracker(model, get_backend("opencl"), ACOptions(n_particles=500, seed=4))
     res = list(tracker.track(sequence.frames.astype(np.float32), sequence.landmarks[0]))

@@ -106,6 +106,7 @@ def test_existing_output_needs_force(trained, sequence_files, tmp_path):
     assert rc == 2 and out.read_text() == "keep me"
 
 
+@pytest.mark.slow
 def test_particle_filter_from_the_command_line_is_reproducible(trained, sequence_files, sequence, tmp_path):
     outs = []
     for name in ("a.csv", "b.csv"):

@@ -1,9 +1,16 @@
 import json
 
 import cv2
+import numpy as np
+import pytest
 
+from aamtrack import synthetic
 from aamtrack.cli import main
+from aamtrack.evaluation import score_track
 from aamtrack.output import read_track
+from aamtrack.render import COLOURS
+
+from conftest import opencl_devices
 
 
 def frame_count(path):
@@ -15,21 +22,34 @@ def frame_count(path):
     return n
 
 
+@pytest.mark.slow
 def test_demo_writes_every_output(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--quick", "-q"]) == 0
     summary = json.loads((out / "summary.json").read_text())
-    for name in ("aam", "ac-aam", "aam-pf"):
-        frames, occ, shapes = read_track(out / f"track_{name}.csv")
-        assert len(frames) == 115
-        assert frame_count(out / f"overlay_{name}.mp4") == 115
-    for png in ("figure.png", "errors.png"):
-        img = cv2.imread(str(out / png))
-        assert img is not None and img.size > 0
+    truth = synthetic.make_sequence(seed=0)
+    report = (out / "report.md").read_text()
     fig = cv2.imread(str(out / "figure.png"))
     assert fig.shape[0] == 3 * 240 and fig.shape[1] == 6 * 320  # three trackers x the paper's six frames
-    report = (out / "report.md").read_text()
-    assert "| aam-pf |" in report and "figure.png" in report
+    for row, name in enumerate(("aam", "ac-aam", "aam-pf")):
+        frames, occ, shapes = read_track(out / f"track_{name}.csv")
+        assert len(frames) == 115 and frame_count(out / f"overlay_{name}.mp4") == 115
+        # the summary's numbers are those of the CSV against the ground truth, computed again here
+        s = score_track(shapes, occ, truth.landmarks, truth.occluded()).summary()
+        for key in ("tracked_before", "tracked_outside", "tracked_after", "estimated_fraction"):
+            assert summary["trackers"][name][key] == pytest.approx(s[key], abs=1e-12), (name, key)
+        assert summary["trackers"][name]["median_error"] == pytest.approx(s["median_error"], rel=1e-9)
+        # and the report's table shows them
+        line = next(l for l in report.splitlines() if l.startswith(f"| {name} |"))
+        assert f"| {s['median_error']:.3f} |" in line and f"| {s['tracked_after']:.3f} |" in line
+        # each tracker's row of the figure has its estimate drawn in its colour on the frames with one
+        tile_row = fig[240 * row:240 * (row + 1)]
+        drawn = np.all(np.abs(tile_row.astype(int) - COLOURS[name]) <= 2, axis=2)
+        assert drawn.sum() > 200, name
+    for png in ("figure.png", "errors.png"):
+        img = cv2.imread(str(out / png))
+        assert img is not None and img.std() > 10  # a picture, not a blank
+    assert "figure.png" in report
     t = summary["trackers"]
     # the particle filter tracks after the occlusion; the deterministic tracker does not
     assert t["aam-pf"]["tracked_after"] >= 0.9 and t["aam"]["tracked_after"] < 0.2
@@ -56,12 +76,32 @@ def test_track_overlay_and_plot_and_fit_overlay(sequence_files, tmp_path):
 
 
 def test_devices_and_bench_commands(capsys):
+    from aamtrack.backends.opencl import choose_variant, list_devices
     assert main(["devices"]) == 0
     out = capsys.readouterr().out
     assert "would be used" in out and "--device" in out
-    assert main(["bench", "--particles", "20", "--pixels", "400", "--modes", "3", "--device", "0:0"]) == 0
+    devices = opencl_devices()
+    if not devices:
+        assert "no OpenCL device" in out
+        return
+    for (pi, di, _, d), spec in zip(list_devices(), devices):
+        assert f"{spec}  {d.name}" in out and f"variant {choose_variant(d).name}" in out
+    spec = devices[0]
+    default = choose_variant(list_devices()[0][3]).name  # whatever the device is: a CPU or not
+    assert main(["bench", "--particles", "20", "--pixels", "400", "--modes", "3", "--device", spec]) == 0
     out = capsys.readouterr().out
-    assert "vs numpy" in out and "opencl 0:0 runs" in out
+    rows = {}
+    for line in out.splitlines():
+        if line.startswith(("opencl ", "numpy ", "cv2.")):
+            name = line[:34].strip()
+            rows[name] = [float(v.rstrip("x%")) for v in line[34:].split()]
+    assert f"opencl {spec} {default} (default)" in rows and f"opencl {spec} group" in rows
+    for name, values in rows.items():
+        assert values[0] > 0, name  # ms per frame
+        if name.startswith("opencl"):
+            ms, vs_numpy, vs_remap, ceiling = values
+            base = rows["numpy float32 reimpl."][0]
+            assert vs_numpy == pytest.approx(base / ms, rel=0.06, abs=0.06) and 0 < ceiling <= 100
 
 
 def test_help_has_examples(capsys):

@@ -14,6 +14,7 @@ def run(tracker, seq, n=None):
     return res, shapes, occ
 
 
+@pytest.mark.slow
 def test_particle_filter_tracks_through_the_occlusion(model, sequence):
     tracker = AAMParticleFilter(model, get_backend("opencl"), PFOptions(n_particles=1000, seed=3))
     res, shapes, occ = run(tracker, sequence)

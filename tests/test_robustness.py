@@ -17,18 +17,11 @@ from aamtrack.backends import NumpyBackend, get_backend
 from aamtrack.cli import main
 from aamtrack.errors import InputError, ModelFormatError
 from aamtrack.landmarks import parse_asf, parse_pts
-from aamtrack.modelfile import load_model, save_model
+from aamtrack.modelfile import load_model
 from aamtrack.output import read_track
 from aamtrack.trackers import AAMParticleFilter, AAMTracker, ACAAMTracker, ACOptions, PFOptions
 
 from tolerances import E_RTOL, OUTSIDE_ATOL
-
-
-@pytest.fixture(scope="module")
-def model_file(model, tmp_path_factory):
-    p = tmp_path_factory.mktemp("m") / "model.npz"
-    save_model(model, p)
-    return p
 
 
 def cli(*argv, timeout=300):
@@ -195,6 +188,7 @@ def test_backends_agree_on_arbitrary_particles(model, sequence, data):
 
 
 # -- output safety -----------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_sigint_keeps_the_rows_so_far(model_file, sequence_files, tmp_path):
     out = tmp_path / "t.csv"
     proc = subprocess.Popen([sys.executable, "-m", "aamtrack", "track", sequence_files["video"], "-m", str(model_file),

@@ -342,7 +342,7 @@ def cmd_track(args) -> int:
         bar.close()
         if overlay is not None:
             overlay.abandon()
-        kept = writer.abandon()
+        kept = writer.abandon(keep=not isinstance(e, OutputError))  # a full disk keeps nothing, not half a row
         where = f"the rows so far are in {kept}" if kept else "nothing was kept"
         if isinstance(e, KeyboardInterrupt):
             print(f"aamtrack: interrupted after {writer.rows} frames; {where}", file=sys.stderr)
@@ -442,14 +442,14 @@ def cmd_bench(args) -> int:
     rows = res["rows"]
     base = {r["method"]: r["ms"] for r in rows}
     print()
-    print(f"{'method':28s} {'ms/frame':>10s} {'vs numpy':>9s} {'vs remap':>9s} {'of ceiling':>10s}")
+    print(f"{'method':34s} {'ms/frame':>10s} {'vs numpy':>9s} {'vs remap':>9s} {'of ceiling':>10s}")
     print(f"(numpy: {NUMPY_BASELINE}, a float32 reimplementation of the score in NumPy; remap: a cv2.remap loop)")
     for r in rows:
         extra = ""
         if r["method"].startswith("opencl"):
             ceil = res["devices"][r["method"].split()[1]]["ceiling_samples_per_s"]
             extra = f"{base[NUMPY_BASELINE] / r['ms']:8.1f}x {base['cv2.remap loop'] / r['ms']:8.1f}x {r['samples_per_s'] / ceil:9.0%}"
-        print(f"{r['method']:28s} {r['ms']:10.2f} {extra}")
+        print(f"{r['method']:34s} {r['ms']:10.2f} {extra}")
     return 0
 
 

@@ -20,7 +20,7 @@ from .backends import get_backend
 from .evaluation import score_track
 from .landmarks import read_pts
 from .modelfile import load_model, save_model
-from .output import TrackWriter, read_track
+from .output import TrackWriter, atomic_write_text, read_track
 from .progress import Progress
 from .trackers import make_tracker
 from .training import train
@@ -116,9 +116,9 @@ def run_demo(out="aamtrack-demo", quick: bool = False, seed: int = 0, backend: s
         table, "",
         "![figure](figure.png)", "", "![errors](errors.png)", "",
     ]
-    (out / "report.md").write_text("\n".join(report))
+    atomic_write_text(out / "report.md", "\n".join(report))
     paths["report"] = str(out / "report.md")
-    (out / "summary.json").write_text(json.dumps({"trackers": results, "paths": paths}, indent=2, default=float))
+    atomic_write_text(out / "summary.json", json.dumps({"trackers": results, "paths": paths}, indent=2, default=float))
     if not quiet:
         print(f"backend: {be.name}; {seq.n_frames} frames, truly occluded frames {occ_frames[0] + 1}-{occ_frames[-1] + 1}")
         print(table)

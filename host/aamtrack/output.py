@@ -140,14 +140,16 @@ class TrackWriter:
             self.fh.close()
         return self.file.commit()
 
-    def abandon(self) -> Path | None:
-        """Keep the rows so far in ``<stem>.incomplete.csv``; returns its path, or ``None``
-        where they cannot be kept (the disk is full: then nothing is left behind)."""
+    def abandon(self, keep: bool = True) -> Path | None:
+        """Stop early: keep the rows so far in ``<stem>.incomplete.csv`` and return its path, or
+        (``keep=False``, or where they cannot be kept) remove them and return ``None``."""
         try:
             self.fh.close()
         except OSError as e:
             if e.errno not in DISK_FULL:
                 raise
+            keep = False
+        if not keep:
             self.file.discard()
             return None
         return self.file.keep_as(self.path.with_name(self.path.stem + ".incomplete" + self.path.suffix))
