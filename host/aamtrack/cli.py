@@ -453,6 +453,17 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def _command_line_hint(e: AamtrackError) -> str:
+    """The flags that answer a library error, for the command line's message."""
+    from .errors import BackendUnavailable, OutputExists
+
+    if isinstance(e, OutputExists):
+        return "; pass --force to overwrite it"
+    if isinstance(e, BackendUnavailable):
+        return " (on the command line: --device P:D, or --backend numpy)"
+    return ""
+
+
 COMMANDS = {"train": cmd_train, "track": cmd_track, "fit": cmd_fit, "demo": cmd_demo, "devices": cmd_devices, "bench": cmd_bench}
 
 
@@ -468,11 +479,8 @@ def main(argv=None) -> int:
     except OutputError as e:  # not bad input, not a fault of ours: the message says what to do
         print(f"aamtrack: error: {e}", file=sys.stderr)
         return 1
-    except InputError as e:
-        print(f"aamtrack: error: {e}", file=sys.stderr)
-        return 2
-    except AamtrackError as e:
-        print(f"aamtrack: error: {e}", file=sys.stderr)
+    except AamtrackError as e:  # bad input, or a backend that cannot run here: say what to pass instead
+        print(f"aamtrack: error: {e}{_command_line_hint(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("aamtrack: interrupted", file=sys.stderr)

@@ -22,7 +22,7 @@ from .landmarks import read_pts
 from .modelfile import load_model, save_model
 from .output import TrackWriter, atomic_write_text, read_track
 from .progress import Progress
-from .trackers import make_tracker
+from .trackers import TRACKER_OPTIONS, make_tracker
 from .training import train
 from .video import FrameSource, read_image
 
@@ -47,6 +47,10 @@ def format_table(rows: dict) -> str:
     return "\n".join(lines)
 
 
+#: Particles of the quick demo (the tests'); the full demo uses each tracker's default.
+QUICK_PARTICLES = {"aam-pf": 300, "ac-aam": 200, "ac": 200}
+
+
 def run_demo(out="aamtrack-demo", quick: bool = False, seed: int = 0, backend: str = "auto", device=None,
              quiet: bool = False, show_progress=None, trackers=DEMO_TRACKERS) -> dict:
     """Run the demo into folder ``out``; returns the per-tracker summaries."""
@@ -65,10 +69,8 @@ def run_demo(out="aamtrack-demo", quick: bool = False, seed: int = 0, backend: s
     paths = {"model": str(out / "model.npz"), "sequence": files["video"]}
     for name in trackers:
         opts = {}
-        if name == "aam-pf":
-            opts = dict(n_particles=300 if quick else 1000, seed=seed)
-        elif name == "ac-aam":
-            opts = dict(n_particles=200 if quick else 500, seed=seed)
+        if name in TRACKER_OPTIONS:  # the options' defaults, fewer particles when quick
+            opts = dict(seed=seed, **({"n_particles": QUICK_PARTICLES[name]} if quick else {}))
         tracker = make_tracker(name, model, be, **opts)
         source = FrameSource.open(files["video"])
         csv = out / f"track_{name}.csv"

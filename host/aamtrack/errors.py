@@ -14,6 +14,10 @@ class InputError(AamtrackError, ValueError):
     """Bad input from the user: a file, its contents, or an option value."""
 
 
+class OutputExists(InputError):
+    """An output file exists and was not to be overwritten."""
+
+
 class ModelFormatError(InputError):
     """A model file that cannot be loaded: truncated, of another format version, missing arrays."""
 

@@ -15,7 +15,7 @@ import secrets
 from contextlib import contextmanager
 from pathlib import Path
 
-from .errors import InputError, OutputError
+from .errors import InputError, OutputError, OutputExists
 
 #: errno values that mean the disk (or the user's quota) is full
 DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
@@ -27,7 +27,7 @@ def check_writable(path, force: bool = True) -> Path:
     if p.exists() and p.is_dir():
         raise InputError(f"{p}: is a directory")
     if p.exists() and not force:
-        raise InputError(f"{p}: exists; pass --force to overwrite it")
+        raise OutputExists(f"{p}: exists, and force is off")
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
         raise InputError(f"{p}: folder {parent} does not exist")

@@ -29,8 +29,8 @@ from .base import (Backend, EdgeResult, ModelTables, PreparedModel, PreparedWarp
 log = logging.getLogger(__name__)
 
 NO_PLATFORM_HELP = ('install an OpenCL platform: pip install "pyopencl[pocl]" gives a CPU device; '
-                    "choose a device with --device or PYOPENCL_CTX (e.g. PYOPENCL_CTX=0:0), "
-                    "or run the NumPy reference with --backend numpy")
+                    "choose a device with PYOPENCL_CTX (e.g. PYOPENCL_CTX=0:0) or the device argument, "
+                    "or use the NumPy reference backend")
 
 KERNEL_FILES = ("aam_sample.cl", "aam_score.cl", "aam_edges.cl", "aam_ceiling.cl")
 

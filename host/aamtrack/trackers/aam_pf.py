@@ -33,9 +33,9 @@ from ..backends import Backend
 from ..checks import check_memory
 from ..fitting import DEFAULT_MAX_ITER, Fitter
 from ..model import AppearanceModel, apply_update
-from ..options import AT_LEAST_ONE, COUNT, ITERATIONS, NON_NEGATIVE, POSITIVE, SEED, check_fields, option, with_overrides
-from ..particles import RESAMPLERS
-from .base import FrameResult, Tracker
+from ..options import AT_LEAST_ONE, ITERATIONS, NON_NEGATIVE, POSITIVE, check_fields, option, with_overrides
+from .base import (FrameResult, Tracker, particles_option, resampler_option, rotation_noise_option, scale_noise_option,
+                   seed_option, translation_noise_option)
 
 
 @dataclass(frozen=True)
@@ -50,12 +50,11 @@ class PFOptions:
     rest; values are checked when the options are made.
     """
 
-    n_particles: int = option(1000, "particles per frame", COUNT, flag="--particles", metavar="N")
-    resampler: str = option("systematic", "resampling scheme", choices=tuple(RESAMPLERS))
-    translation_noise: float | None = option(None, "process noise std of the translation, image pixels", NON_NEGATIVE,
-                                             metavar="PX", default_text="2% of the object size")
-    scale_noise: float = option(0.01, "process noise std of the scale, relative", NON_NEGATIVE, metavar="REL")
-    rotation_noise: float = option(0.01, "process noise std of the rotation, radians", NON_NEGATIVE, metavar="RAD")
+    n_particles: int = particles_option(1000)
+    resampler: str = resampler_option()
+    translation_noise: float | None = translation_noise_option("2% of the object size")
+    scale_noise: float = scale_noise_option(0.01)
+    rotation_noise: float = rotation_noise_option(0.01)
     appearance_noise: float = option(0.1, "process noise std of each appearance parameter, in its training std",
                                      NON_NEGATIVE, metavar="SD")
     sigma_s: float | None = option(None, "Lorentzian scale sigma_s of eq. 16", POSITIVE,
@@ -72,7 +71,7 @@ class PFOptions:
     max_spread: float = option(4.0, "the largest growth factor of the noise while occluded", AT_LEAST_ONE)
     recovery_updates: int = option(20, "while occluded, this many of the best particles take an AAM update step "
                                    "and replace the worst (0: the paper's pure random walk)", ITERATIONS, metavar="K")
-    seed: int = option(0, "seed of the random generator (the same seed gives the same track)", SEED)
+    seed: int = seed_option()
 
     def __post_init__(self):
         check_fields(self)

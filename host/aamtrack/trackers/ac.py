@@ -23,9 +23,9 @@ from ..checks import check_memory
 from ..contours import BSpline, ShapeSpace, unit_normals
 from ..edgemap import edge_map
 from ..model import AppearanceModel
-from ..options import COUNT, FRACTION, NON_NEGATIVE, POSITIVE, SEED, check_fields, option, with_overrides
-from ..particles import RESAMPLERS
-from .base import FrameResult, Tracker
+from ..options import COUNT, FRACTION, NON_NEGATIVE, POSITIVE, check_fields, option, with_overrides
+from .base import (FrameResult, Tracker, particles_option, resampler_option, rotation_noise_option, scale_noise_option,
+                   seed_option, translation_noise_option)
 
 
 @dataclass(frozen=True)
@@ -33,17 +33,16 @@ class ACOptions:
     """Options of the AC tracker; ``None``: a default derived from the object's size. Each
     field's help says what it is; values are checked when the options are made."""
 
-    n_particles: int = option(500, "particles per frame", COUNT, flag="--particles", metavar="N")
+    n_particles: int = particles_option(500)
     shape_space: str = option("similarity", "contour shape space: similarity (4 dimensions, the paper's) or affine (6)",
                               choices=("similarity", "affine"))
     degree: int = option(3, "B-spline degree", choices=(2, 3), flag="--spline-degree")
     samples_per_span: int = option(2, "measurement points per B-spline span", COUNT)
     normal_length: float | None = option(None, "edge search length along each normal, pixels", POSITIVE, metavar="PX",
                                          default_text="8% of the object size, at least 5")
-    translation_noise: float | None = option(None, "process noise std of the translation, image pixels", NON_NEGATIVE,
-                                             metavar="PX", default_text="2.5% of the object size")
-    scale_noise: float = option(0.02, "process noise std of the scale, relative", NON_NEGATIVE, metavar="REL")
-    rotation_noise: float = option(0.02, "process noise std of the rotation, radians", NON_NEGATIVE, metavar="RAD")
+    translation_noise: float | None = translation_noise_option("2.5% of the object size")
+    scale_noise: float = scale_noise_option(0.02)
+    rotation_noise: float = rotation_noise_option(0.02)
     affine_noise: float = option(0.02, "process noise std of the other linear terms of the affine shape space",
                                  NON_NEGATIVE, metavar="REL")
     sigma: float | None = option(None, "sigma of eq. 12, pixels", POSITIVE, flag="--contour-sigma", metavar="PX",
@@ -55,8 +54,8 @@ class ACOptions:
     canny_low: float | None = option(None, "Canny low threshold", NON_NEGATIVE, default_text="half the high one")
     canny_high: float | None = option(None, "Canny high threshold", NON_NEGATIVE,
                                       default_text="4x the frame's median gradient magnitude")
-    resampler: str = option("systematic", "resampling scheme", choices=tuple(RESAMPLERS))
-    seed: int = option(0, "seed of the random generator (the same seed gives the same track)", SEED)
+    resampler: str = resampler_option()
+    seed: int = seed_option()
 
     def __post_init__(self):
         check_fields(self)

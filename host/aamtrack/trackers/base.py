@@ -8,6 +8,9 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
+from ..options import COUNT, NON_NEGATIVE, SEED, option
+from ..particles import RESAMPLERS
+
 
 @dataclass
 class FrameResult:
@@ -60,3 +63,29 @@ class Tracker(ABC):
             else:
                 res = self.step(frame)
             yield frame, res
+
+
+# -- the option fields every particle tracker has: one declaration, so one flag and one help ----------
+def particles_option(default: int):
+    return option(default, "particles per frame", COUNT, flag="--particles", metavar="N")
+
+
+def resampler_option():
+    return option("systematic", "resampling scheme", choices=tuple(RESAMPLERS))
+
+
+def translation_noise_option(default_text: str):
+    return option(None, "process noise std of the translation, image pixels", NON_NEGATIVE, metavar="PX",
+                  default_text=default_text)
+
+
+def scale_noise_option(default: float):
+    return option(default, "process noise std of the scale, relative", NON_NEGATIVE, metavar="REL")
+
+
+def rotation_noise_option(default: float):
+    return option(default, "process noise std of the rotation, radians", NON_NEGATIVE, metavar="RAD")
+
+
+def seed_option():
+    return option(0, "seed of the random generator (the same seed gives the same track)", SEED)
