@@ -130,3 +130,19 @@ def test_option_errors_are_one_line_exit_2():
         p = subprocess.run([sys.executable, "-m", "aamtrack", *argv], capture_output=True, text=True)
         lines = [l for l in p.stderr.splitlines() if l.strip()]
         assert p.returncode == 2 and len(lines) == 1 and lines[0].startswith("aamtrack: error:"), p.stderr
+
+
+def test_train_with_a_given_triangulation(sequence_files, tmp_path):
+    from aamtrack.modelfile import load_model
+    tri = tmp_path / "mesh.txt"
+    tri.write_text("# a fan from landmark 0\n" + "\n".join(f"0 {i} {i + 1}" for i in range(1, 13)) + "\n")
+    out = tmp_path / "m.npz"
+    assert main(["train", *sequence_files["images"], "-o", str(out), "--triangles", str(tri), "--perturbations", "100", "-q"]) == 0
+    assert len(load_model(out).texture_table.triangles) == 12
+    for text in ("0 1 2\n0 1 x\n", "0 1 2 3\n", "0 1 14\n", "", "0 0 1\n"):
+        tri.write_text(text)
+        p = subprocess.run([sys.executable, "-m", "aamtrack", "train", *sequence_files["images"], "-o", str(tmp_path / "m2.npz"),
+                            "--triangles", str(tri)], capture_output=True, text=True)
+        lines = [l for l in p.stderr.splitlines() if l.strip()]
+        assert p.returncode == 2 and len(lines) == 1 and str(tri) in lines[0], (text, p.stderr)
+    assert not (tmp_path / "m2.npz").exists()

@@ -2,8 +2,7 @@ import numpy as np
 import pytest
 
 from aamtrack import shapes as sh
-from aamtrack.backends import NumpyBackend
-from aamtrack.backends import WarpTables
+from aamtrack.backends import NumpyBackend, WarpTables
 from aamtrack.backends.numpy_backend import bilinear
 from aamtrack.errors import InputError
 from aamtrack.fitting import Fitter
@@ -107,15 +106,55 @@ def test_training_input_errors(sequence):
         train(f[:2], lm[:2])
     with pytest.raises(InputError, match="same points"):
         train(f[:3], [lm[0], lm[1], lm[2][:10]])
-    dup = lm[0].copy(); dup[3] = dup[4]
-    with pytest.raises(InputError, match="coincide"):
-        train(f[:3], [dup, lm[1], lm[2]])
     off = lm[0].copy(); off[0] = [-20, 5]
     with pytest.raises(InputError, match="outside"):
         train(f[:3], [off, lm[1], lm[2]])
     line = np.stack([np.arange(14.0) * 5 + 10, np.arange(14.0) * 3 + 10], axis=1)
     with pytest.raises(InputError, match="collinear"):
         train(f[:3], [line, lm[1], lm[2]])
+
+
+def real_annotation_quirks(sequence, frame, k=0):
+    """The sequence's 14 landmarks of ``frame`` and 5 more, as real annotations come: one that
+    coincides with landmark 2 in every image (a closed mouth's inner lips), one that coincides
+    with landmark 7 in the first three training images only, and three exactly collinear ones on
+    the outline between landmarks 4 and 5 (a straight jaw)."""
+    lm = sequence.landmarks[frame]
+    a, b = lm[4], lm[5]
+    extra = [lm[2], lm[7] if k < 3 else lm[7] + [0.25, 0.0], a + 0.25 * (b - a), a + 0.5 * (b - a), a + 0.75 * (b - a)]
+    return np.vstack([lm, extra])
+
+
+def test_training_takes_coincident_and_collinear_landmarks(sequence):
+    idx = sequence.training_frames
+    frames = [sequence.frames[i] for i in idx]
+    lms = [real_annotation_quirks(sequence, i, k) for k, i in enumerate(idx)]
+    model = train(frames, lms, TrainingOptions(n_perturbations=600), contour="0-13:closed")
+    assert model.n_points == 19 and model.n_pixels > 1000
+    fitter = Fitter(model)
+    rng = np.random.default_rng(3)
+    errs = []
+    for f in (9, 23, 71, 97):  # frames it was not trained on
+        truth = real_annotation_quirks(sequence, f, 5)
+        res = fitter.fit_from_shape(sequence.frames[f], similarity_jitter(truth, rng, 0.05, 0.05, 5.0))
+        errs.append(sh.normalised_error(res.shape, truth))
+    assert max(errs) < 0.05, errs
+
+
+def test_a_given_triangulation_is_used_as_it_is(sequence, tmp_path):
+    """``triangles=``: the model's mesh is the one given (oriented), not Delaunay's."""
+    idx = sequence.training_frames
+    frames = [sequence.frames[i] for i in idx]
+    lms = [sequence.landmarks[i] for i in idx]
+    fan = np.array([[0, i, i + 1] for i in range(1, 13)])  # a fan from landmark 0 over the outline
+    fan[::2] = fan[::2, ::-1]  # some clockwise: they are reoriented
+    model = train(frames, lms, TrainingOptions(n_perturbations=120), contour="0-13:closed", triangles=fan)
+    assert sorted(map(tuple, np.sort(model.texture_table.triangles, axis=1))) == sorted(map(tuple, np.sort(fan, axis=1)))
+    from aamtrack.mesh import triangle_areas
+    assert np.all(triangle_areas(model.mean_shape, model.texture_table.triangles) >= 0)
+    for bad, match in (([[0, 1, 99]], "outside 0..13"), ([[0, 1, 1]], "twice"), ([[0, 1]], "shape"), ([[0, 1, 2.5]], "whole")):
+        with pytest.raises(InputError, match=match):
+            train(frames, lms, TrainingOptions(n_perturbations=60), triangles=bad)
 
 
 def test_contour_spec():

@@ -95,7 +95,9 @@ def test_bad_init_files_on_the_command_line(model_file, sequence_files, tmp_path
     assert one_line_error(p) and match in p.stderr and "bad.pts" in p.stderr
 
 
-def test_bad_training_landmarks_on_the_command_line(sequence, tmp_path):
+def test_training_landmarks_on_the_command_line(sequence, tmp_path):
+    """A landmark that coincides with another in one image is normal (a closed mouth) and
+    trains; landmarks off the image are bad input naming the image."""
     from aamtrack.landmarks import write_pts
     imgs = []
     for k, t in enumerate(sequence.training_frames[:3]):
@@ -103,12 +105,18 @@ def test_bad_training_landmarks_on_the_command_line(sequence, tmp_path):
         cv2.imwrite(str(img), sequence.frames[t])
         lm = sequence.landmarks[t].copy()
         if k == 1:
-            lm[5] = lm[6]  # duplicate landmark
+            lm[5] = lm[6]  # coincident landmarks
         write_pts(img.with_suffix(".pts"), lm)
         imgs.append(img)
-    p = cli("train", *imgs, "-o", tmp_path / "m.npz")
-    assert one_line_error(p) and "t1.png" in p.stderr and "coincide" in p.stderr
-    assert not (tmp_path / "m.npz").exists()
+    p = cli("train", *imgs, "-o", tmp_path / "m.npz", "--perturbations", "100", "-q")
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "m.npz").exists()
+    lm = sequence.landmarks[sequence.training_frames[2]].copy()
+    lm[3] = [-40.0, 10.0]
+    write_pts(imgs[2].with_suffix(".pts"), lm)
+    p = cli("train", *imgs, "-o", tmp_path / "m2.npz")
+    assert one_line_error(p) and "t2.png" in p.stderr and "outside" in p.stderr
+    assert not (tmp_path / "m2.npz").exists()
 
 
 def test_model_file_that_is_not_a_model(tmp_path, sequence_files):

@@ -151,6 +151,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, metavar="MODEL.npz")
     p.add_argument("--contour", default=None, metavar="SPEC",
                    help="the outline points and whether the outline is closed, e.g. 0-13:closed or 0-16:open; default all points, closed")
+    p.add_argument("--triangles", default=None, metavar="FILE",
+                   help="a given triangulation: one triangle a line, three 0-based landmark indices "
+                        "(default: the Delaunay triangulation of the mean shape)")
     from .training import TrainingOptions
 
     _add_option_flags(p, {"train": TrainingOptions})
@@ -265,7 +268,14 @@ def cmd_train(args) -> int:
         names.append(str(path))
     opt = TrainingOptions(**_given_options(args, TrainingOptions))
     bar = Progress("training", len(images), enabled=_show_progress(args))
-    model = train(images, lms, opt, contour=args.contour, names=names, progress=lambda d, t: bar.update(d, t))
+    triangles = None
+    if args.triangles is not None:
+        from .landmarks import read_triangles
+        from .mesh import check_triangles
+
+        triangles = check_triangles(read_triangles(args.triangles), len(lms[0]) if lms else 0, name=args.triangles)
+    model = train(images, lms, opt, contour=args.contour, names=names, progress=lambda d, t: bar.update(d, t),
+                  triangles=triangles)
     bar.close()
     save_model(model, args.output, force=args.force)
     if not args.quiet:

@@ -203,3 +203,31 @@ def find_landmarks_for(image_path) -> Path:
         if cand.exists():
             return cand
     raise InputError(f"{img}: no landmark file {img.with_suffix('.pts').name} or {img.with_suffix('.asf').name} beside it")
+
+
+def read_triangles(path) -> np.ndarray:
+    """Read a triangulation file: one triangle a line, three 0-based landmark indices separated
+    by spaces or commas; blank lines and lines starting with ``#`` or ``//`` are skipped.
+    Returns ``(T, 3) int64``; the indices' range is checked against the model by the caller
+    (:func:`aamtrack.mesh.check_triangles`)."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{p}: cannot read the triangles ({e})") from None
+    rows = []
+    for no, line in enumerate(text.splitlines(), 1):
+        s = line.strip()
+        if not s or s.startswith(("#", "//")):
+            continue
+        parts = s.replace(",", " ").split()
+        try:
+            vals = [int(v) for v in parts]
+        except ValueError:
+            raise InputError(f"{p}, line {no}: expected three whole numbers, got {s!r}") from None
+        if len(vals) != 3:
+            raise InputError(f"{p}, line {no}: expected three vertex indices, got {len(vals)}")
+        rows.append(vals)
+    if not rows:
+        raise InputError(f"{p}: no triangle in the file")
+    return np.array(rows, dtype=np.int64)

@@ -35,12 +35,37 @@ def delaunay(points: np.ndarray) -> np.ndarray:
         if len(idx) == 3 and len(set(idx)) == 3:
             tris.append(idx)
     tris = np.array(sorted({tuple(sorted(t)) for t in tris}), dtype=np.int32).reshape(-1, 3)
-    # Orient counter-clockwise in (x, y) so that signed areas are positive.
-    p = points[tris]
-    area = (p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1])
-    flip = area < 0
+    return orient_counter_clockwise(points, tris)
+
+
+def orient_counter_clockwise(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """``triangles (T, 3)`` with each one's vertices reordered, where needed, so that its signed
+    area over ``(n, 2)`` (x, y) points is positive (zero-area triangles are left as they are)."""
+    tris = np.array(triangles, dtype=np.int32).reshape(-1, 3)
+    flip = triangle_areas(points, tris) < 0
     tris[flip] = tris[flip][:, [0, 2, 1]]
     return tris
+
+
+def check_triangles(triangles, n_points: int, name: str = "triangles") -> np.ndarray:
+    """``triangles`` as ``(T, 3) int32`` 0-based vertex indices, each in ``0..n_points-1`` and
+    three distinct per triangle; :class:`InputError` naming ``name`` otherwise."""
+    try:
+        t = np.asarray(triangles, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: not a table of vertex indices") from None
+    if t.ndim != 2 or t.shape[1] != 3 or len(t) == 0:
+        raise InputError(f"{name} must have shape (T, 3) with T >= 1, got {t.shape}")
+    if not np.all(np.isfinite(t)) or not np.all(t == np.round(t)):
+        raise InputError(f"{name}: vertex indices must be whole numbers")
+    t = t.astype(np.int64)
+    bad = np.flatnonzero(np.any((t < 0) | (t >= n_points), axis=1))
+    if bad.size:
+        raise InputError(f"{name}: triangle {int(bad[0])} names vertex {t[bad[0]].tolist()} outside 0..{n_points - 1}")
+    rep = np.flatnonzero((t[:, 0] == t[:, 1]) | (t[:, 1] == t[:, 2]) | (t[:, 0] == t[:, 2]))
+    if rep.size:
+        raise InputError(f"{name}: triangle {int(rep[0])} ({t[rep[0]].tolist()}) names a vertex twice")
+    return t.astype(np.int32)
 
 
 def triangle_areas(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
@@ -130,13 +155,17 @@ def build_texture_table(ref_points: np.ndarray, triangles: np.ndarray) -> Textur
     """Rasterise the reference shape ``(n, 2)`` (pixels) over ``triangles``.
 
     A pixel centre on an edge shared by two triangles goes to the first of them; barycentric
-    coordinates are computed in float64. Raises :class:`InputError` naming the degenerate
-    triangles (:func:`degenerate_triangles`), if any.
+    coordinates are computed in float64. A degenerate triangle (:func:`degenerate_triangles`:
+    no area, as where landmarks coincide) holds no pixel and costs nothing; only a mesh that is
+    degenerate everywhere is an :class:`InputError`.
     """
     ref = np.asarray(ref_points, dtype=np.float64)
+    triangles = np.asarray(triangles, dtype=np.int32).reshape(-1, 3)
     bad = degenerate_triangles(ref, triangles)
-    if bad.size:
-        raise InputError(f"the mean shape has degenerate triangle(s) {bad.tolist()}: check for duplicate or collinear landmarks")
+    if bad.size == len(triangles):
+        raise InputError("every triangle of the mean shape is degenerate (no area): check for collinear landmarks")
+    skip = np.zeros(len(triangles), bool)
+    skip[bad] = True
     lo = np.floor(ref.min(axis=0)).astype(int)
     hi = np.ceil(ref.max(axis=0)).astype(int)
     xs, ys = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1))
@@ -145,6 +174,8 @@ def build_texture_table(ref_points: np.ndarray, triangles: np.ndarray) -> Textur
     weights = np.zeros((len(grid), 3))
     eps = 1e-9
     for t, (i, j, k) in enumerate(triangles):
+        if skip[t]:
+            continue
         a, b, c = ref[i], ref[j], ref[k]
         m = np.array([[b[0] - a[0], c[0] - a[0]], [b[1] - a[1], c[1] - a[1]]])
         uv = np.linalg.solve(m, (grid - a).T).T

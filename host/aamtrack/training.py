@@ -26,7 +26,7 @@ from . import shapes as sh
 from .backends import Backend, NumpyBackend, WarpTables
 from .checks import as_frame, as_points, check_memory
 from .errors import InputError
-from .mesh import build_texture_table, delaunay, drop_outside
+from .mesh import build_texture_table, check_triangles, delaunay, drop_outside, orient_counter_clockwise
 from .model import AppearanceModel, ContourSpec
 from .options import COUNT, FRACTION, NON_NEGATIVE, POSITIVE, SEED, check_fields, option
 from .texture import standardise
@@ -114,10 +114,9 @@ def _check_training_set(images, landmarks, names):
         off = np.flatnonzero((p[:, 0] < 0) | (p[:, 0] > w - 1) | (p[:, 1] < 0) | (p[:, 1] > h - 1))
         if off.size:
             raise InputError(f"{name}: landmark(s) {off.tolist()} lie outside the {w} x {h} image")
-        d = np.sqrt(np.sum((p[:, None] - p[None]) ** 2, axis=-1)) + np.eye(n) * 1e9
-        if d.min() < 1e-6:
-            i, j = np.unravel_index(np.argmin(d), d.shape)
-            raise InputError(f"{name}: landmarks {min(i, j)} and {max(i, j)} coincide")
+        # Landmarks that coincide (a closed mouth's inner lips) or lie on a line (a straight jaw)
+        # are normal: a triangle that collapses in one image samples that image along a line.
+        # Only a shape with no extent in two dimensions places no model.
         centred = p - p.mean(axis=0)
         sv = np.linalg.svd(centred, compute_uv=False)
         if sv[1] < 1e-6 * max(sv[0], 1e-12):
@@ -154,7 +153,8 @@ def _ridge_dual_cv(A: np.ndarray, X: np.ndarray, groups: np.ndarray, grid=(1e-4,
 
 
 def train(images, landmarks, options: TrainingOptions | None = None, contour: str | ContourSpec | None = None,
-          names: list[str] | None = None, progress=None, backend: Backend | None = None) -> AppearanceModel:
+          names: list[str] | None = None, progress=None, backend: Backend | None = None,
+          triangles: np.ndarray | None = None) -> AppearanceModel:
     """Train an appearance model.
 
     Parameters
@@ -167,6 +167,9 @@ def train(images, landmarks, options: TrainingOptions | None = None, contour: st
     progress : optional callable ``progress(done, total)`` for the perturbation stage.
     backend : the backend that samples the training textures (default: the NumPy reference,
         so that a model does not depend on the device it was trained on).
+    triangles : ``(T, 3)`` 0-based landmark indices of a given triangulation, used as it is
+        (oriented on the mean shape); default: the Delaunay triangulation of the mean shape,
+        less the triangles outside a closed outline.
     """
     opt = options or TrainingOptions()
     names = names or [f"image {i}" for i in range(len(images))]
@@ -180,11 +183,16 @@ def train(images, landmarks, options: TrainingOptions | None = None, contour: st
     unit_size = float(sh.shape_size(mean_unit))
     mean_size = float(np.mean(sh.shape_size(pts)))
 
+    given = None if triangles is None else check_triangles(triangles, n)
+
     def reference(scale):
         mean_shape = aligned.mean(axis=0) * scale
-        tris = delaunay(mean_shape)
-        if spec.closed:
-            tris = drop_outside(mean_shape, tris, np.array(spec.indices))
+        if given is not None:
+            tris = orient_counter_clockwise(mean_shape, given)
+        else:
+            tris = delaunay(mean_shape)
+            if spec.closed:
+                tris = drop_outside(mean_shape, tris, np.array(spec.indices))
         if len(tris) == 0:
             raise InputError("the outline leaves no triangle of the mesh: check the landmark order and the contour spec")
         return mean_shape, tris, build_texture_table(mean_shape, tris)
