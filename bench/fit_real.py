@@ -197,7 +197,7 @@ def main():
             rng = np.random.default_rng(2)
             for n in (faces if left_out is None else (left_out,)):
                 errs, _ = fit_many(fitter, data[n][1], STARTS[1], rng)
-                r = {"trained_on": "all four" if left_out is None else f"the other three", "image": n,
+                r = {"trained_on": "all four" if left_out is None else "the other three", "image": n,
                      "converged": float(np.mean(errs < 0.05)), "median_error": float(np.median(errs))}
                 out["multi_person"].append(r)
                 multi.append([r["trained_on"], n, f"{100 * r['converged']:.0f}%", f"{r['median_error']:.4f}", model.n_modes])

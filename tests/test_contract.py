@@ -94,8 +94,8 @@ def test_the_readme_api_example_runs_on_both_backends(backend, tmp_path, capsys,
     code = readme_api_example()
     assert 'get_backend("auto")' in code
     code = code.replace('get_backend("auto")', f'get_backend("{backend}")')
-    if backend == "numpy":  # the reference is slow: fewer particles, the same code
-        code = code.replace("n_particles=1000", "n_particles=30")
+    if backend == "numpy":  # the reference is slow: fewer particles and no refinement, the same code
+        code = code.replace("n_particles=1000", "n_particles=30, refine_iterations=0")
     monkeypatch.chdir(tmp_path)
     exec(compile(code, str(README), "exec"), {})
     out = capsys.readouterr().out.splitlines()

@@ -10,6 +10,11 @@
    central-difference Jacobian of ``r`` with respect to the state (again one backend call for
    all the differences, and one for the four damping values tried).
 
+3. From a starting shape (:meth:`Fitter.fit_from_shape`), a model with pyramid levels is
+   searched coarse to fine (:mod:`aamtrack.pyramid`): the regression search at each coarser
+   level, on the frame at that level's resolution, starts the next finer one; the finest does
+   the whole search above.
+
 Samples off the image follow the backend's out-of-image rule; nothing here raises or gives NaN
 for a start anywhere in (or off) the image.
 
@@ -24,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import pyramid
 from .backends import Backend, NumpyBackend
 from .checks import as_shape
 from .model import AppearanceModel, apply_update
@@ -80,13 +86,20 @@ class Fitter:
     """AAM search on one frame at a time. ``backend`` defaults to the NumPy reference.
 
     Frames may be plain ``(rows, cols)`` arrays (grey, or BGR colour) or frames already
-    uploaded to ``backend``; a search uploads a plain array once.
+    uploaded to ``backend``; a search uploads a plain array once. ``pyramid``: search a model's
+    coarser levels first in :meth:`fit_from_shape` (``coarse``: the next coarser level's
+    fitter, which stops at a relative decrease of ``COARSE_TOL`` and does no fine-tuning).
     """
 
+    #: The coarser levels' stopping tolerance: they only need to bring the start close.
+    COARSE_TOL = 1e-3
+
     def __init__(self, model: AppearanceModel, backend: Backend | None = None, max_iter: int = DEFAULT_MAX_ITER,
-                 tol: float = 1e-4, fine_tune_steps: int = 2, damping=DAMPING):
+                 tol: float = 1e-4, fine_tune_steps: int = 2, damping=DAMPING, pyramid: bool = True):
         self.model = model
         self.backend = backend or NumpyBackend()
+        self.coarse = (Fitter(model.coarser, self.backend, max_iter, self.COARSE_TOL, 0, damping)
+                       if pyramid and model.coarser is not None else None)
         self.prepared = self.backend.prepare(model.backend_tables())
         self.max_iter = int(max_iter)
         self.tol = float(tol)
@@ -200,7 +213,12 @@ class Fitter:
         return Ps[j:j + 1], Cs[j:j + 1], Residuals(cand.r[j:j + 1], cand.E[j:j + 1], cand.n_outside[j:j + 1])
 
     def fit_from_shape(self, frame, points: np.ndarray, max_iter: int | None = None) -> FitResult:
-        """Search from a starting shape ``(n, 2)`` (x, y image pixels)."""
+        """Search from a starting shape ``(n, 2)`` (x, y image pixels), coarse to fine where the
+        model has pyramid levels. ``iterations`` of the result counts the finest level's."""
         frame = self.backend.as_frame(frame)
+        points = as_shape(points, "initial shape", self.model.n_points)
+        if self.coarse is not None and frame.source is not None:
+            coarse = self.coarse.fit_from_shape(pyramid.downsample(frame.source), pyramid.to_coarser(points), max_iter)
+            points = pyramid.to_finer(coarse.shape)
         p, c = self.initial_state(frame, points)
         return self.fit(frame, p, c, max_iter=max_iter)

@@ -82,6 +82,7 @@ class AppearanceModel:
     contour : the outline spec.
     stats : training measurements (residual errors, sizes) used for tracker defaults.
     options : the training options, as given.
+    coarser : the model of the next coarser pyramid level (half the resolution), or ``None``.
     """
 
     mean_shape: np.ndarray
@@ -99,6 +100,7 @@ class AppearanceModel:
     contour: ContourSpec
     stats: dict = field(default_factory=dict)
     options: dict = field(default_factory=dict)
+    coarser: "AppearanceModel | None" = None
 
     def __post_init__(self):
         ks = self.shape_modes.shape[1]
@@ -107,6 +109,15 @@ class AppearanceModel:
         self.shape_basis = self.shape_modes @ phi_cs / self.shape_weight  # (2n, k)
         self.texture_basis = self.texture_modes @ phi_cg  # (m, k)
         self._backend_tables = None
+
+    @property
+    def levels(self) -> list["AppearanceModel"]:
+        """The pyramid's models, finest (this one) first."""
+        out, m = [], self
+        while m is not None:
+            out.append(m)
+            m = m.coarser
+        return out
 
     # -- sizes --------------------------------------------------------------------------------
     @property

@@ -20,7 +20,10 @@ from .mesh import TextureTable
 from .model import AppearanceModel, ContourSpec
 from .output import atomic_output, check_writable
 
-FORMAT_VERSION = 1
+#: Version 2 adds the pyramid's coarser levels (arrays ``level<l>_<name>``, headers in
+#: ``levels``); version 1 files (one level) still load.
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 
 _ARRAYS = ("mean_shape", "shape_modes", "shape_variances", "triangles", "pixel_triangle", "pixel_vertices",
            "pixel_weights", "pixel_xy", "mean_texture", "texture_modes", "texture_variances", "combined_modes",
@@ -32,20 +35,23 @@ def save_model(model: AppearanceModel, path, force: bool = True) -> None:
     from . import __version__
 
     p = check_writable(path, force=force)
+    header = {"format_version": FORMAT_VERSION, "package": "aamtrack", "package_version": __version__,
+              **_level_header(model), "levels": [_level_header(m) for m in model.levels[1:]]}
+    arrays = _level_arrays(model, "")
+    for level, m in enumerate(model.levels[1:], 1):
+        arrays.update(_level_arrays(m, f"level{level}_"))
+    with atomic_output(p, force=force) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, header=np.array(json.dumps(header)), **arrays)
+
+
+def _level_header(model: AppearanceModel) -> dict:
+    return {"n_points": model.n_points, "n_pixels": model.n_pixels, "n_modes": model.n_modes, "contour": str(model.contour),
+            "shape_weight": model.shape_weight, "texture_image_size": list(model.texture_table.image_size),
+            "options": model.options, "stats": model.stats}
+
+
+def _level_arrays(model: AppearanceModel, prefix: str) -> dict:
     t = model.texture_table
-    header = {
-        "format_version": FORMAT_VERSION,
-        "package": "aamtrack",
-        "package_version": __version__,
-        "n_points": model.n_points,
-        "n_pixels": model.n_pixels,
-        "n_modes": model.n_modes,
-        "contour": str(model.contour),
-        "shape_weight": model.shape_weight,
-        "texture_image_size": list(t.image_size),
-        "options": model.options,
-        "stats": model.stats,
-    }
     arrays = dict(
         mean_shape=model.mean_shape, shape_modes=model.shape_modes, shape_variances=model.shape_variances,
         triangles=t.triangles, pixel_triangle=t.pixel_triangle, pixel_vertices=t.pixel_vertices,
@@ -54,8 +60,7 @@ def save_model(model: AppearanceModel, path, force: bool = True) -> None:
         combined_modes=model.combined_modes, combined_variances=model.combined_variances,
         update_pose=model.update_pose, update_appearance=model.update_appearance,
     )
-    with atomic_output(p, force=force) as tmp, open(tmp, "wb") as fh:
-        np.savez(fh, header=np.array(json.dumps(header)), **arrays)
+    return {prefix + k: v for k, v in arrays.items()}
 
 
 def load_model(path) -> AppearanceModel:
@@ -90,12 +95,17 @@ def load_model(path) -> AppearanceModel:
             if not isinstance(header, dict) or header.get("package") != "aamtrack":
                 raise ModelFormatError(f"{p}: not an aamtrack model file")
             version = header.get("format_version")
-            if version != FORMAT_VERSION:
-                raise ModelFormatError(f"{p}: model format version {version!r}, this aamtrack reads version {FORMAT_VERSION}; retrain the model")
-            missing = [a for a in _ARRAYS if a not in names]
+            if version not in READABLE_VERSIONS:
+                raise ModelFormatError(f"{p}: model format version {version!r}, this aamtrack reads versions "
+                                       f"{', '.join(map(str, READABLE_VERSIONS))}; retrain the model")
+            level_headers = header.get("levels", []) if version >= 2 else []
+            if not isinstance(level_headers, list) or not all(isinstance(h, dict) for h in level_headers):
+                raise ModelFormatError(f"{p}: the header's levels are not a list of level headers")
+            prefixes = [""] + [f"level{level}_" for level in range(1, len(level_headers) + 1)]
+            missing = [pre + a for pre in prefixes for a in _ARRAYS if pre + a not in names]
             if missing:
                 raise ModelFormatError(f"{p}: missing array(s) {', '.join(missing)}")
-            arr = {a: z[a] for a in _ARRAYS}
+            levels = [({a: z[pre + a] for a in _ARRAYS}, h) for pre, h in zip(prefixes, [header] + level_headers)]
     except ModelFormatError:
         raise
     except ValueError as e:
@@ -104,11 +114,23 @@ def load_model(path) -> AppearanceModel:
         raise ModelFormatError(f"{p}: unreadable model file ({e})") from None
     except (zipfile.BadZipFile, EOFError, OSError, KeyError) as e:
         raise ModelFormatError(f"{p}: truncated or not a model file ({type(e).__name__}: {e})") from None
+    model = None
+    for level, (arr, h) in reversed(list(enumerate(levels))):
+        m = _level_model(arr, h, p, "" if level == 0 else f"level {level}: ")
+        if model is not None and model.n_points != m.n_points:
+            raise ModelFormatError(f"{p}: level {level + 1} has {model.n_points} points, level {level} {m.n_points}")
+        m.coarser = model
+        model = m
+    return model
+
+
+def _level_model(arr: dict, header: dict, p: Path, where: str) -> AppearanceModel:
+    """One pyramid level from its arrays and header, every shape and index checked."""
     for a, v in arr.items():
         if v.dtype == object or not (np.issubdtype(v.dtype, np.number)):
-            raise ModelFormatError(f"{p}: array {a} has dtype {v.dtype}, expected numbers")
+            raise ModelFormatError(f"{p}: {where}array {a} has dtype {v.dtype}, expected numbers")
         if np.issubdtype(v.dtype, np.floating) and not np.all(np.isfinite(v)):
-            raise ModelFormatError(f"{p}: array {a} has non-finite values")
+            raise ModelFormatError(f"{p}: {where}array {a} has non-finite values")
     try:
         n = int(header["n_points"])
         ms = arr["mean_shape"]
@@ -125,12 +147,12 @@ def load_model(path) -> AppearanceModel:
         }
         for a, shp in expect.items():
             if arr[a].shape != shp or min(shp) < 1:
-                raise ModelFormatError(f"{p}: array {a} has shape {arr[a].shape}, expected {shp}")
+                raise ModelFormatError(f"{p}: {where}array {a} has shape {arr[a].shape}, expected {shp}")
         for a in ("triangles", "pixel_vertices"):
             if arr[a].min() < 0 or arr[a].max() >= n:
-                raise ModelFormatError(f"{p}: array {a} indexes points outside 0..{n - 1}")
+                raise ModelFormatError(f"{p}: {where}array {a} indexes points outside 0..{n - 1}")
         if arr["pixel_triangle"].min() < 0 or arr["pixel_triangle"].max() >= T:
-            raise ModelFormatError(f"{p}: array pixel_triangle indexes triangles outside 0..{T - 1}")
+            raise ModelFormatError(f"{p}: {where}array pixel_triangle indexes triangles outside 0..{T - 1}")
         contour = ContourSpec.parse(header.get("contour"), n)
         size = tuple(int(v) for v in header["texture_image_size"])
         table = TextureTable(
@@ -150,4 +172,4 @@ def load_model(path) -> AppearanceModel:
     except ModelFormatError:
         raise
     except (KeyError, TypeError, ValueError, IndexError) as e:
-        raise ModelFormatError(f"{p}: inconsistent model file ({type(e).__name__}: {e})") from None
+        raise ModelFormatError(f"{p}: {where}inconsistent model file ({type(e).__name__}: {e})") from None

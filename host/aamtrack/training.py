@@ -18,10 +18,11 @@ cross-validation, so held-out images, not the fitted perturbations, decide it.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from . import pyramid
 from . import shapes as sh
 from .backends import Backend, NumpyBackend, WarpTables
 from .checks import as_frame, as_points, check_memory
@@ -64,6 +65,9 @@ class TrainingOptions:
                                        flag="--rotation-range")
     appearance_range_sd: float = option(1.0, "perturbation range of each appearance parameter, training stds",
                                         NON_NEGATIVE, flag="--appearance-range")
+    n_levels: int = option(2, "levels of the coarse-to-fine pyramid, each coarser one at half the resolution, with "
+                           "wider perturbation ranges and a quarter of the texture pixels (1: a single level)", COUNT,
+                           flag="--levels")
     seed: int = option(0, "seed of the perturbation draws", SEED)
 
     def __post_init__(self):
@@ -127,7 +131,8 @@ def _check_training_set(images, landmarks, names):
 
 
 def _ridge_dual_cv(A: np.ndarray, X: np.ndarray, groups: np.ndarray, grid=(1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0)):
-    """Ridge regression ``X ~ A R^T`` (``A (M, m)``, ``X (M, K)``); penalty by leave-one-group-out CV.
+    """Ridge regression ``X ~ A R^T`` (``A (M, m)``, ``X (M, K)``); penalty by leave-one-group-out CV
+    over ``grid`` (relative to the mean of ``diag(A A^T)``; a one-value grid is used as it is).
 
     Returns ``R (K, m)`` and the chosen relative penalty.
     """
@@ -136,7 +141,7 @@ def _ridge_dual_cv(A: np.ndarray, X: np.ndarray, groups: np.ndarray, grid=(1e-4,
     scale = np.trace(G) / len(G)
     best = grid[0]
     uniq = np.unique(groups)
-    if len(uniq) >= 2:
+    if len(uniq) >= 2 and len(grid) > 1:
         errs = np.zeros(len(grid))
         for gval in uniq:
             tr, va = groups != gval, groups == gval
@@ -155,7 +160,9 @@ def _ridge_dual_cv(A: np.ndarray, X: np.ndarray, groups: np.ndarray, grid=(1e-4,
 def train(images, landmarks, options: TrainingOptions | None = None, contour: str | ContourSpec | None = None,
           names: list[str] | None = None, progress=None, backend: Backend | None = None,
           triangles: np.ndarray | None = None) -> AppearanceModel:
-    """Train an appearance model.
+    """Train an appearance model, with ``options.n_levels`` pyramid levels (``model.coarser``:
+    the next coarser level's model, trained on the images at half the resolution with the
+    perturbation ranges of :mod:`aamtrack.pyramid`; fewer where the object gets too small).
 
     Parameters
     ----------
@@ -178,12 +185,36 @@ def train(images, landmarks, options: TrainingOptions | None = None, contour: st
     spec = contour if isinstance(contour, ContourSpec) else ContourSpec.parse(contour, n)
     if max(spec.indices) >= n:
         raise InputError(f"contour names point {max(spec.indices)} but the landmarks have {n} points")
+    given = None if triangles is None else check_triangles(triangles, n)
+    backend = backend or NumpyBackend()
+    model = _train_level(frames, pts, opt, spec, given, backend, progress)
+    finer = model
+    for level in range(1, opt.n_levels):
+        frames = [pyramid.downsample(f) for f in frames]
+        pts = pyramid.to_coarser(pts)
+        if float(np.mean(sh.shape_size(pts))) < pyramid.MIN_LEVEL_OBJECT_SIZE:
+            log.info("pyramid: %d level(s); the object is under %g pixels at level %d", level, pyramid.MIN_LEVEL_OBJECT_SIZE, level)
+            break
+        f_t, f_sr = pyramid.COARSER_TRANSLATION_RANGE ** level, pyramid.COARSER_SCALE_ROTATION_RANGE ** level
+        lo = replace(opt, n_levels=1, texture_scale=None, max_texture_pixels=max(16, opt.max_texture_pixels // 4 ** level),
+                     translation_range=opt.translation_range * f_t, scale_range=opt.scale_range * f_sr,
+                     rotation_range_deg=opt.rotation_range_deg * f_sr)
+        # the coarser level takes the finest's cross-validated ridge penalty (it is relative, and
+        # cross-validation is half of a level's training time)
+        finer.coarser = _train_level(frames, pts, lo, spec, given, backend, None, ridge=model.stats["ridge_penalty"])
+        finer = finer.coarser
+    return model
+
+
+def _train_level(frames, pts, opt: TrainingOptions, spec: ContourSpec, given, backend: Backend, progress,
+                 ridge: float | None = None) -> AppearanceModel:
+    """One level: the model of ``frames`` (grey float32) and their landmarks ``pts (l, n, 2)``;
+    ``ridge``: the relative ridge penalty, instead of choosing it by cross-validation."""
+    n = pts.shape[1]
 
     aligned, mean_unit, poses_unit = sh.generalised_procrustes(pts)
     unit_size = float(sh.shape_size(mean_unit))
     mean_size = float(np.mean(sh.shape_size(pts)))
-
-    given = None if triangles is None else check_triangles(triangles, n)
 
     def reference(scale):
         mean_shape = aligned.mean(axis=0) * scale
@@ -216,7 +247,6 @@ def train(images, landmarks, options: TrainingOptions | None = None, contour: st
     # Keep the mean of the aligned shapes as the model's mean shape (it is the triangulated one).
     mean_shape = sh.to_points(s_mean)
 
-    backend = backend or NumpyBackend()
     warp = backend.prepare_warp(WarpTables(table.pixel_vertices, table.pixel_weights, n))
     textures = np.stack([backend.sample(warp, f, p[None]).textures[0] for f, p in zip(frames, pts)])
     g_std = standardise(textures)
@@ -272,7 +302,7 @@ def train(images, landmarks, options: TrainingOptions | None = None, contour: st
             progress(i + 1, len(frames))
     A = np.vstack(rows_A)
     X = np.vstack(rows_X)
-    R, lam = _ridge_dual_cv(A, X, np.concatenate(groups))
+    R, lam = _ridge_dual_cv(A, X, np.concatenate(groups), *(() if ridge is None else ((ridge,),)))
     model.update_pose = R[:4].copy()
     model.update_appearance = R[4:].copy()
     E_pert = np.concatenate(E_pert)

@@ -138,13 +138,15 @@ class PreparedModel:
 @dataclass(frozen=True, eq=False)
 class UploadedImage:
     """A frame (``kind == "frame"``) or a binary edge map (``"edges"``) on a backend;
-    ``width`` and ``height`` in pixels."""
+    ``width`` and ``height`` in pixels; ``source``: the grey ``(rows, cols) float32`` frame it
+    was made from (kept by reference, for the coarser levels of a pyramid search)."""
 
     owner: "Backend"
     kind: str
     width: int
     height: int
     data: object
+    source: np.ndarray | None = None
 
 
 class Backend(ABC):
@@ -172,7 +174,7 @@ class Backend(ABC):
         """Take one frame: grey ``(rows, cols)`` or colour ``(rows, cols, 3)`` (BGR), any real
         dtype (:func:`aamtrack.checks.as_frame`); returns its handle."""
         f = as_frame(frame)
-        return UploadedImage(self, "frame", f.shape[1], f.shape[0], self._upload(f))
+        return UploadedImage(self, "frame", f.shape[1], f.shape[0], self._upload(f), f)
 
     def upload_edges(self, edges) -> UploadedImage:
         """Take one binary edge map ``(rows, cols)`` (non-zero: edge); returns its handle."""
