@@ -104,6 +104,25 @@ def test_model_round_trip(model, tmp_path):
     np.testing.assert_array_equal(m2.texture_table.pixel_vertices, model.texture_table.pixel_vertices)
     assert m2.contour == model.contour and m2.shape_weight == model.shape_weight
     assert m2.stats["E_truth_mean"] == model.stats["E_truth_mean"]
+    assert len(m2.levels) == len(model.levels) == 2  # the pyramid's coarser level too
+    for a in ("mean_shape", "mean_texture", "update_pose", "update_appearance"):
+        np.testing.assert_array_equal(getattr(m2.coarser, a), getattr(model.coarser, a))
+    assert m2.coarser.n_pixels == model.coarser.n_pixels < model.n_pixels
+
+
+def test_format_1_files_still_load(model, tmp_path):
+    """A file of format 1 (one level, no level headers) loads as a one-level model."""
+    good = tmp_path / "m.npz"
+    save_model(model, good)
+    with np.load(good, allow_pickle=False) as z:
+        h = json.loads(str(z["header"][()]))
+        coarse = [k for k in z.files if k.startswith("level1_")]
+    h["format_version"] = 1
+    del h["levels"]
+    _rewrite(good, tmp_path / "v1.npz", drop=coarse, header=h)
+    m1 = load_model(tmp_path / "v1.npz")
+    assert m1.coarser is None and m1.n_pixels == model.n_pixels
+    np.testing.assert_array_equal(m1.update_pose, model.update_pose)
 
 
 def _rewrite(src, dst, drop=(), replace=None, header=None):
@@ -137,6 +156,12 @@ def test_model_file_errors(model, tmp_path):
     _rewrite(good, tmp_path / "shape.npz", replace={"mean_texture": np.zeros(7)})
     with pytest.raises(ModelFormatError, match="shape"):
         load_model(tmp_path / "shape.npz")
+    _rewrite(good, tmp_path / "level.npz", replace={"level1_update_pose": np.zeros((4, 3))})
+    with pytest.raises(ModelFormatError, match="level 1: array update_pose has shape"):
+        load_model(tmp_path / "level.npz")
+    _rewrite(good, tmp_path / "nolevel.npz", drop=("level1_mean_texture",))
+    with pytest.raises(ModelFormatError, match="level1_mean_texture"):
+        load_model(tmp_path / "nolevel.npz")
 
 
 def test_model_file_with_pickle_is_refused(model, tmp_path):

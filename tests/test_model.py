@@ -1,3 +1,4 @@
+import cv2
 import numpy as np
 import pytest
 
@@ -155,6 +156,44 @@ def test_a_given_triangulation_is_used_as_it_is(sequence, tmp_path):
     for bad, match in (([[0, 1, 99]], "outside 0..13"), ([[0, 1, 1]], "twice"), ([[0, 1]], "shape"), ([[0, 1, 2.5]], "whole")):
         with pytest.raises(InputError, match=match):
             train(frames, lms, TrainingOptions(n_perturbations=60), triangles=bad)
+
+
+def test_pyramid_levels(sequence, model):
+    """Two levels by default: the coarser at half the resolution with a quarter of the texture
+    and wider perturbations; one level on request; none coarser than the smallest object size."""
+    from aamtrack import pyramid
+    assert len(model.levels) == 2
+    coarse = model.coarser
+    assert coarse.n_points == model.n_points and coarse.contour == model.contour
+    assert 0.4 < coarse.reference_size / model.reference_size < 0.6
+    assert 0.15 < coarse.n_pixels / model.n_pixels < 0.35
+    assert coarse.options["translation_range"] == model.options["translation_range"] * pyramid.COARSER_TRANSLATION_RANGE
+    assert coarse.stats["ridge_penalty"] == model.stats["ridge_penalty"]
+    idx = sequence.training_frames[:3]
+    frames, lms = [sequence.frames[i] for i in idx], [sequence.landmarks[i] for i in idx]
+    assert train(frames, lms, TrainingOptions(n_levels=1, n_perturbations=60)).coarser is None
+    small = [cv2.resize(f, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA) for f in frames]
+    tiny = train(small, [lm * 0.25 for lm in lms], TrainingOptions(n_levels=3, n_perturbations=60))
+    assert len(tiny.levels) == 1  # the object is about 30 px: a 15 px level would be too small
+
+
+def test_the_pyramid_search_reaches_further(model, sequence):
+    """From starts 25% of the object size away, coarse to fine converges more often than the
+    finest level alone (bench/fit_real.py measures this on real faces)."""
+    from aamtrack.backends import get_backend
+    be = get_backend("auto")
+    rng = np.random.default_rng(11)
+    ok = {True: 0, False: 0}
+    n = 0
+    for f in (9, 23, 37, 71, 97):
+        for _ in range(6):
+            ang = rng.uniform(0, 2 * np.pi)
+            start = sequence.landmarks[f] + 0.25 * sh.shape_size(sequence.landmarks[f]) * np.array([np.cos(ang), np.sin(ang)])
+            for pyr in (True, False):
+                res = Fitter(model, be, pyramid=pyr).fit_from_shape(sequence.frames[f], start)
+                ok[pyr] += sh.normalised_error(res.shape, sequence.landmarks[f]) < 0.05
+            n += 1
+    assert ok[True] >= 0.8 * n and ok[True] >= ok[False] + 0.1 * n, ok
 
 
 def test_contour_spec():

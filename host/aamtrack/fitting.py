@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import pyramid
+from . import pyramid as levels
 from .backends import Backend, NumpyBackend
 from .checks import as_shape
 from .model import AppearanceModel, apply_update
@@ -212,13 +212,15 @@ class Fitter:
             return None
         return Ps[j:j + 1], Cs[j:j + 1], Residuals(cand.r[j:j + 1], cand.E[j:j + 1], cand.n_outside[j:j + 1])
 
-    def fit_from_shape(self, frame, points: np.ndarray, max_iter: int | None = None) -> FitResult:
+    def fit_from_shape(self, frame, points: np.ndarray, max_iter: int | None = None, pyramid: bool = True) -> FitResult:
         """Search from a starting shape ``(n, 2)`` (x, y image pixels), coarse to fine where the
-        model has pyramid levels. ``iterations`` of the result counts the finest level's."""
+        model has pyramid levels (and ``pyramid``: ``False`` searches the finest level only, as
+        a tracker does from one frame's estimate to the next). ``iterations`` of the result
+        counts the finest level's."""
         frame = self.backend.as_frame(frame)
         points = as_shape(points, "initial shape", self.model.n_points)
-        if self.coarse is not None and frame.source is not None:
-            coarse = self.coarse.fit_from_shape(pyramid.downsample(frame.source), pyramid.to_coarser(points), max_iter)
-            points = pyramid.to_finer(coarse.shape)
+        if pyramid and self.coarse is not None and frame.source is not None:
+            coarse = self.coarse.fit_from_shape(levels.downsample(frame.source), levels.to_coarser(points), max_iter)
+            points = levels.to_finer(coarse.shape)
         p, c = self.initial_state(frame, points)
         return self.fit(frame, p, c, max_iter=max_iter)

@@ -1,6 +1,7 @@
 """The deterministic AAM tracker (Stegmann 2001): the AAM search on each frame, started from the
-previous frame's result. No occlusion detection: it is the baseline that fails under occlusion
-(Hoffmann et al. 2007, Fig. 1)."""
+previous frame's result, at the model's finest pyramid level as every tracker searches. No
+occlusion detection: it is the baseline that fails under occlusion (Hoffmann et al. 2007,
+Fig. 1)."""
 
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ class AAMTracker(Tracker):
 
     def __init__(self, model: AppearanceModel, backend: Backend | None = None, max_iter: int = DEFAULT_MAX_ITER):
         self.model = model
-        self.fitter = Fitter(model, backend, max_iter=max_iter)
+        self.fitter = Fitter(model, backend, max_iter=max_iter, pyramid=False)  # trackers search the finest level
         self.backend = self.fitter.backend
         self.index = -1
         self.pose = None

@@ -137,7 +137,7 @@ class AAMParticleFilter(Tracker):
         self.model = model
         self.opt = resolve_options(model, with_overrides(options, PFOptions, overrides))
         check_memory(self.opt.n_particles * bytes_per_particle(model), f"a particle filter of {self.opt.n_particles} particles")
-        self.fitter = Fitter(model, backend, max_iter=max_iter)
+        self.fitter = Fitter(model, backend, max_iter=max_iter, pyramid=False)  # trackers search the finest level
         self.backend = self.fitter.backend
         self.prepared = self.fitter.prepared
         self.rng = np.random.default_rng(self.opt.seed)

@@ -34,7 +34,7 @@ class ACAAMTracker(Tracker):
     def __init__(self, model: AppearanceModel, backend: Backend | None = None, options: ACOptions | None = None,
                  max_iter: int = DEFAULT_MAX_ITER, restarts: int = 5, **overrides):
         self.model = model
-        self.fitter = Fitter(model, backend, max_iter=max_iter)
+        self.fitter = Fitter(model, backend, max_iter=max_iter, pyramid=False)  # trackers search the finest level
         self.backend = self.fitter.backend
         self.ac = ACTracker(model, self.backend, options, **overrides)
         self.restarts = int(restarts)
