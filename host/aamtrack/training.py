@@ -1,8 +1,9 @@
 """Building an appearance model and its update matrices from images and landmarks.
 
-Steps (Cootes, Edwards, Taylor 1998; Hoffmann et al. 2007, section 2): generalised Procrustes alignment with each image's pose; shape PCA; the
-reference frame (the mean shape at the texture scale, Delaunay-triangulated, triangles outside a
-closed outline dropped) and its texture-pixel table; sampling and photometric normalisation of
+Steps (Cootes, Edwards, Taylor 1998; Hoffmann et al. 2007, section 2): generalised Procrustes
+alignment with each image's pose; shape PCA; the reference frame (the mean shape at the texture
+scale, Delaunay-triangulated or as given, triangles outside a closed outline dropped) and its
+texture-pixel table; sampling and photometric normalisation of
 every training texture; texture PCA; the combined PCA with shape weight ``r``; and the linear
 updates ``R_p``, ``R_c`` (eqs. 5, 6) regressed on known perturbations.
 
