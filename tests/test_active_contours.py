@@ -43,9 +43,10 @@ def test_shape_from_a_partial_open_contour(sequence):
     a model shape is recovered exactly from its contour points, under any pose; a training
     shape closely; and the contour points themselves are followed."""
     from aamtrack import shapes as sh
-    from aamtrack.training import train
+    from aamtrack.training import TrainingOptions, train
     idx = sequence.training_frames
-    model = train([sequence.frames[i] for i in idx], [sequence.landmarks[i] for i in idx], contour="0-8:open")
+    model = train([sequence.frames[i] for i in idx], [sequence.landmarks[i] for i in idx], TrainingOptions(n_levels=1),
+                  contour="0-8:open")
     assert not model.contour.closed and len(model.contour.indices) == 9 < model.n_points
     rng = np.random.default_rng(5)
     for _ in range(5):

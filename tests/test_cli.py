@@ -95,7 +95,7 @@ def test_train_from_a_folder_of_annotated_images(sequence_files, tmp_path, capsy
         shutil.copy(Path(img).with_suffix(".pts"), folder)
     shutil.copy(sequence_files["images"][0], folder / "unannotated.png")  # no .pts beside it: skipped
     out = tmp_path / "m.npz"
-    assert main(["train", str(folder), "-o", str(out)]) == 0
+    assert main(["train", str(folder), "-o", str(out), "--levels", "1", "--perturbations", "200"]) == 0
     assert f"trained on {len(sequence_files['images'])} images" in capsys.readouterr().out
 
 

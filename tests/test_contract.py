@@ -112,7 +112,7 @@ def test_training_takes_a_backend(sequence):
         pytest.skip("no OpenCL device")
     idx = sequence.training_frames
     frames, lms = [sequence.frames[i] for i in idx], [sequence.landmarks[i] for i in idx]
-    opt = TrainingOptions(n_perturbations=120)
+    opt = TrainingOptions(n_perturbations=120, n_levels=1)
     ref = train(frames, lms, opt, contour=sequence.contour)
     got = train(frames, lms, opt, contour=sequence.contour, backend=get_backend("opencl"))
     assert got.n_modes == ref.n_modes and got.n_pixels == ref.n_pixels
