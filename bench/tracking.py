@@ -1,9 +1,11 @@
 """Tracker benchmark: (1) tracking quality of each tracker on the built-in synthetic sequence and
 on a harder one (faster motion, longer occlusion, brightness change); (2) frames per second of
 the whole tracker, frame decode to CSV row, at 100, 1000 and 10000 particles on the OpenCL and
-NumPy backends side by side, with the share of the time spent in ``score``. Not run by CI.
+NumPy backends side by side, with the share of the time spent in ``score``; (3) with
+``--profile``, where a frame's time goes, per tracker (OpenCL, 1000 particles; ac and ac-aam
+500). Not run by CI.
 
-    python bench/tracking.py [--quick] [--seconds 20]
+    python bench/tracking.py [--quick] [--seconds 20] [--profile]
 """
 
 from __future__ import annotations
@@ -124,12 +126,118 @@ def speed(files, model, particles, seconds, backends=("opencl", "numpy"), kinds=
     return rows, data
 
 
+class Profile:
+    """Exclusive wall time per label: methods of live objects are wrapped (no library change);
+    time spent in a wrapped call nested inside another counts for the inner label only."""
+
+    def __init__(self):
+        self.seconds: dict = {}
+        self._stack: list = []
+
+    def wrap(self, obj, method: str, label: str) -> None:
+        inner = getattr(obj, method)
+
+        def timed(*a, **k):
+            t = time.perf_counter()
+            self._stack.append(0.0)
+            try:
+                return inner(*a, **k)
+            finally:
+                dt = time.perf_counter() - t
+                child = self._stack.pop()
+                self.seconds[label] = self.seconds.get(label, 0.0) + dt - child
+                if self._stack:
+                    self._stack[-1] += dt
+
+        setattr(obj, method, timed)
+
+    def timed_iter(self, it, label: str):
+        """``it``, with the time of each ``next`` counted under ``label``."""
+        while True:
+            t = time.perf_counter()
+            try:
+                item = next(it)
+            except StopIteration:
+                return
+            finally:
+                self.seconds[label] = self.seconds.get(label, 0.0) + time.perf_counter() - t
+            yield item
+
+
+def profile(files, model, seconds):
+    """One table per tracker: ms per frame and share for decode, prediction (the AAM update of
+    eq. 14), noise, score, weights and resampling, the estimate, the refinement, output and
+    the rest; OpenCL, 1000 particles (ac and ac-aam: 500)."""
+    import aamtrack.trackers.ac as ac_module
+    from aamtrack import particles
+    from aamtrack.landmarks import read_pts
+
+    rows, data = [], []
+    for kind, n in (("aam-pf", 1000), ("ac", 500), ("ac-aam", 500)):
+        prof = Profile()
+        be = get_backend("opencl")
+        tr = make_tracker(kind, model, be, n)
+        pf_tr = tr if kind == "aam-pf" else None
+        ac_tr = tr if kind == "ac" else getattr(tr, "ac", None)
+        for obj, method, label in ((be, "score", "score"), (be, "edge_search", "edge search"), (be, "upload", "upload"),
+                                   (be, "upload_edges", "upload")):
+            prof.wrap(obj, method, label)
+        if pf_tr is not None:
+            prof.wrap(pf_tr, "_predict", "prediction (eq. 14)")
+            prof.wrap(pf_tr, "_noise", "noise")
+            prof.wrap(pf_tr, "_recover", "recovery updates")
+            prof.wrap(pf_tr, "_weights", "weights and resampling")
+            prof.wrap(pf_tr, "_estimate", "estimate")
+            prof.wrap(pf_tr, "_estimate_fits", "estimate")
+            prof.wrap(pf_tr.fitter, "fit", "refinement / AAM search")
+        if ac_tr is not None:
+            prof.wrap(ac_module, "edge_map", "edge map")
+            prof.wrap(ac_tr, "_result", "estimate")
+        if kind == "ac-aam":
+            prof.wrap(tr.fitter, "fit_from_shape", "refinement / AAM search")
+        prof.wrap(particles, "resample", "weights and resampling")  # the trackers call it through the module
+        src = FrameSource.open(files["video"])
+        init = read_pts(files["init"])
+        with tempfile.TemporaryDirectory() as d:
+            writer = TrackWriter(Path(d) / "t.csv", model.n_points)
+            prof.wrap(writer, "write", "output")
+            frames = 0
+            t0 = time.perf_counter()
+            for res in tr.track(prof.timed_iter(iter(src), "decode"), init):
+                writer.write(res.index, res.occluded, res.shape)
+                frames += 1
+                if time.perf_counter() - t0 > seconds and frames >= 3:
+                    break
+            total = time.perf_counter() - t0
+            writer.commit()
+        rest = total - sum(prof.seconds.values())
+        items = sorted(prof.seconds.items(), key=lambda kv: -kv[1]) + [("everything else", rest)]
+        for label, sec in items:
+            rows.append([kind, label, f"{1e3 * sec / frames:.2f}", f"{100 * sec / total:.0f}%"])
+        rows.append([kind, "whole frame", f"{1e3 * total / frames:.2f}", f"{frames / total:.1f} fps"])
+        data.append({"tracker": kind, "particles": n, "frames": frames, "ms_per_frame": {k: 1e3 * v / frames for k, v in items},
+                     "fps": frames / total})
+    return rows, data
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="one seed, 100 and 1000 particles")
     ap.add_argument("--seconds", type=float, default=20.0, help="time budget per speed measurement")
     ap.add_argument("--skip-quality", action="store_true")
+    ap.add_argument("--profile", action="store_true", help="only the per-frame profile of each tracker")
     args = ap.parse_args()
+    if args.profile:
+        seq = synthetic.make_sequence()
+        idx = seq.training_frames
+        model = train([seq.frames[i] for i in idx], [seq.landmarks[i] for i in idx], contour=seq.contour)
+        with tempfile.TemporaryDirectory() as d:
+            rows, data = profile(seq.write(d), model, args.seconds)
+        print(f"where a frame's time goes (OpenCL; texture {model.n_pixels} pixels, {model.n_modes} modes; "
+              f"exclusive times, nested calls counted once)")
+        print(table(["tracker", "part", "ms per frame", "share"], rows))
+        print("written:", write_json("tracking_profile", {"profile": data}))
+        return
     out = {}
     seq = synthetic.make_sequence()
     idx = seq.training_frames
