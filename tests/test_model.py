@@ -213,3 +213,22 @@ def test_concave_outline_drops_the_triangles_outside(model, sequence):
     pos = model.texture_table.positions(model.mean_shape[None])[0]
     inside = [cv2.pointPolygonTest(poly, (float(x), float(y)), True) >= -0.75 for x, y in pos]
     assert all(inside)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_search_residuals_are_the_plain_expression_to_the_bit(dtype):
+    """texture.residuals (in place, the search's hot path) gives the bits of
+    standardise(t) - g and their squared sums, flat rows included."""
+    from aamtrack.texture import residuals
+    rng = np.random.default_rng(4)
+    t = rng.uniform(0, 255, size=(37, 1001)).astype(dtype)
+    t[3] = 7.0  # flat
+    t[5] = (t[5] * 1e-7 + 3).astype(dtype)  # nearly flat
+    g = rng.normal(size=t.shape)
+    g_before = g.copy()
+    r, E = residuals(t, g)
+    plain = standardise(t) - g
+    np.testing.assert_array_equal(r, plain)
+    np.testing.assert_array_equal(E, np.sum(plain * plain, axis=1))
+    np.testing.assert_array_equal(g, g_before)
+    assert r.dtype == E.dtype == np.float64

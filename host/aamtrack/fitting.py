@@ -33,7 +33,7 @@ from . import pyramid as levels
 from .backends import Backend, NumpyBackend
 from .checks import as_shape
 from .model import AppearanceModel, apply_update
-from .texture import standardise
+from .texture import residuals as texture_residuals
 
 #: Search iterations per fit, unless told otherwise (the trackers' and the command line's default).
 DEFAULT_MAX_ITER = 30
@@ -115,8 +115,8 @@ class Fitter:
         """Residuals of states ``P (K, 4)``, ``C (K, k)`` on a frame (one backend call)."""
         shapes = self.model.image_shape(P, C)
         res = self.backend.sample(self.prepared, frame, shapes)
-        r = standardise(res.textures) - self.model.model_texture(C)
-        return Residuals(r, np.sum(r * r, axis=1), res.n_outside)
+        r, E = texture_residuals(res.textures, self.model.model_texture(C))
+        return Residuals(r, E, res.n_outside)
 
     def damped_step(self, frame, P: np.ndarray, C: np.ndarray, res: Residuals | None = None) -> DampedStep:
         """One AAM update of each of ``K`` states (eqs. 5, 6): ``[dp; dc] = R r``, tried with

@@ -33,3 +33,21 @@ def standardise(textures: np.ndarray) -> np.ndarray:
 def lorentzian(E: np.ndarray, sigma_s: float) -> np.ndarray:
     """Eq. 16 of Hoffmann et al. 2007: ``rho = log(1 + E / (2 sigma_s^2))``, float64."""
     return np.log1p(np.asarray(E, dtype=np.float64) / (2.0 * float(sigma_s) ** 2))
+
+
+def residuals(textures: np.ndarray, model_textures: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``r = standardise(textures) - model_textures`` and ``E = sum(r * r)`` per row, computed in
+    place with three temporaries instead of eight: the same operations in the same order, so
+    the same float64 bits as the plain expression (the search's hot path).
+
+    ``textures (K, m)`` raw grey levels, any real dtype; ``model_textures (K, m)`` float64 (it
+    is only read). Returns ``r (K, m)`` and ``E (K,)``, float64.
+    """
+    t = np.array(textures, dtype=np.float64)
+    t -= t.mean(axis=-1, keepdims=True)
+    sd = np.sqrt(np.mean(t * t, axis=-1, keepdims=True))
+    flat = sd <= FLAT_TEXTURE_STD
+    t /= np.where(flat, 1.0, sd)
+    t[flat[:, 0]] = 0.0
+    t -= model_textures
+    return t, np.sum(t * t, axis=1)
