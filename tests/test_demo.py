@@ -101,7 +101,9 @@ def test_devices_and_bench_commands(capsys):
         if name.startswith("opencl"):
             ms, vs_numpy, vs_remap, ceiling = values
             base = rows["numpy float32 reimpl."][0]
-            assert vs_numpy == pytest.approx(base / ms, rel=0.06, abs=0.06) and 0 < ceiling <= 100
+            # the table rounds: ms to 0.01, the ratio to 0.1x, the share of the ceiling to 1%
+            lo, hi = (base - 0.005) / (ms + 0.005), (base + 0.005) / max(ms - 0.005, 1e-9)
+            assert lo - 0.05 <= vs_numpy <= hi + 0.05 and 0 <= ceiling <= 100, (name, values, base)
 
 
 def test_help_has_examples(capsys):
