@@ -96,6 +96,18 @@ def quality(seq, model, label, seeds=(0, 1, 2)):
     return rows, data
 
 
+def run_for(tracker, frames, init, writer, seconds):
+    """Track ``frames`` into ``writer`` for about ``seconds`` (at least 3 frames); ``(frames, s)``."""
+    t0 = time.perf_counter()
+    n = 0
+    for res in tracker.track(frames, init):
+        writer.write(res.index, res.occluded, res.shape)
+        n += 1
+        if time.perf_counter() - t0 > seconds and n >= 3:
+            break
+    return n, time.perf_counter() - t0
+
+
 def speed(files, model, particles, seconds, backends=("opencl", "numpy"), kinds=("aam-pf", "ac", "ac-aam")):
     rows, data = [], []
     for kind in kinds:
@@ -108,14 +120,7 @@ def speed(files, model, particles, seconds, backends=("opencl", "numpy"), kinds=
                 writer = TrackWriter(Path(d) / "t.csv", model.n_points)
                 from aamtrack.landmarks import read_pts
                 init = read_pts(files["init"])
-                t0 = time.perf_counter()
-                frames = 0
-                for res in tr.track(iter(src), init):
-                    writer.write(res.index, res.occluded, res.shape)
-                    frames += 1
-                    if time.perf_counter() - t0 > seconds and frames >= 3:
-                        break
-                dt = time.perf_counter() - t0
+                frames, dt = run_for(tr, iter(src), init, writer, seconds)
                 writer.commit()
             fps = frames / dt
             data.append({"tracker": kind, "particles": n, "backend": bname, "frames": frames, "fps": fps, "kernel_share": be.score_s / dt})
@@ -201,14 +206,7 @@ def profile(files, model, seconds):
         with tempfile.TemporaryDirectory() as d:
             writer = TrackWriter(Path(d) / "t.csv", model.n_points)
             prof.wrap(writer, "write", "output")
-            frames = 0
-            t0 = time.perf_counter()
-            for res in tr.track(prof.timed_iter(iter(src), "decode"), init):
-                writer.write(res.index, res.occluded, res.shape)
-                frames += 1
-                if time.perf_counter() - t0 > seconds and frames >= 3:
-                    break
-            total = time.perf_counter() - t0
+            frames, total = run_for(tr, prof.timed_iter(iter(src), "decode"), init, writer, seconds)
             writer.commit()
         rest = total - sum(prof.seconds.values())
         items = sorted(prof.seconds.items(), key=lambda kv: -kv[1]) + [("everything else", rest)]
