@@ -84,8 +84,8 @@ def degenerate_triangles(points: np.ndarray, triangles: np.ndarray) -> np.ndarra
     """Indices ``(d,) int`` of the triangles whose area over ``(n, 2)`` points is below
     :data:`DEGENERATE_AREA_FRACTION` of the largest (all of them when every area is zero)."""
     areas = np.abs(triangle_areas(points, triangles))
-    return np.flatnonzero(areas < DEGENERATE_AREA_FRACTION * areas.max(initial=0.0)) if areas.max(initial=0.0) > 0 \
-        else np.arange(len(areas))
+    largest = areas.max(initial=0.0)
+    return np.flatnonzero(areas < DEGENERATE_AREA_FRACTION * largest) if largest > 0 else np.arange(len(areas))
 
 
 def warp_positions(shapes: np.ndarray, pixel_vertices: np.ndarray, pixel_weights: np.ndarray) -> np.ndarray:

@@ -18,7 +18,7 @@ import numpy as np
 from .errors import ModelFormatError
 from .mesh import TextureTable
 from .model import AppearanceModel, ContourSpec
-from .output import atomic_output, check_writable
+from .output import atomic_output
 
 #: Version 2 adds the pyramid's coarser levels (arrays ``level<l>_<name>``, headers in
 #: ``levels``); version 1 files (one level) still load.
@@ -34,7 +34,7 @@ def save_model(model: AppearanceModel, path, force: bool = True) -> None:
     """Write ``model`` to ``path`` (``.npz``) through a temporary file and a rename."""
     from . import __version__
 
-    p = check_writable(path, force=force)
+    p = Path(path)  # checked, like every output, by atomic_output
     header = {"format_version": FORMAT_VERSION, "package": "aamtrack", "package_version": __version__,
               **_level_header(model), "levels": [_level_header(m) for m in model.levels[1:]]}
     arrays = _level_arrays(model, "")

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from .errors import InputError, OutputError
-from .output import AtomicFile, atomic_output, check_writable
+from .output import AtomicFile, atomic_output
 
 GREEN = (60, 200, 60)
 WHITE = (255, 255, 255)
@@ -103,7 +103,7 @@ class OverlayWriter:
 
 def write_image(path, img: np.ndarray, force: bool = True) -> Path:
     """Write a picture through a temporary file and a rename."""
-    p = check_writable(path, force=force)
+    p = Path(path)  # checked, like every output, by atomic_output
     if not cv2.haveImageWriter(str(p)):
         raise InputError(f"{p}: OpenCV cannot write this image format (use .png or .jpg)")
     with atomic_output(p, force=force) as tmp:

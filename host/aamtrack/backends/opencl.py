@@ -17,6 +17,7 @@ import logging
 import os
 import re
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -45,6 +46,7 @@ RUNS_LOCAL_SIZE = 8
 EDGE_LOCAL_SIZE = 64
 
 
+@lru_cache(maxsize=1)
 def kernel_dir() -> Path:
     """The folder of the ``.cl`` sources: inside the installed package (wheel), else the
     repository's top-level ``kernels/`` (editable install)."""
@@ -226,9 +228,11 @@ def triangle_runs(tables: ModelTables, vec: int = RUNS_VECTOR) -> TriangleRuns:
                         run_basis, order)
 
 
+@lru_cache(maxsize=1)
 def header_hash() -> str:
     """The shared header's hash. It goes into every build's options: a changed header is a new
-    cache key for every cache (ours, pyopencl's and PoCL's), so no stale build is ever reused."""
+    cache key for every cache (ours, pyopencl's and PoCL's), so no stale build is ever reused.
+    Read once per process: the options are built on every edge search, once a frame."""
     return hashlib.sha256((kernel_dir() / "aam_common.h").read_bytes()).hexdigest()[:16]
 
 
