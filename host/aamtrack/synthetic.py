@@ -34,7 +34,8 @@ TRAINING_FRAMES = (0, 14, 30, 44, 80, 104)
 
 @dataclass
 class SyntheticSequence:
-    """Frames ``(T, rows, cols) uint8``, landmarks ``(T, 14, 2)`` (x, y), ``occluded_fraction (T,)``."""
+    """Frames ``(T, rows, cols) uint8`` grey or ``(T, rows, cols, 3) uint8`` BGR, landmarks
+    ``(T, n, 2)`` (x, y pixels), ``occluded_fraction (T,)``."""
 
     frames: np.ndarray
     landmarks: np.ndarray
@@ -58,12 +59,12 @@ class SyntheticSequence:
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         video = d / video_name
-        h, w = self.frames.shape[1:]
+        h, w = self.frames.shape[1:3]
         writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), fps, (w, h), True)
         if not writer.isOpened():
             raise RuntimeError(f"OpenCV cannot write {video}")
         for f in self.frames:
-            writer.write(cv2.cvtColor(f, cv2.COLOR_GRAY2BGR))
+            writer.write(f if f.ndim == 3 else cv2.cvtColor(f, cv2.COLOR_GRAY2BGR))
         writer.release()
         images = []
         for t in self.training_frames:
