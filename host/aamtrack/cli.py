@@ -7,6 +7,7 @@ Exit status: 0 on success, 2 on bad input (a one-line message naming the file an
 from __future__ import annotations
 
 import argparse
+import itertools
 import logging
 import sys
 from pathlib import Path
@@ -16,7 +17,7 @@ import numpy as np
 from . import __version__
 from .errors import AamtrackError, InputError, OutputError
 from .fitting import DEFAULT_MAX_ITER
-from .options import COUNT, ITERATIONS, SEED, Kind
+from .options import COUNT, ITERATIONS, ON_OFF, SEED, Kind
 
 log = logging.getLogger("aamtrack")
 
@@ -29,6 +30,7 @@ EXAMPLES_TRACK = """examples:
   aamtrack track video.avi -m model.npz --init init.pts --tracker aam -o track.csv
   aamtrack track frames/ -m model.npz --init init.pts --tracker aam -o track.csv --backend numpy
   aamtrack track video.avi -m model.npz --init init.pts --tracker aam-pf --particles 2000 --seed 1 -o track.csv
+  aamtrack track video.avi -m model.npz --init auto --tracker aam-pf -o track.csv
 TRACK.csv: header frame,occluded,x0,y0,...; one row per frame from 0; 0-based pixel coordinates,
 empty on frames without an estimate."""
 
@@ -49,6 +51,18 @@ def _arg_type(kind):
             raise argparse.ArgumentTypeError(str(e).replace("it must be", "must be")) from None
     parse.__name__ = kind.what  # argparse names the type in its message
     return parse
+
+
+def _arg_type_switch(text):
+    from .options import parse_switch
+
+    try:
+        return parse_switch(text)
+    except InputError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+_arg_type_switch.__name__ = "switch"
 
 
 def _add_option_flags(p: argparse.ArgumentParser, sources: dict, titles: dict | None = None) -> None:
@@ -82,12 +96,15 @@ def _add_option_flags(p: argparse.ArgumentParser, sources: dict, titles: dict | 
         kw = dict(default=None, dest=_dest(flag), help=f"{meta['help']} ({default})".replace("%", "%%"))
         if meta.get("kind") is not None:
             kw["type"] = _arg_type(meta["kind"])
+        elif meta["choices"] is ON_OFF:
+            kw["type"] = _arg_type_switch
+            kw["metavar"] = "on|off"
         else:
             choices = meta["choices"]
             kw["choices"] = choices
             if all(isinstance(c, int) for c in choices):
                 kw["type"] = int
-        if meta.get("metavar") or "choices" not in kw:
+        if "metavar" not in kw and (meta.get("metavar") or "choices" not in kw):
             kw["metavar"] = meta.get("metavar") or flag.lstrip("-").upper().replace("-", "_")
         groups[key].add_argument(flag, **kw)
 
@@ -164,7 +181,9 @@ def build_parser() -> argparse.ArgumentParser:
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("video", metavar="VIDEO", help="a video file OpenCV can read, or a directory of frames (sorted by name)")
     p.add_argument("-m", "--model", required=True, metavar="MODEL.npz")
-    p.add_argument("--init", required=True, metavar="INIT.pts", help="the object's landmarks on the first frame (.pts)")
+    p.add_argument("--init", required=True, metavar="INIT.pts",
+                   help="the object's landmarks on the first frame (.pts), or 'auto': find the object in the first "
+                        "frame by a global search")
     p.add_argument("--tracker", default="aam", choices=("aam", "ac", "ac-aam", "aam-pf"),
                    help="aam: the deterministic AAM tracker; ac: the active-contour particle filter alone; "
                         "ac-aam: the contour tracker initialising the AAM, switched off under occlusion; "
@@ -188,7 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("image", metavar="IMAGE")
     p.add_argument("-m", "--model", required=True, metavar="MODEL.npz")
-    p.add_argument("--init", required=True, metavar="INIT.pts")
+    p.add_argument("--init", required=True, metavar="INIT.pts",
+                   help="the starting landmarks (.pts), or 'auto': start from a global search of the image")
     p.add_argument("-o", "--output", required=True, metavar="OUT.pts")
     p.add_argument("--overlay", default=None, metavar="OUT.png", help="also write the image with the start and the fit drawn")
     p.add_argument("--max-iter", type=_ITERATIONS, default=DEFAULT_MAX_ITER, help=f"AAM search iterations (default {DEFAULT_MAX_ITER})")
@@ -300,6 +320,24 @@ def _read_init(path, n_points):
     return as_shape(pts, str(path), n_points)
 
 
+def _find_object(model, backend, frame, what: str):
+    """``--init auto``: the object's shape on ``frame`` by the global search, with a line on
+    what was found (a warning where the fit fails the check: the track starts there anyway)."""
+    from .detection import Detector
+    from .fitting import Fitter
+
+    det = Detector(Fitter(model, backend)).detect(frame)
+    v = det.verdict
+    text = (f"--init auto: {what}: {det.n_hypotheses} hypotheses in {1e3 * det.seconds:.0f} ms; best fit at "
+            f"({det.fit.shape[:, 0].mean():.1f}, {det.fit.shape[:, 1].mean():.1f}), E {v.error_ratio:.2f} of the "
+            f"training perturbations', appearance {v.appearance_sd:.2f} sd")
+    if v.good:
+        log.info("%s", text)
+    else:
+        log.warning("%s: it fails the fit check (the object may not be in view); starting there anyway", text)
+    return det.fit.shape
+
+
 def _warn_unused_flags(args) -> None:
     """Say which of the tracker flags given do not apply to the tracker chosen (they are ignored)."""
     import dataclasses
@@ -327,19 +365,28 @@ def cmd_track(args) -> int:
         if out is not None:
             check_writable(out, force=args.force)
     model = load_model(args.model)
-    init = _read_init(args.init, model.n_points)
+    auto = args.init == "auto"
+    init = None if auto else _read_init(args.init, model.n_points)
     source = FrameSource.open(args.video)
     options = _given_options(args, TRACKER_OPTIONS[args.tracker]) if args.tracker in TRACKER_OPTIONS else {}
     _warn_unused_flags(args)
     tracker = make_tracker(args.tracker, model, _backend(args), max_iter=args.max_iter, **options)
     from . import render
 
+    frames = iter(source)
+    if auto:
+        first = next(frames, None)
+        if first is None:
+            raise InputError(f"{args.video}: no frames to find the object in")
+        init = _find_object(model, tracker.backend, first[1], f"{args.video} frame 0")
+        frames = itertools.chain([first], frames)
+
     writer = TrackWriter(args.output, model.n_points, force=args.force)
     overlay = render.OverlayWriter(args.overlay, fps=source.fps, force=args.force) if args.overlay else None
     bar = Progress("tracking", source.reported_count, enabled=_show_progress(args))
     shapes, flags = [], []
     try:
-        for frame, res in tracker.track_with_frames(source, init):
+        for frame, res in tracker.track_with_frames(frames, init):
             writer.write(res.index, res.occluded, res.shape)
             if overlay is not None:
                 overlay.write(render.annotate(frame, res.index, res.shape, res.occluded, closed=model.contour.closed,
@@ -385,9 +432,11 @@ def cmd_fit(args) -> int:
         if out is not None:
             check_writable(out, force=args.force)
     model = load_model(args.model)
-    init = _read_init(args.init, model.n_points)
+    init = None if args.init == "auto" else _read_init(args.init, model.n_points)
     frame = read_image(args.image)
     fitter = Fitter(model, _backend(args), max_iter=args.max_iter)
+    if init is None:
+        init = _find_object(model, fitter.backend, frame, args.image)
     res = fitter.fit_from_shape(frame, init)
     write_pts(args.output, res.shape)
     if args.overlay:

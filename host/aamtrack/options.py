@@ -59,6 +59,18 @@ POSITIVE = Kind(False, lambda v: v > 0, "a positive number")
 NON_NEGATIVE = Kind(False, lambda v: v >= 0, "a non-negative number")
 FRACTION = Kind(False, lambda v: 0 < v <= 1, "a number in (0, 1]")
 AT_LEAST_ONE = Kind(False, lambda v: v >= 1, "a number of at least 1")
+#: The choices of a switch (the command line writes them ``on`` and ``off``).
+ON_OFF = (True, False)
+
+
+def parse_switch(text: str) -> bool:
+    """A switch's command-line value: on/off, yes/no, true/false or 1/0."""
+    t = text.strip().lower()
+    if t in ("on", "yes", "true", "1"):
+        return True
+    if t in ("off", "no", "false", "0"):
+        return False
+    raise InputError(f"expected on or off, got {text!r}")
 
 
 def option(default, help: str, kind: Kind | None = None, choices: tuple | None = None, flag: str | None = None,
@@ -85,6 +97,8 @@ def check_fields(obj) -> None:
             continue
         if meta.get("kind") is not None:
             object.__setattr__(obj, f.name, meta["kind"].check(value, f.name))
+        elif meta.get("choices") is ON_OFF and not isinstance(value, bool):
+            raise InputError(f"{f.name} must be True or False, got {value!r}")
         elif meta.get("choices") is not None and value not in meta["choices"]:
             raise InputError(f"{f.name} must be one of {', '.join(map(str, meta['choices']))}, got {value!r}")
 
@@ -112,4 +126,6 @@ def describe_default(f: dataclasses.Field) -> str:
     """The default of an option field in words, for help texts."""
     if f.default is None:
         return f.metadata.get("default_text") or "derived from the model"
+    if f.metadata.get("choices") is ON_OFF:
+        return "on" if f.default else "off"
     return str(f.default)

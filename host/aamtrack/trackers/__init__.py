@@ -5,13 +5,13 @@ from __future__ import annotations
 from .aam import AAMTracker
 from .aam_pf import AAMParticleFilter, PFOptions
 from .ac import ACOptions, ACTracker
-from .ac_aam import ACAAMTracker
+from .ac_aam import ACAAMOptions, ACAAMTracker
 from .base import FrameResult, Tracker
 
 TRACKERS = {"aam": AAMTracker, "ac": ACTracker, "ac-aam": ACAAMTracker, "aam-pf": AAMParticleFilter}
 
 #: The options dataclass of each tracker that has one (the command line builds its flags from these).
-TRACKER_OPTIONS = {"ac": ACOptions, "ac-aam": ACOptions, "aam-pf": PFOptions}
+TRACKER_OPTIONS = {"ac": ACOptions, "ac-aam": ACAAMOptions, "aam-pf": PFOptions}
 
 #: The trackers that run the AAM search, and so take ``max_iter``.
 AAM_SEARCHING = ("aam", "ac-aam", "aam-pf")
@@ -35,5 +35,5 @@ def make_tracker(name: str, model, backend=None, max_iter: int | None = None, **
     return cls(model, backend, **kw, **options)
 
 
-__all__ = ["ACAAMTracker", "ACOptions", "ACTracker", "AAMParticleFilter", "PFOptions", "AAMTracker", "FrameResult", "Tracker",
+__all__ = ["ACAAMOptions", "ACAAMTracker", "ACOptions", "ACTracker", "AAMParticleFilter", "PFOptions", "AAMTracker", "FrameResult", "Tracker",
            "TRACKERS", "TRACKER_OPTIONS", "make_tracker"]

@@ -16,6 +16,19 @@ State ``x = [p, c]`` (pose and appearance). Each frame:
 - estimate: the weighted mean (or the best particle), optionally refined by a short AAM search
   when not occluded; then resampling.
 
+Beyond the paper (each can be turned off, and ``--paper`` turns them all off):
+
+- verification: the estimate is checked against what the training set makes plausible
+  (:class:`~aamtrack.detection.FitCheck`: its error against the training images' small
+  perturbations, its appearance in training standard deviations). A frame whose estimate fails
+  is reported occluded even where most particles still fit (a partial occlusion, or the filter
+  drawn onto an occluder that the appearance modes can half explain), and the next prediction
+  random-walks (eq. 15) instead of following the AAM update onto it;
+- re-detection: after ``redetect_after`` frames reported occluded, every ``redetect_every``-th
+  frame runs the global search of :class:`~aamtrack.detection.Detector` over the whole frame;
+  where its fit passes the check, the filter restarts there (the object came back somewhere
+  the random walk did not reach).
+
 Noise is composed in the reference frame like the AAM update, with the translation given in
 image pixels (converted by the estimate's scale), the scale relative, the rotation in radians
 and each appearance parameter in units of its training standard deviation.
@@ -31,11 +44,13 @@ from .. import particles as pf
 from .. import shapes as sh
 from ..backends import Backend
 from ..checks import check_memory
+from ..detection import (CheckOptions, Detector, FitCheck, accept_appearance_option, accept_error_option,
+                         redetect_after_option, redetect_every_option, verify_option)
 from ..fitting import DEFAULT_MAX_ITER, Fitter
 from ..model import AppearanceModel, apply_update
-from ..options import AT_LEAST_ONE, ITERATIONS, NON_NEGATIVE, POSITIVE, check_fields, option, with_overrides
-from .base import (FrameResult, Tracker, particles_option, resampler_option, rotation_noise_option, scale_noise_option,
-                   seed_option, translation_noise_option)
+from ..options import ITERATIONS, NON_NEGATIVE, POSITIVE, check_fields, option, with_overrides
+from .base import (FrameResult, Tracker, max_spread_option, occlusion_spread_option, particles_option, resampler_option,
+                   rotation_noise_option, scale_noise_option, seed_option, translation_noise_option)
 
 
 @dataclass(frozen=True)
@@ -66,11 +81,15 @@ class PFOptions:
     refine_iterations: int = option(3, "AAM search iterations refining the estimate when not occluded, each "
                                     "refinement ending with the search's 2 Levenberg-Marquardt steps (0: off)",
                                     ITERATIONS, flag="--refine", metavar="ITER")
-    occlusion_spread: float = option(0.25, "while occluded, the process noise grows by this factor per occluded "
-                                     "frame (0: the paper's fixed eq. 15 noise)", NON_NEGATIVE)
-    max_spread: float = option(4.0, "the largest growth factor of the noise while occluded", AT_LEAST_ONE)
+    occlusion_spread: float = occlusion_spread_option(0.25)
+    max_spread: float = max_spread_option(4.0)
     recovery_updates: int = option(20, "while occluded, this many of the best particles take an AAM update step "
                                    "and replace the worst (0: the paper's pure random walk)", ITERATIONS, metavar="K")
+    verify: bool = verify_option()
+    accept_error: float = accept_error_option()
+    accept_appearance: float = accept_appearance_option()
+    redetect_after: int = redetect_after_option()
+    redetect_every: int = redetect_every_option()
     seed: int = seed_option()
 
     def __post_init__(self):
@@ -153,6 +172,10 @@ class AAMParticleFilter(Tracker):
         self.occluded_frames = 0
         #: whether the last estimate fits the frame (then the next prediction uses eq. 14)
         self.estimate_fits = True
+        self.check = FitCheck(model, CheckOptions(self.opt.accept_error, self.opt.accept_appearance))
+        self._detector: Detector | None = None
+        #: frames in a row reported occluded (re-detection starts after ``redetect_after``)
+        self.lost_frames = 0
 
     # -- prediction -------------------------------------------------------------------------------
     def _noise(self, n: int, pose_scale: np.ndarray, factor: float = 1.0):
@@ -265,17 +288,55 @@ class AAMParticleFilter(Tracker):
         p_est, c_est, error = self._estimate(frame, meas, weights.w)
         self.p_est, self.c_est = p_est, c_est
         self.estimate_fits = self._estimate_fits(frame, p_est, c_est)
-        idx = pf.resample(weights.w, self.rng, self.opt.resampler)
-        self.P, self.C = meas.P[idx], meas.C[idx]
+        reported = self.occluded
         info = {"n_bad": int(np.sum(meas.bad)), "ess": weights.ess, "degenerate": weights.degenerate,
                 "min_rho": float(np.min(meas.rho)), "median_rho": float(np.median(meas.rho)),
                 "n_outside_median": int(np.median(meas.n_outside))}
-        return FrameResult(self.index, self.model.image_shape(p_est, c_est), self.occluded, error, p_est, c_est, info)
+        if self.opt.verify and not self.occluded:
+            verdict = self.check(error if error is not None else self._error_of(frame, p_est, c_est), c_est)
+            info.update(error_ratio=verdict.error_ratio, appearance_sd=verdict.appearance_sd)
+            if not verdict.good:
+                # most particles fit, but the estimate is not the object as trained: a partial
+                # occlusion, or the cloud half on an occluder. Report it, and random-walk next
+                # rather than follow the AAM update onto the occluder.
+                reported = True
+                self.estimate_fits = False
+        idx = pf.resample(weights.w, self.rng, self.opt.resampler)
+        self.P, self.C = meas.P[idx], meas.C[idx]
+        self.lost_frames = self.lost_frames + 1 if reported else 0
+        return FrameResult(self.index, self.model.image_shape(p_est, c_est), reported, error, p_est, c_est, info)
+
+    def _error_of(self, frame, p, c) -> float:
+        return float(self.fitter.residuals(frame, p[None], c[None]).E[0])
+
+    # -- re-detection ---------------------------------------------------------------------------------
+    @property
+    def detector(self) -> Detector:
+        """The global search (made on first use)."""
+        if self._detector is None:
+            self._detector = Detector(Fitter(self.model, self.backend, max_iter=self.fitter.max_iter), check=self.check)
+        return self._detector
+
+    def _redetection_due(self) -> bool:
+        after, every = self.opt.redetect_after, self.opt.redetect_every
+        return after > 0 and self.lost_frames >= after and (self.lost_frames - after) % every == 0
+
+    def _redetect(self, frame, res: FrameResult) -> FrameResult:
+        """Search the whole frame; where the object is found, restart the filter on it."""
+        det = self.detector.detect(frame)
+        res.info.update(redetected=bool(det.verdict.good), detection_ms=1e3 * det.seconds)
+        if not det.verdict.good:
+            return res
+        fit = det.fit
+        self.p_est, self.c_est = fit.pose, fit.appearance
+        self.P, self.C = self._around(fit.pose, fit.appearance)
+        self.occluded, self.occluded_frames, self.estimate_fits, self.lost_frames = False, 0, True, 0
+        return FrameResult(self.index, fit.shape, False, fit.error, fit.pose, fit.appearance, res.info)
 
     # -- the tracker ------------------------------------------------------------------------------
     def start(self, frame, init_shape) -> FrameResult:
         self.index = 0
-        self.occluded, self.occluded_frames, self.estimate_fits = False, 0, True
+        self.occluded, self.occluded_frames, self.estimate_fits, self.lost_frames = False, 0, True, 0
         fh = self.backend.as_frame(frame)
         fit = self.fitter.fit_from_shape(fh, init_shape)
         self.p_est, self.c_est = fit.pose, fit.appearance
@@ -286,4 +347,7 @@ class AAMParticleFilter(Tracker):
         self.index += 1
         fh = self.backend.as_frame(frame)
         P, C = self._predict(fh)
-        return self._finish(fh, self._measure(fh, P, C))
+        res = self._finish(fh, self._measure(fh, P, C))
+        if self._redetection_due():
+            res = self._redetect(fh, res)
+        return res

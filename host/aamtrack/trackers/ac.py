@@ -131,15 +131,18 @@ class ACTracker(Tracker):
         res = self.backend.edge_search(edges, pts, nrm, self.length)
         return res.dist.sum(axis=1, dtype=np.float64), (~res.found).sum(axis=1)
 
-    def advance(self, frame) -> tuple[np.ndarray, bool, dict]:
-        """Predict, measure, estimate and resample on one frame; returns ``(X_e, occluded, info)``."""
+    def advance(self, frame, spread: float = 1.0, blind: bool = False) -> tuple[np.ndarray, bool, dict]:
+        """Predict, measure, estimate and resample on one frame; returns ``(X_e, occluded, info)``.
+
+        ``spread`` multiplies the process noise; ``blind``: weigh every particle alike, as under
+        occlusion, whatever the edges say (the caller knows the object is hidden)."""
         n = self.opt.n_particles
         drift = self.velocity if self.opt.dynamics == "constant-velocity" else 0.0
-        X = self.X + drift + self.rng.standard_normal(self.X.shape) * self.noise
+        X = self.X + drift + self.rng.standard_normal(self.X.shape) * (self.noise * spread)
         d, misses = self.measure(frame, X)
         total = int(misses.sum())
         M = len(self.params)
-        occluded = total > self.opt.occlusion_fraction * n * M
+        occluded = blind or total > self.opt.occlusion_fraction * n * M
         # Under occlusion the edges found belong to the occluder: weighting by them would drag
         # the contour along with it, so the particles keep equal weights and only random-walk.
         weights = pf.normalise(np.zeros(n) if occluded else -(d / self.sigma) ** 2)

@@ -3,53 +3,152 @@
 Each frame the AC tracker's estimate ``x_e`` gives the contour ``Q_e = W x_e + Q0`` (eq. 13),
 which initialises an AAM search (pose and shape from the contour by Procrustes and projection
 onto the shape model, appearance from the texture sampled there); the AAM result is the output
-and re-initialises the AC tracker. While the AC tracker declares occlusion the AAM is switched
-off: the frame has no estimate (``shape`` is ``None``, ``occluded`` is set), and the AC tracker
-goes on by itself until the occlusion ends. On the frame it ends, the AAM is started from the
-AC estimate and from the ``restarts`` best AC particles, and the fit of lowest error is kept:
-after a random walk under occlusion the cloud is wide and its mean alone can miss the object.
+and re-initialises the AC tracker. While the object is occluded the AAM result is not output:
+the frame has no estimate (``shape`` is ``None``, ``occluded`` is set).
+
+Who says the object is occluded:
+
+- the paper (``verify=False``): the AC tracker's own test, most normals finding no edge. On real
+  footage this fails both ways: a face's jaw has weak edges, so the test fires on visible frames
+  and the contour random-walks away; a textured occluder is all edges, so it never fires;
+- by default, the AAM fit itself (:class:`~aamtrack.detection.FitCheck`): a frame is occluded
+  where no search reaches a fit that passes the check. The searches start from the AC estimate
+  and, where that fails, from the last good fit moved as the contour moved, and (on the frames
+  of an occlusion) from the ``restarts`` best AC particles. While occluded the contour
+  random-walks blind (the edges are the occluder's), its noise growing by ``occlusion_spread``
+  per frame up to ``max_spread``; after ``redetect_after`` occluded frames, every
+  ``redetect_every``-th frame runs the global search (:class:`~aamtrack.detection.Detector`),
+  and a detection that passes the check restarts the contour there.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from ..backends import Backend
+from ..detection import (CheckOptions, Detector, FitCheck, accept_appearance_option, accept_error_option,
+                         redetect_after_option, redetect_every_option, verify_option)
 from ..fitting import DEFAULT_MAX_ITER, Fitter
 from ..model import AppearanceModel
+from ..options import ITERATIONS, option
 from .ac import ACOptions, ACTracker
-from .base import FrameResult, Tracker
+from .base import FrameResult, Tracker, max_spread_option, occlusion_spread_option
+
+
+@dataclass(frozen=True)
+class ACAAMOptions(ACOptions):
+    """The AC tracker's options (:class:`~aamtrack.trackers.ac.ACOptions`) and AC-AAM's own."""
+
+    verify: bool = verify_option()
+    accept_error: float = accept_error_option()
+    accept_appearance: float = accept_appearance_option()
+    restarts: int = option(5, "on the frames of an occlusion, the best contour particles that also start a search",
+                           ITERATIONS, metavar="K")
+    occlusion_spread: float = occlusion_spread_option(0.25)
+    max_spread: float = max_spread_option(3.0)
+    redetect_after: int = redetect_after_option()
+    redetect_every: int = redetect_every_option()
 
 
 class ACAAMTracker(Tracker):
     """AC-AAM; ``info["contour"]`` holds the AC contour of every frame for drawing.
 
-    ``options`` (:class:`ACOptions`) and keyword ``overrides`` of its fields go to the contour
-    tracker; ``max_iter``: the AAM search's iteration limit; ``restarts``: the AC particles
-    that also start a search on the frame an occlusion ends.
+    ``options`` (:class:`ACAAMOptions`, or the contour tracker's :class:`ACOptions`) and keyword ``overrides`` of its fields; ``max_iter``:
+    the AAM search's iteration limit.
     """
 
     name = "ac-aam"
 
-    def __init__(self, model: AppearanceModel, backend: Backend | None = None, options: ACOptions | None = None,
-                 max_iter: int = DEFAULT_MAX_ITER, restarts: int = 5, **overrides):
+    def __init__(self, model: AppearanceModel, backend: Backend | None = None, options: ACAAMOptions | None = None,
+                 max_iter: int = DEFAULT_MAX_ITER, **overrides):
+        import dataclasses
+
+        from ..options import with_overrides
+
+        if isinstance(options, ACOptions) and not isinstance(options, ACAAMOptions):
+            # the contour tracker's options alone: AC-AAM's own take their defaults
+            options = ACAAMOptions(**{f.name: getattr(options, f.name) for f in dataclasses.fields(ACOptions)})
+        self.opt = with_overrides(options, ACAAMOptions, overrides)
         self.model = model
         self.fitter = Fitter(model, backend, max_iter=max_iter, pyramid=False)  # trackers search the finest level
         self.backend = self.fitter.backend
-        self.ac = ACTracker(model, self.backend, options, **overrides)
-        self.restarts = int(restarts)
+        self.ac = ACTracker(model, self.backend, self.opt)
+        self.check = FitCheck(model, CheckOptions(self.opt.accept_error, self.opt.accept_appearance))
+        self._detector: Detector | None = None
         self.index = -1
         self.was_occluded = False
+        self.lost_frames = 0
+        self.last_good = None  # (shape, contour centre at that frame)
+
+    @property
+    def restarts(self) -> int:
+        return self.opt.restarts
+
+    @property
+    def detector(self) -> Detector:
+        if self._detector is None:
+            self._detector = Detector(Fitter(self.model, self.backend, max_iter=self.fitter.max_iter), check=self.check)
+        return self._detector
 
     def start(self, frame, init_shape) -> FrameResult:
         self.index = 0
+        self.was_occluded, self.lost_frames = False, 0
         fit = self.fitter.fit_from_shape(frame, init_shape)
         self.ac.reset(fit.shape)
+        self.last_good = fit.shape
         return FrameResult(0, fit.shape, False, fit.error, fit.pose, fit.appearance,
                            {"contour": self.ac.curve(self.ac.estimate), "iterations": fit.iterations})
 
     def step(self, frame) -> FrameResult:
         self.index += 1
+        if not self.opt.verify:
+            return self._paper_step(frame)
+        o = self.opt
+        hidden = self.lost_frames > 0
+        spread = min(1.0 + o.occlusion_spread * self.lost_frames, o.max_spread) if hidden else 1.0
+        X, ac_occluded, info = self.ac.advance(frame, spread=spread, blind=hidden)
+        info["contour"] = self.ac.curve(X)
+        info["contour_occluded"] = bool(ac_occluded)
+        fh = self.backend.as_frame(frame)
+        fit = self.fitter.fit_from_shape(fh, self.model.shape_from_contour(self.ac.contour(X)))
+        verdict = self.check.fit(fit)
+        if not verdict.good and self.last_good is not None:
+            # the contour may have slipped (weak jaw edges, clutter): the last good fit, where the
+            # object was, is the other start
+            cand = self.fitter.fit_from_shape(fh, self.last_good)
+            v = self.check.fit(cand)
+            if v.good or cand.error < fit.error:
+                fit, verdict = cand, v
+        if not verdict.good and hidden and o.restarts > 0:
+            best = np.argsort(self.ac.last_weights)[::-1][:o.restarts]
+            for X_i in self.ac.last_particles[best]:
+                cand = self.fitter.fit_from_shape(fh, self.model.shape_from_contour(self.ac.contour(X_i)))
+                v = self.check.fit(cand)
+                if v.good:
+                    fit, verdict = cand, v
+                    break
+        info.update(error_ratio=verdict.error_ratio, appearance_sd=verdict.appearance_sd, iterations=fit.iterations)
+        if not verdict.good:
+            self.lost_frames += 1
+            after, every = o.redetect_after, o.redetect_every
+            if after > 0 and self.lost_frames >= after and (self.lost_frames - after) % every == 0:
+                det = self.detector.detect(fh)
+                info.update(redetected=bool(det.verdict.good), detection_ms=1e3 * det.seconds)
+                if det.verdict.good:
+                    fit, verdict = det.fit, det.verdict
+        if not verdict.good:
+            return FrameResult(self.index, None, True, None, None, None, info)
+        self.lost_frames = 0
+        self.last_good = fit.shape
+        self.ac.reset(fit.shape, keep_template=True)
+        return FrameResult(self.index, fit.shape, False, fit.error, fit.pose, fit.appearance, info)
+
+    def _paper_step(self, frame) -> FrameResult:
+        """The paper's AC-AAM: the AC tracker's occlusion test switches the AAM off; on the frame
+        an occlusion ends the AAM also starts from the ``restarts`` best AC particles and the
+        fit of lowest error is kept (after a random walk the cloud is wide)."""
         X, occluded, info = self.ac.advance(frame)
         contour = self.ac.contour(X)
         info["contour"] = self.ac.curve(X)

@@ -8,7 +8,7 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-from ..options import COUNT, NON_NEGATIVE, SEED, option
+from ..options import AT_LEAST_ONE, COUNT, NON_NEGATIVE, SEED, option
 from ..particles import RESAMPLERS
 
 
@@ -89,3 +89,12 @@ def rotation_noise_option(default: float):
 
 def seed_option():
     return option(0, "seed of the random generator (the same seed gives the same track)", SEED)
+
+
+def occlusion_spread_option(default: float):
+    return option(default, "while occluded, the process noise grows by this factor per occluded frame (0: the "
+                  "paper's fixed noise)", NON_NEGATIVE)
+
+
+def max_spread_option(default: float):
+    return option(default, "the largest growth factor of the noise while occluded", AT_LEAST_ONE)

@@ -1,0 +1,240 @@
+"""Finding the object in a whole frame, and judging whether a fit is the object.
+
+**Detection** (:class:`Detector`) is a global search, coarse to fine:
+
+1. hypotheses of the mean shape (appearance ``c = 0``) on a grid over the frame: positions every
+   ``stride`` object sizes, ``n_scales`` scales spread geometrically over ``scale_range`` around
+   the expected scale (by default the training images' median), ``n_angles`` rotations within
+   ``+-angle_range`` degrees; typically 10^4-10^5 of them;
+2. every hypothesis is scored by the backend's fused ``score`` kernel (``E`` of eq. 4 against the
+   mean texture) at the model's coarsest pyramid level, on the frame downsampled to it: the same
+   kernel that scores the particles, so the OpenCL device makes this one call of a few tens of
+   milliseconds;
+3. the ``n_candidates`` best hypotheses, at least ``separation`` object sizes apart, start a full
+   coarse-to-fine AAM search (:meth:`~aamtrack.fitting.Fitter.fit_from_shape`); the fit of lowest
+   ``E`` is the detection.
+
+**Verification** (:class:`FitCheck`): a fit is taken for the object only where it explains the
+texture as the training images are explained and its appearance is one the training set makes
+plausible: ``E`` below ``accept_error`` times ``E_ref`` (the median error of small
+perturbations of the training images, the scale the particle filter's Lorentzian uses too), and
+the RMS of its appearance parameters, in training standard deviations, at most
+``accept_appearance``. On an occluder (or on another face) the search lowers ``E`` by pushing the
+appearance to the edge of its range, which this second test sees (bench/real.py: fits on the
+object stay below about 1.6 sd, fits on occluders reach 1.5-2.4 sd and 3-100 times the error).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import pyramid as levels
+from . import shapes as sh
+from .backends import Backend
+from .fitting import FitResult, Fitter
+from .model import AppearanceModel
+from .options import AT_LEAST_ONE, COUNT, ITERATIONS, NON_NEGATIVE, ON_OFF, POSITIVE, check_fields, option
+
+
+def verify_option():
+    return option(True, "check every fit against the training set (its error and appearance); a frame whose fit "
+                  "fails is reported occluded (off: the paper's occlusion test alone)", choices=ON_OFF)
+
+
+def redetect_after_option():
+    return option(5, "frames reported occluded before a global search for the object (0: never)", ITERATIONS,
+                  metavar="FRAMES")
+
+
+def redetect_every_option():
+    return option(3, "while the object stays lost, a global search every this many frames", COUNT, metavar="FRAMES")
+
+
+def accept_error_option():
+    return option(0.5, "a fit is the object only where its E is below this fraction of the median E of small "
+                  "perturbations of the training images", POSITIVE, metavar="F", flag="--accept-error")
+
+
+def accept_appearance_option():
+    return option(2.0, "... and the RMS of its appearance parameters is at most this many training standard "
+                  "deviations", POSITIVE, metavar="SD", flag="--accept-appearance")
+
+
+@dataclass(frozen=True)
+class CheckOptions:
+    """Limits of :class:`FitCheck`."""
+
+    accept_error: float = accept_error_option()
+    accept_appearance: float = accept_appearance_option()
+
+    def __post_init__(self):
+        check_fields(self)
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """A fit's verification: ``good``; ``error_ratio`` (``E / E_ref``) and ``appearance_sd``
+    (RMS of ``c / sd``)."""
+
+    good: bool
+    error_ratio: float
+    appearance_sd: float
+
+
+class FitCheck:
+    """Whether a fit is the object; see the module docstring."""
+
+    def __init__(self, model: AppearanceModel, options: CheckOptions | None = None):
+        self.model = model
+        self.opt = options or CheckOptions()
+        m = model.n_pixels
+        self.e_ref = float(model.stats.get("E_small_perturbation_median", 0.4 * m)) or 0.4 * m
+
+    def __call__(self, error: float, appearance: np.ndarray) -> Verdict:
+        ratio = float(error) / self.e_ref
+        app = float(np.sqrt(np.mean((np.asarray(appearance) / self.model.appearance_sd) ** 2)))
+        good = bool(np.isfinite(ratio) and ratio < self.opt.accept_error and app <= self.opt.accept_appearance)
+        return Verdict(good, ratio, app)
+
+    def fit(self, fit: FitResult) -> Verdict:
+        return self(fit.error, fit.appearance)
+
+
+@dataclass(frozen=True)
+class DetectionOptions:
+    """The grid of :class:`Detector`."""
+
+    stride: float = option(0.1, "position step of the grid, in object sizes", POSITIVE, metavar="SIZES",
+                           flag="--detect-stride")
+    n_scales: int = option(5, "scales of the grid", COUNT, flag="--detect-scales", metavar="N")
+    scale_range: float = option(1.6, "ratio of the largest to the smallest scale searched", AT_LEAST_ONE,
+                                flag="--detect-scale-range", metavar="RATIO")
+    n_angles: int = option(3, "rotations of the grid", COUNT, flag="--detect-angles", metavar="N")
+    angle_range: float = option(20.0, "rotations searched, +- degrees", NON_NEGATIVE, flag="--detect-angle-range",
+                                metavar="DEG")
+    n_candidates: int = option(6, "best hypotheses refined by the AAM search", COUNT, flag="--detect-candidates",
+                               metavar="N")
+
+    def __post_init__(self):
+        check_fields(self)
+
+
+@dataclass
+class Detection:
+    """A detection: ``fit`` (the refined AAM fit of lowest ``E``), ``verdict`` (its
+    :class:`Verdict`), ``n_hypotheses`` scored, ``seconds`` the whole search took, ``fits`` (every
+    candidate's fit, best first)."""
+
+    fit: FitResult
+    verdict: Verdict
+    n_hypotheses: int
+    seconds: float
+    fits: list
+
+
+class Detector:
+    """The global search; see the module docstring.
+
+    ``fitter``: the :class:`~aamtrack.fitting.Fitter` that refines the candidates (its backend
+    scores the hypotheses; a fitter with pyramid levels searches them coarse to fine).
+    ``scale``: the expected pose scale (the training images' median when ``None``).
+    """
+
+    #: Hypotheses scored per backend call (bounds the memory of one call).
+    CHUNK = 16384
+    #: A hypothesis with more than this fraction of its samples off the image is not considered.
+    MAX_OUTSIDE = 0.25
+
+    def __init__(self, fitter: Fitter, options: DetectionOptions | None = None, check: FitCheck | None = None,
+                 scale: float | None = None):
+        self.fitter = fitter
+        self.model = fitter.model
+        self.backend: Backend = fitter.backend
+        self.opt = options or DetectionOptions()
+        self.check = check or FitCheck(self.model)
+        levels_ = self.model.levels
+        self.search_model = levels_[-1]
+        self.search_level = len(levels_) - 1
+        self.search_prepared = self.backend.prepare(self.search_model.backend_tables())
+        if scale is None:
+            poses = np.asarray(self.model.stats.get("training_poses", [[0.0, 0.0, 0.0, 0.0]]), dtype=np.float64)
+            scale = float(np.median(sh.pose_scale_angle(poses)[0]))
+        self.scale = float(scale)
+
+    def _grid(self, w: int, h: int, scale: float, centre=None, radius=None) -> np.ndarray:
+        """Finest-level shapes ``(H, n, 2)`` of the grid's hypotheses (mean shape, c = 0)."""
+        o = self.opt
+        mean = self.model.mean_shape
+        ratio = np.sqrt(o.scale_range)
+        scales = scale * np.geomspace(1 / ratio, ratio, o.n_scales) if o.n_scales > 1 else np.array([scale])
+        angles = np.deg2rad(np.linspace(-o.angle_range, o.angle_range, o.n_angles)) if o.n_angles > 1 else np.zeros(1)
+        size = self.model.reference_size * scale
+        step = max(o.stride * size, 1.0)
+        if centre is None:
+            xs, ys = np.arange(0.0, w, step), np.arange(0.0, h, step)
+        else:
+            r = float(radius)
+            xs = centre[0] + np.arange(-r, r + step / 2, step)
+            ys = centre[1] + np.arange(-r, r + step / 2, step)
+        mid = (mean.min(axis=0) + mean.max(axis=0)) / 2
+        base = []
+        for s in scales:
+            for a in angles:
+                R = s * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+                base.append((mean - mid) @ R.T)
+        base = np.array(base)  # (S*A, n, 2) centred on the box centre
+        gx, gy = np.meshgrid(xs, ys)
+        offsets = np.stack([gx.ravel(), gy.ravel()], axis=1)  # (P, 2)
+        return (base[:, None] + offsets[None, :, None, :]).reshape(-1, *mean.shape)
+
+    def detect(self, frame, scale: float | None = None, centre=None, radius: float | None = None) -> Detection:
+        """Search ``frame`` (a grey or colour array) for the object; ``scale`` overrides the
+        expected pose scale; ``centre (x, y)`` and ``radius`` (pixels) restrict the positions to a
+        square around a point. Returns the best :class:`Detection` (check ``verdict.good``)."""
+        t0 = time.perf_counter()
+        fine = self.backend.as_frame(frame)
+        if fine.source is None:
+            raise ValueError("detection needs the frame as an array (an uploaded handle without its source)")
+        source = fine.source
+        h, w = source.shape[:2]
+        shapes = self._grid(w, h, self.scale if scale is None else float(scale), centre, radius)
+        # score at the coarsest level: the frame and the shapes halved once per level
+        coarse_frame = source
+        coarse_shapes = shapes
+        for _ in range(self.search_level):
+            coarse_frame = levels.downsample(coarse_frame)
+            coarse_shapes = levels.to_coarser(coarse_shapes)
+        handle = self.backend.as_frame(coarse_frame)
+        k = self.search_model.n_modes
+        E = np.empty(len(shapes))
+        sigma_s = float(np.sqrt(self.check.e_ref / 2))
+        for i in range(0, len(shapes), self.CHUNK):
+            part = coarse_shapes[i:i + self.CHUNK]
+            res = self.backend.score(self.search_prepared, handle, part.astype(np.float32),
+                                     np.zeros((len(part), k), np.float32), sigma_s)
+            e = np.asarray(res.E, dtype=np.float64)
+            e[(np.asarray(res.n_outside) > self.MAX_OUTSIDE * self.search_model.n_pixels) | ~np.isfinite(e)] = np.inf
+            E[i:i + len(part)] = e
+        starts = self._candidates(shapes, E)
+        fits = sorted((self.fitter.fit_from_shape(fine, s) for s in starts), key=lambda f: f.error)
+        if not fits:  # every hypothesis was off the image
+            fit = self.fitter.fit_from_shape(fine, shapes[len(shapes) // 2])
+            fits = [fit]
+        best = fits[0]
+        return Detection(best, self.check.fit(best), len(shapes), time.perf_counter() - t0, fits)
+
+    def _candidates(self, shapes: np.ndarray, E: np.ndarray) -> list:
+        """The best hypotheses, each at least ``separation`` object sizes from those before it."""
+        order = np.argsort(E)
+        centres = shapes.mean(axis=1)
+        size = float(sh.shape_size(shapes[0]))
+        chosen: list = []
+        for j in order:
+            if not np.isfinite(E[j]) or len(chosen) >= self.opt.n_candidates:
+                break
+            if all(np.linalg.norm(centres[j] - centres[c]) > 0.3 * size for c in chosen):
+                chosen.append(j)
+        return [shapes[j] for j in chosen]
