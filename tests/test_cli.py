@@ -146,3 +146,27 @@ def test_train_with_a_given_triangulation(sequence_files, tmp_path):
         lines = [l for l in p.stderr.splitlines() if l.strip()]
         assert p.returncode == 2 and len(lines) == 1 and str(tri) in lines[0], (text, p.stderr)
     assert not (tmp_path / "m2.npz").exists()
+
+
+def test_paper_flag_is_the_papers_options_and_flags_beside_it_still_apply(trained, sequence_files, tmp_path):
+    base = ["track", sequence_files["video"], "-m", str(trained), "--init", sequence_files["init"], "--tracker", "aam-pf",
+            "--particles", "100", "--seed", "3", "-q", "--backend", "opencl"]
+    texts = {}
+    for name, extra in (("paper", ["--paper"]),
+                        ("spelt", ["--verify", "off", "--redetect-after", "0", "--refine", "0", "--recovery-updates", "0",
+                                   "--occlusion-spread", "0"]),
+                        ("default", [])):
+        out = tmp_path / f"{name}.csv"
+        assert main(base + extra + ["-o", str(out)]) == 0
+        texts[name] = out.read_text()
+    assert texts["paper"] == texts["spelt"]
+    assert texts["paper"] != texts["default"]
+
+
+def test_switch_flags_take_on_and_off():
+    track = ["track", "x.avi", "-m", "m.npz", "--init", "i.pts", "-o", "t.csv"]
+    p = subprocess.run([sys.executable, "-m", "aamtrack", *track, "--verify", "maybe"], capture_output=True, text=True)
+    assert p.returncode == 2 and "expected on or off" in p.stderr
+    from aamtrack.options import parse_switch
+
+    assert [parse_switch(t) for t in ("on", "Yes", "1", "off", "no", "FALSE")] == [True] * 3 + [False] * 3

@@ -189,6 +189,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "ac-aam: the contour tracker initialising the AAM, switched off under occlusion; "
                         "aam-pf: the AAM-based particle filter with occlusion detection; default aam")
     p.add_argument("-o", "--output", required=True, metavar="TRACK.csv")
+    p.add_argument("--paper", action="store_true",
+                   help="the tracker exactly as the paper wrote it: aam-pf without the fit check, re-detection, "
+                        "refinement, recovery updates and growing noise; ac-aam with the contour's own occlusion test "
+                        "(flags given beside it still apply)")
     p.add_argument("--max-iter", type=_ITERATIONS, default=None,
                    help=f"AAM search iterations per frame (aam, ac-aam; aam-pf's first frame) (default {DEFAULT_MAX_ITER})")
     p.add_argument("--overlay", default=None, metavar="OUT.mp4", help="also write the frames with the estimate drawn (.mp4 or .avi)")
@@ -370,7 +374,7 @@ def cmd_track(args) -> int:
     source = FrameSource.open(args.video)
     options = _given_options(args, TRACKER_OPTIONS[args.tracker]) if args.tracker in TRACKER_OPTIONS else {}
     _warn_unused_flags(args)
-    tracker = make_tracker(args.tracker, model, _backend(args), max_iter=args.max_iter, **options)
+    tracker = make_tracker(args.tracker, model, _backend(args), max_iter=args.max_iter, paper=args.paper, **options)
     from . import render
 
     frames = iter(source)

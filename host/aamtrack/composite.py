@@ -290,7 +290,10 @@ def render(scene: Scene) -> SyntheticSequence:
     training = scene.training_frames
     if training is None:
         clear = np.flatnonzero(occ == 0)
-        training = tuple(int(clear[i]) for i in np.linspace(0, len(clear) - 1, 6).round().astype(int))
+        if clear.size == 0:  # nothing wholly visible: the least covered frames
+            clear = np.sort(np.argsort(occ, kind="stable")[:6])
+        picks = np.unique(np.linspace(0, len(clear) - 1, 6).round().astype(int))
+        training = tuple(int(clear[i]) for i in picks)
     return SyntheticSequence(frames, landmarks, occ, tuple(training), scene.contour)
 
 

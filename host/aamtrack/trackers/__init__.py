@@ -17,11 +17,25 @@ TRACKER_OPTIONS = {"ac": ACOptions, "ac-aam": ACAAMOptions, "aam-pf": PFOptions}
 AAM_SEARCHING = ("aam", "ac-aam", "aam-pf")
 
 
-def make_tracker(name: str, model, backend=None, max_iter: int | None = None, **options) -> Tracker:
+#: The options that give each tracker exactly as Hoffmann, Herbst and Hunter (2007) wrote it:
+#: aam-pf without the fit check, re-detection, refinement, recovery updates and growing noise;
+#: ac-aam with the contour's own occlusion test and no restarts. ``aam`` and ``ac`` are the
+#: paper's already.
+PAPER_OPTIONS = {
+    "aam-pf": {"verify": False, "redetect_after": 0, "refine_iterations": 0, "recovery_updates": 0,
+               "occlusion_spread": 0.0},
+    "ac-aam": {"verify": False, "restarts": 0},
+}
+
+
+def make_tracker(name: str, model, backend=None, max_iter: int | None = None, paper: bool = False,
+                 **options) -> Tracker:
     """Build a tracker by its command-line name (``aam``, ``ac``, ``ac-aam``, ``aam-pf``).
 
     ``options``: fields of the tracker's options dataclass (:data:`TRACKER_OPTIONS`); a name
     that is not one of them is a ``TypeError``. ``max_iter``: for the trackers that search.
+    ``paper``: start from the paper's options (:data:`PAPER_OPTIONS`) instead of the defaults;
+    ``options`` still override them.
     """
     from ..errors import InputError
 
@@ -32,8 +46,10 @@ def make_tracker(name: str, model, backend=None, max_iter: int | None = None, **
     if name not in TRACKER_OPTIONS and options:
         raise TypeError(f"the {name} tracker takes no options, got {', '.join(map(repr, sorted(options)))}")
     kw = {} if max_iter is None or name not in AAM_SEARCHING else {"max_iter": max_iter}
+    if paper:
+        options = {**PAPER_OPTIONS.get(name, {}), **options}
     return cls(model, backend, **kw, **options)
 
 
 __all__ = ["ACAAMOptions", "ACAAMTracker", "ACOptions", "ACTracker", "AAMParticleFilter", "PFOptions", "AAMTracker", "FrameResult", "Tracker",
-           "TRACKERS", "TRACKER_OPTIONS", "make_tracker"]
+           "TRACKERS", "TRACKER_OPTIONS", "PAPER_OPTIONS", "make_tracker"]

@@ -1,0 +1,65 @@
+"""The global search and the fit check: found where the object is, refused where it is not."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from aamtrack.backends import NumpyBackend, get_backend
+from aamtrack.detection import CheckOptions, DetectionOptions, Detector, FitCheck
+from aamtrack.errors import InputError
+from aamtrack.fitting import Fitter
+from aamtrack.shapes import normalised_error, shape_size
+
+from conftest import opencl_devices
+
+BACKENDS = ["numpy"] + (["opencl"] if opencl_devices() else [])
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_detection_finds_the_object_anywhere_in_the_frame(sequence, model, backend):
+    det = Detector(Fitter(model, get_backend(backend)))
+    for t in (5, 90):  # before the occlusion, and after it where the object has moved left
+        found = det.detect(sequence.frames[t])
+        assert normalised_error(found.fit.shape, sequence.landmarks[t]) < 0.05
+        assert found.verdict.good
+        assert found.n_hypotheses >= 1000
+        assert found.fits[0] is found.fit and all(f.error >= found.fit.error for f in found.fits)
+
+
+def test_detection_refuses_a_frame_without_the_object(sequence, model):
+    bg = np.full_like(sequence.frames[0], 0)
+    bg[:] = sequence.frames[60]  # the object fully hidden by the occluder
+    found = Detector(Fitter(model, NumpyBackend())).detect(bg)
+    assert not found.verdict.good
+    rng = np.random.default_rng(0)
+    noise = rng.uniform(0, 255, size=sequence.frames[0].shape).astype(np.float32)
+    assert not Detector(Fitter(model, NumpyBackend())).detect(noise).verdict.good
+
+
+def test_a_restricted_search_stays_near_its_centre(sequence, model):
+    det = Detector(Fitter(model, NumpyBackend()), DetectionOptions(n_scales=1, n_angles=1, n_candidates=2))
+    centre = sequence.landmarks[5].mean(axis=0)
+    size = float(shape_size(sequence.landmarks[5]))
+    grid = det._grid(320, 240, det.scale, centre, 0.5 * size)
+    whole = det._grid(320, 240, det.scale)
+    assert len(grid) < len(whole) / 4
+    assert np.all(np.abs(grid.mean(axis=1) - centre).max(axis=0) < 0.5 * size + 0.2 * size)
+    found = det.detect(sequence.frames[5], centre=centre, radius=0.5 * size)
+    assert normalised_error(found.fit.shape, sequence.landmarks[5]) < 0.05
+
+
+def test_fit_check_limits(model):
+    check = FitCheck(model)
+    assert check(0.1 * check.e_ref, np.zeros(model.n_modes)).good
+    assert not check(0.6 * check.e_ref, np.zeros(model.n_modes)).good  # too large an error
+    assert not check(0.1 * check.e_ref, 2.5 * model.appearance_sd).good  # an implausible appearance
+    assert not check(float("nan"), np.zeros(model.n_modes)).good
+    loose = FitCheck(model, CheckOptions(accept_error=1.0, accept_appearance=3.0))
+    assert loose(0.6 * check.e_ref, 2.5 * model.appearance_sd).good
+    v = check(0.25 * check.e_ref, model.appearance_sd)
+    assert v.error_ratio == pytest.approx(0.25) and v.appearance_sd == pytest.approx(1.0)
+    with pytest.raises(InputError):
+        CheckOptions(accept_error=0)
+    with pytest.raises(InputError):
+        DetectionOptions(n_scales=0)
