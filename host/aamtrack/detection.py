@@ -10,7 +10,7 @@
    mean texture) at the model's coarsest pyramid level, on the frame downsampled to it: the same
    kernel that scores the particles, so the OpenCL device makes this one call of a few tens of
    milliseconds;
-3. the ``n_candidates`` best hypotheses, at least ``separation`` object sizes apart, start a full
+3. the ``n_candidates`` best hypotheses, at least 0.3 object sizes apart, start a full
    coarse-to-fine AAM search (:meth:`~aamtrack.fitting.Fitter.fit_from_shape`); the fit of lowest
    ``E`` is the detection.
 
@@ -96,8 +96,13 @@ class FitCheck:
     def __call__(self, error: float, appearance: np.ndarray) -> Verdict:
         ratio = float(error) / self.e_ref
         app = float(np.sqrt(np.mean((np.asarray(appearance) / self.model.appearance_sd) ** 2)))
-        good = bool(np.isfinite(ratio) and ratio < self.opt.accept_error and app <= self.opt.accept_appearance)
-        return Verdict(good, ratio, app)
+        return Verdict(bool(self.passes(np.array([error]), np.asarray(appearance)[None])[0]), ratio, app)
+
+    def passes(self, E: np.ndarray, C: np.ndarray) -> np.ndarray:
+        """The check of many fits at once: ``E (K,)``, ``C (K, k)`` -> ``(K,) bool``."""
+        ratio = np.asarray(E, dtype=np.float64) / self.e_ref
+        app = np.sqrt(np.mean((np.asarray(C, dtype=np.float64) / self.model.appearance_sd) ** 2, axis=-1))
+        return np.isfinite(ratio) & (ratio < self.opt.accept_error) & (app <= self.opt.accept_appearance)
 
     def fit(self, fit: FitResult) -> Verdict:
         return self(fit.error, fit.appearance)
@@ -190,10 +195,12 @@ class Detector:
         offsets = np.stack([gx.ravel(), gy.ravel()], axis=1)  # (P, 2)
         return (base[:, None] + offsets[None, :, None, :]).reshape(-1, *mean.shape)
 
-    def detect(self, frame, scale: float | None = None, centre=None, radius: float | None = None) -> Detection:
+    def detect(self, frame, scale: float | None = None, centre=None, radius: float | None = None,
+               candidates: int | None = None) -> Detection:
         """Search ``frame`` (a grey or colour array) for the object; ``scale`` overrides the
         expected pose scale; ``centre (x, y)`` and ``radius`` (pixels) restrict the positions to a
-        square around a point. Returns the best :class:`Detection` (check ``verdict.good``)."""
+        square around a point; ``candidates`` overrides ``n_candidates``. Returns the best
+        :class:`Detection` (check ``verdict.good``)."""
         t0 = time.perf_counter()
         fine = self.backend.as_frame(frame)
         if fine.source is None:
@@ -218,7 +225,7 @@ class Detector:
             e = np.asarray(res.E, dtype=np.float64)
             e[(np.asarray(res.n_outside) > self.MAX_OUTSIDE * self.search_model.n_pixels) | ~np.isfinite(e)] = np.inf
             E[i:i + len(part)] = e
-        starts = self._candidates(shapes, E)
+        starts = self._candidates(shapes, E, self.opt.n_candidates if candidates is None else int(candidates))
         fits = sorted((self.fitter.fit_from_shape(fine, s) for s in starts), key=lambda f: f.error)
         if not fits:  # every hypothesis was off the image
             fit = self.fitter.fit_from_shape(fine, shapes[len(shapes) // 2])
@@ -226,14 +233,14 @@ class Detector:
         best = fits[0]
         return Detection(best, self.check.fit(best), len(shapes), time.perf_counter() - t0, fits)
 
-    def _candidates(self, shapes: np.ndarray, E: np.ndarray) -> list:
-        """The best hypotheses, each at least ``separation`` object sizes from those before it."""
+    def _candidates(self, shapes: np.ndarray, E: np.ndarray, n: int) -> list:
+        """The ``n`` best hypotheses, each at least 0.3 object sizes from those before it."""
         order = np.argsort(E)
         centres = shapes.mean(axis=1)
         size = float(sh.shape_size(shapes[0]))
         chosen: list = []
         for j in order:
-            if not np.isfinite(E[j]) or len(chosen) >= self.opt.n_candidates:
+            if not np.isfinite(E[j]) or len(chosen) >= n:
                 break
             if all(np.linalg.norm(centres[j] - centres[c]) > 0.3 * size for c in chosen):
                 chosen.append(j)

@@ -233,8 +233,13 @@ class AAMParticleFilter(Tracker):
         step = self.fitter.damped_step(frame, meas.P[best], meas.C[best])
         updated = self._measure(frame, step.P, step.C)
         # Only updates that reach a good fit replace particles: on an occluder the update steps
-        # follow its texture, and letting them in would drag the cloud along with it.
-        good = np.flatnonzero(~updated.bad)
+        # follow its texture, and letting them in would drag the cloud along with it. With the
+        # fit check on, "good" is the check's (stricter: a face passing over the face fits the
+        # model half well).
+        ok = ~updated.bad
+        if self.opt.verify:
+            ok &= self.check.passes(updated.E, updated.C)
+        good = np.flatnonzero(ok)
         if good.size == 0:
             return meas
         return meas.with_rows(worst[:good.size], updated.take(good))
@@ -306,6 +311,12 @@ class AAMParticleFilter(Tracker):
         self.lost_frames = self.lost_frames + 1 if reported else 0
         return FrameResult(self.index, self.model.image_shape(p_est, c_est), reported, error, p_est, c_est, info)
 
+    def _restart(self, fit) -> None:
+        """Put the cloud around a fit found by a search and end any occlusion."""
+        self.p_est, self.c_est = fit.pose, fit.appearance
+        self.P, self.C = self._around(fit.pose, fit.appearance)
+        self.occluded, self.occluded_frames, self.estimate_fits, self.lost_frames = False, 0, True, 0
+
     def _error_of(self, frame, p, c) -> float:
         return float(self.fitter.residuals(frame, p[None], c[None]).E[0])
 
@@ -328,9 +339,7 @@ class AAMParticleFilter(Tracker):
         if not det.verdict.good:
             return res
         fit = det.fit
-        self.p_est, self.c_est = fit.pose, fit.appearance
-        self.P, self.C = self._around(fit.pose, fit.appearance)
-        self.occluded, self.occluded_frames, self.estimate_fits, self.lost_frames = False, 0, True, 0
+        self._restart(fit)
         return FrameResult(self.index, fit.shape, False, fit.error, fit.pose, fit.appearance, res.info)
 
     # -- the tracker ------------------------------------------------------------------------------

@@ -13,8 +13,9 @@ Who says the object is occluded:
   and the contour random-walks away; a textured occluder is all edges, so it never fires;
 - by default, the AAM fit itself (:class:`~aamtrack.detection.FitCheck`): a frame is occluded
   where no search reaches a fit that passes the check. The searches start from the AC estimate
-  and, where that fails, from the last good fit moved as the contour moved, and (on the frames
-  of an occlusion) from the ``restarts`` best AC particles. While occluded the contour
+  and, where that fails, from the last good fit; on the frames of an occlusion also from the
+  ``restarts`` best places of a local search (:class:`~aamtrack.detection.Detector` restricted
+  to a square around the last good fit, as wide as the contour's noise has grown). While occluded the contour
   random-walks blind (the edges are the occluder's), its noise growing by ``occlusion_spread``
   per frame up to ``max_spread``; after ``redetect_after`` occluded frames, every
   ``redetect_every``-th frame runs the global search (:class:`~aamtrack.detection.Detector`),
@@ -27,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import shapes as sh
 from ..backends import Backend
 from ..detection import (CheckOptions, Detector, FitCheck, accept_appearance_option, accept_error_option,
                          redetect_after_option, redetect_every_option, verify_option)
@@ -44,8 +46,9 @@ class ACAAMOptions(ACOptions):
     verify: bool = verify_option()
     accept_error: float = accept_error_option()
     accept_appearance: float = accept_appearance_option()
-    restarts: int = option(5, "on the frames of an occlusion, the best contour particles that also start a search",
-                           ITERATIONS, metavar="K")
+    restarts: int = option(2, "while occluded, the searches started each frame from the best places near where the "
+                           "object was last seen (0: none; with --verify off: the best contour particles on the frame "
+                           "an occlusion ends)", ITERATIONS, metavar="K")
     occlusion_spread: float = occlusion_spread_option(0.25)
     max_spread: float = max_spread_option(3.0)
     redetect_after: int = redetect_after_option()
@@ -122,13 +125,13 @@ class ACAAMTracker(Tracker):
             if v.good or cand.error < fit.error:
                 fit, verdict = cand, v
         if not verdict.good and hidden and o.restarts > 0:
-            best = np.argsort(self.ac.last_weights)[::-1][:o.restarts]
-            for X_i in self.ac.last_particles[best]:
-                cand = self.fitter.fit_from_shape(fh, self.model.shape_from_contour(self.ac.contour(X_i)))
-                v = self.check.fit(cand)
-                if v.good:
-                    fit, verdict = cand, v
-                    break
+            # the object may be back near where it was hidden: a search of the neighbourhood
+            # of the last good fit, as wide as the contour's noise has grown
+            centre = self.last_good.mean(axis=0)
+            radius = 0.5 * spread * float(sh.shape_size(self.last_good))
+            det = self.detector.detect(fh, centre=centre, radius=radius, candidates=o.restarts)
+            if det.verdict.good:
+                fit, verdict = det.fit, det.verdict
         info.update(error_ratio=verdict.error_ratio, appearance_sd=verdict.appearance_sd, iterations=fit.iterations)
         if not verdict.good:
             self.lost_frames += 1
