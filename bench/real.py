@@ -298,7 +298,23 @@ def main():
                 print("  " + " | ".join(map(str, rows[-1][1:])), flush=True)
     print(table(["sequence", "tracker", "seed", "visible", "after", "lag", "prec.", "recall", "F1", "false al.",
                  "est. full", "no est.", "fps"], rows))
+    print("\nthe worst over the seeds (fps: the median)")
+    print(summary(results))
     print("written:", write_json("real", {"results": results, "extra": args.extra}))
+
+
+def summary(results) -> str:
+    """One row per sequence and tracker: the worst value over the seeds."""
+    rows = []
+    keys = sorted({(r["sequence"], r["tracker"]) for r in results if "rc" not in r},
+                  key=lambda k: (list(SCENES).index(k[0]), k[1]))
+    for name, tracker in keys:
+        rs = [r for r in results if r["sequence"] == name and r["tracker"] == tracker and "rc" not in r]
+        worst = lambda k, f=min: f(r[k] for r in rs)  # noqa: E731
+        rows.append([name, tracker, len(rs), fmt(worst("visible"), True), fmt(worst("after"), True), worst("lag", max),
+                     fmt(worst("f1")), worst("false_alarms", max), worst("estimated_when_full", max),
+                     f"{np.median([r['fps'] for r in rs]):.0f}"])
+    return table(["sequence", "tracker", "seeds", "visible", "after", "lag", "F1", "false al.", "est. full", "fps"], rows)
 
 
 if __name__ == "__main__":

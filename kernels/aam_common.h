@@ -25,6 +25,9 @@
 #ifndef LOCAL_SIZE
 #define LOCAL_SIZE 64      /* work-items per work-group in the work-group-per-particle kernels */
 #endif
+#ifndef AAM_ROBUST
+#define AAM_ROBUST 0       /* 1: the per-pixel robust error (exact standardisation first: two passes) */
+#endif
 #ifndef AAM_RUNS
 #define AAM_RUNS 1         /* build aam_score_runs (CPU devices: 8-wide vectors, 32-byte aligned tables) */
 #endif

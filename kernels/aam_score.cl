@@ -9,6 +9,13 @@
  * and the number of samples whose position was off the image. The N x m texture matrix never
  * goes to memory; only five sums per particle are kept.
  *
+ * Built with AAM_ROBUST=1, the error is instead the per-pixel robust one (Gross, Matthews and
+ * Baker, "Active Appearance Models with Occlusion", 2006), with the Geman-McClure function
+ *     E   = sum_j r_j^2 / (1 + r_j^2 / sigma_p^2),   r_j = g_norm_j - g_model_j
+ * (about r^2 where a pixel fits, at most sigma_p^2 where it does not: an occluded pixel counts
+ * as one outlier, not as its squared difference), rho as above. Its pixels need the exact
+ * mean and sd first, so that build samples every pixel twice.
+ *
  * Two variants compute the same function: aam_score_runs (one work-item per particle looping
  * over the pixels triangle by triangle in AAM_VEC-wide vectors, built where AAM_RUNS is 1: the
  * shape that wins on CPU devices) and aam_score_group (one work-group per particle with a local-memory reduction:
@@ -165,6 +172,30 @@ inline void aam_run_vector(__global const float *frame, const int w, const int h
     s->qm = q * gm + s->qm;
 }
 
+#if AAM_ROBUST
+/* One vector of a run for the robust error: its samples minus the exact mean, scaled by 1/sd,
+ * minus the model texture (0 in the padding, where the samples are 0 too), then Geman-McClure. */
+__attribute__((always_inline))
+inline aam_floatv aam_run_robust(__global const float *frame, const int w, const int h,
+                                 __global const aam_floatv *run_a, __global const aam_floatv *run_b,
+                                 __global const aam_floatv *run_mean, __global const aam_floatv *run_basis,
+                                 const float *cc, const int jv, const float ox, const float oy,
+                                 const float ux, const float uy, const float vx, const float vy,
+                                 const float mean, const float inv_sd, const float inv_sp2, const bool interior,
+                                 const bool masked, const int valid, aam_intv *minus_outside)
+{
+    const aam_floatv hv = aam_run_samples(frame, w, h, run_a, run_b, jv, ox, oy, ux, uy, vx, vy, mean,
+                                          interior, masked, valid, minus_outside);
+    aam_floatv gm = run_mean[jv];
+#pragma unroll
+    for (int k = 0; k < N_MODES; ++k)
+        gm = cc[k] * run_basis[k * AAM_RUN_VECTORS + jv] + gm;
+    const aam_floatv r = hv * inv_sd - gm;
+    const aam_floatv rr = r * r;
+    return rr / (rr * inv_sp2 + 1.0f);
+}
+#endif
+
 /* The affine map of triangle t of a shape (first vertex, edge vectors) and whether its three
  * vertices lie inside the image, clear of its last row and column: every position in the
  * triangle is a convex combination of them, so then every sample is inside (the margin covers
@@ -219,13 +250,13 @@ inline bool aam_run_triangle(__global const float *shape, __global const int *tr
  *   run_basis [N_MODES][N_RUN_PIXELS] float, Phi_g Phi_c,g per run pixel (0 in padding)
  *   E, rho    [n] float, out;  n_outside [n] int, out
  * run_ab, run_mean and run_basis are read as float8: their rows must be 32-byte aligned.
- * inv_two_s2 = 1 / (2 sigma_s^2).
+ * inv_two_s2 = 1 / (2 sigma_s^2); inv_sp2 = 1 / sigma_p^2 (read only where AAM_ROBUST).
  */
 __kernel void aam_score_runs(__global const float *frame, const int w, const int h,
                              __global const float *shapes, __global const float *c, const int n,
                              __global const int *tri_vert, __global const int *tri_run,
                              __global const float *run_ab, __global const float *run_mean,
-                             __global const float *run_basis, const float inv_two_s2,
+                             __global const float *run_basis, const float inv_two_s2, const float inv_sp2,
                              __global float *E_out, __global float *rho_out, __global int *n_outside)
 {
     const int pid = get_global_id(0);
@@ -241,6 +272,46 @@ __kernel void aam_score_runs(__global const float *frame, const int w, const int
     __global const aam_floatv *rm = (__global const aam_floatv *)run_mean;
     __global const aam_floatv *rB = (__global const aam_floatv *)run_basis;
     float ox, oy, ux, uy, vx, vy;
+#if AAM_ROBUST
+    /* Pass 1: the exact mean and sd over every pixel (samples shifted by one of them against
+     * cancellation; each run sums on its own, then into the totals). */
+    int ignored = 0;
+    const float shift = aam_bilinear(frame, w, h, shape[2 * tri_vert[0]], shape[2 * tri_vert[0] + 1], &ignored);
+    float S1 = 0.0f, S2 = 0.0f;
+    aam_intv no_count = 0;
+    for (int t = 0; t < N_TRIS; ++t) {
+        const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, &ox, &oy, &ux, &uy, &vx, &vy);
+        const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
+        aam_floatv e1 = 0.0f, e2 = 0.0f;
+        for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC) {
+            const aam_floatv hv = aam_run_samples(frame, w, h, ra, rb, jv, ox, oy, ux, uy, vx, vy, shift, interior,
+                                                  true, left, &no_count);
+            e1 += hv;
+            e2 = hv * hv + e2;
+        }
+        S1 += aam_hsum(e1);
+        S2 += aam_hsum(e2);
+    }
+    const float m1 = S1 / (float)N_PIXELS;
+    const float var = S2 / (float)N_PIXELS - m1 * m1;
+    const float sd = var > 0.0f ? sqrt(var) : 0.0f;
+    const float mean = shift + m1, inv_sd = sd > AAM_FLAT_STD ? 1.0f / sd : 0.0f;  /* flat: g_norm = 0 */
+    /* Pass 2: the robust error of every pixel. */
+    float E = 0.0f;
+    aam_intv minus_outside = 0;
+    for (int t = 0; t < N_TRIS; ++t) {
+        const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, &ox, &oy, &ux, &uy, &vx, &vy);
+        const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
+        aam_floatv acc = 0.0f;
+        for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC)
+            acc += aam_run_robust(frame, w, h, ra, rb, rm, rB, cc, jv, ox, oy, ux, uy, vx, vy, mean, inv_sd, inv_sp2,
+                                  interior, true, left, &minus_outside);
+        E += aam_hsum(acc);
+    }
+    E_out[pid] = E;
+    rho_out[pid] = log1p(E * inv_two_s2);
+    n_outside[pid] = -aam_hsumi(minus_outside);
+#else
     /* Pass 1: the texture's mean and sd estimated from one vector of up to AAM_EST_RUNS runs
      * (samples shifted by one of them against cancellation). */
     int ignored = 0;
@@ -293,6 +364,7 @@ __kernel void aam_score_runs(__global const float *frame, const int w, const int
     E_out[pid] = E;
     rho_out[pid] = log1p(E * inv_two_s2);
     n_outside[pid] = -aam_hsumi(s.minus_outside);
+#endif
 }
 /* The lane macros are this block's own. */
 #undef AAM_LANES
@@ -321,7 +393,7 @@ void aam_score_group(__global const float *frame, const int w, const int h,
                      __global const float *shapes, __global const float *c, const int n,
                      __global const int *pix_vert, __global const float *pix_w,
                      __global const float *mean_tex, __global const float *basis,
-                     const float inv_two_s2,
+                     const float inv_two_s2, const float inv_sp2,
                      __global float *E_out, __global float *rho_out, __global int *n_outside)
 {
     const int lid = get_local_id(0);
@@ -329,6 +401,69 @@ void aam_score_group(__global const float *frame, const int w, const int h,
     __local float sums[5][LOCAL_SIZE];
     __local int counts[LOCAL_SIZE];
     __global const float *shape = shapes + (size_t)(pid < n ? pid : 0) * 2 * N_POINTS;
+#if AAM_ROBUST
+    /* Pass 1: the exact mean and sd, the work-items striding over every pixel (samples shifted
+     * by pixel 0's, which every work-item reads alike). */
+    float a1 = 0.0f, a2 = 0.0f;
+    int ignored = 0;
+    const float2 p0 = aam_warp(shape, pix_vert, pix_w, 0);
+    const float shift = aam_bilinear(frame, w, h, p0.x, p0.y, &ignored);
+    if (pid < n) {
+        for (int j = lid; j < N_PIXELS; j += LOCAL_SIZE) {
+            const float2 pos = aam_warp(shape, pix_vert, pix_w, j);
+            const float hv = aam_bilinear(frame, w, h, pos.x, pos.y, &ignored) - shift;
+            a1 += hv;
+            a2 = hv * hv + a2;
+        }
+    }
+    sums[0][lid] = a1;
+    sums[1][lid] = a2;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    for (int s = LOCAL_SIZE / 2; s > 0; s >>= 1) {
+        if (lid < s) {
+            sums[0][lid] += sums[0][lid + s];
+            sums[1][lid] += sums[1][lid + s];
+        }
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+    const float m1 = sums[0][0] / (float)N_PIXELS;
+    const float var = sums[1][0] / (float)N_PIXELS - m1 * m1;
+    const float sd = var > 0.0f ? sqrt(var) : 0.0f;
+    const float mean = shift + m1, inv_sd = sd > AAM_FLAT_STD ? 1.0f / sd : 0.0f;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    /* Pass 2: the robust error of every pixel. */
+    float acc = 0.0f;
+    int outside = 0;
+    if (pid < n) {
+        float cc[N_MODES];
+        for (int k = 0; k < N_MODES; ++k)
+            cc[k] = c[(size_t)pid * N_MODES + k];
+        for (int j = lid; j < N_PIXELS; j += LOCAL_SIZE) {
+            const float2 pos = aam_warp(shape, pix_vert, pix_w, j);
+            const float hv = aam_bilinear(frame, w, h, pos.x, pos.y, &outside) - mean;
+            float gm = mean_tex[j];
+            for (int k = 0; k < N_MODES; ++k)
+                gm = cc[k] * basis[k * N_PIXELS + j] + gm;
+            const float r = hv * inv_sd - gm, rr = r * r;
+            acc += rr / (rr * inv_sp2 + 1.0f);
+        }
+    }
+    sums[0][lid] = acc;
+    counts[lid] = outside;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    for (int s = LOCAL_SIZE / 2; s > 0; s >>= 1) {
+        if (lid < s) {
+            sums[0][lid] += sums[0][lid + s];
+            counts[lid] += counts[lid + s];
+        }
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+    if (lid == 0 && pid < n) {
+        E_out[pid] = sums[0][0];
+        rho_out[pid] = log1p(sums[0][0] * inv_two_s2);
+        n_outside[pid] = counts[0];
+    }
+#else
     /* Pass 1: the texture's mean and sd estimated from one pixel per work-item, spread over the
      * texture (the estimate only needs to be close, not exact). */
     float g_est = 0.0f;
@@ -379,4 +514,5 @@ void aam_score_group(__global const float *frame, const int w, const int h,
         rho_out[pid] = log1p(E * inv_two_s2);
         n_outside[pid] = counts[0];
     }
+#endif
 }

@@ -8,7 +8,7 @@ from aamtrack.mesh import build_texture_table, delaunay
 from aamtrack.texture import standardise
 
 from conftest import opencl_devices
-from tolerances import E_RTOL, OUTSIDE_ATOL, RHO_RTOL, SAMPLE_ATOL
+from tolerances import E_RTOL, OUTSIDE_ATOL, RHO_RTOL, ROBUST_E_RTOL, SAMPLE_ATOL
 
 cl = pytest.importorskip("pyopencl")
 from aamtrack.backends.opencl import (  # noqa: E402
@@ -124,6 +124,39 @@ def test_score_matches_reference(device, variant, n_particles):
     assert np.max(np.abs(got.n_outside - exp.n_outside)) <= OUTSIDE_ATOL
 
 
+@pytest.mark.parametrize("variant", ["runs-pairs", "runs-4byte", "group"])
+@pytest.mark.parametrize("n_particles", [1, 9, 65, 300])
+def test_robust_score_matches_reference(device, variant, n_particles):
+    """The per-pixel robust error (AAM_ROBUST) against the reference, on random tables, frames,
+    shapes partly off the image and scales from tight to loose."""
+    rng = np.random.default_rng(2000 + n_particles)
+    ref_pts, tables = random_tables(rng, target_pixels=int(rng.integers(300, 2500)), n_modes=int(rng.integers(1, 16)))
+    w, h = int(rng.integers(40, 160)), int(rng.integers(30, 120))
+    frame = frame_of(rng, w, h)
+    shapes = random_shapes(rng, ref_pts, n_particles, w, h).astype(np.float32)
+    c = rng.normal(size=(n_particles, tables.n_modes)).astype(np.float32)
+    be, hd = backend_for(device, variant, tables)  # outputs NaN-prefilled
+    ref, rh = reference(tables)
+    for sigma_p in (0.2, 0.7, 3.0):
+        got = be.score(hd, be.upload(frame), shapes, c, 7.0, robust_scale=sigma_p)
+        exp = ref.score(rh, frame, shapes.astype(np.float64), c.astype(np.float64), 7.0, robust_scale=sigma_p)
+        check_close(f"robust E (sigma_p {sigma_p})", got.E, exp.E, ROBUST_E_RTOL)
+        check_close(f"robust rho (sigma_p {sigma_p})", got.rho, exp.rho, ROBUST_E_RTOL)
+        assert np.max(np.abs(got.n_outside - exp.n_outside)) <= OUTSIDE_ATOL
+        assert np.all(exp.E <= tables.n_pixels * sigma_p**2 + 1e-9)  # each pixel counts at most sigma_p^2
+    plain = ref.score(rh, frame, shapes.astype(np.float64), c.astype(np.float64), 7.0)
+    assert np.all(exp.E < plain.E)  # the robust error is below the total error, pixel by pixel
+
+
+def test_robust_error_is_the_total_error_for_a_loose_scale():
+    rng = np.random.default_rng(3)
+    from aamtrack.texture import robust_error
+
+    r = rng.normal(size=(4, 500))
+    np.testing.assert_allclose(robust_error(r, 1e6), np.sum(r * r, axis=1), rtol=1e-9)
+    assert np.all(robust_error(r, 0.1) <= 500 * 0.01)
+
+
 @pytest.mark.parametrize("seed", [7, 8, 9, 13])
 def test_score_on_good_fits_and_flat_textures(device, seed):
     """Near-perfect fits (E much smaller than 2m: the cancelling case) and flat textures."""
@@ -148,6 +181,10 @@ def test_score_on_good_fits_and_flat_textures(device, seed):
         got = be.score(gh, flat, s1, c, 5.0)
         exp = ref.score(rh, flat, s1.astype(np.float64), c.astype(np.float64), 5.0)
         check_close(f"E ({variant}, flat)", got.E, exp.E, E_RTOL)
+        for texture in (frame, flat):  # the robust build on the same two cases
+            got = be.score(gh, texture, s1, c, 5.0, robust_scale=0.5)
+            exp = ref.score(rh, texture, s1.astype(np.float64), c.astype(np.float64), 5.0, robust_scale=0.5)
+            check_close(f"robust E ({variant})", got.E, exp.E, ROBUST_E_RTOL)
 
 
 @pytest.mark.parametrize("sliver", [False, True])

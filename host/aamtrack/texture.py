@@ -35,6 +35,16 @@ def lorentzian(E: np.ndarray, sigma_s: float) -> np.ndarray:
     return np.log1p(np.asarray(E, dtype=np.float64) / (2.0 * float(sigma_s) ** 2))
 
 
+def robust_error(r: np.ndarray, sigma_p: float) -> np.ndarray:
+    """The per-pixel robust error of residuals ``r (..., m)`` (Gross, Matthews and Baker, "Active
+    Appearance Models with Occlusion", 2006), with the Geman-McClure function:
+    ``sum_j r_j^2 / (1 + r_j^2 / sigma_p^2)``: about ``r^2`` where a pixel fits, at most
+    ``sigma_p^2`` where it does not, so an occluded pixel counts once, not by how far off it is.
+    Returns ``(...,)`` float64."""
+    rr = np.square(np.asarray(r, dtype=np.float64))
+    return np.sum(rr / (1.0 + rr / float(sigma_p) ** 2), axis=-1)
+
+
 def residuals(textures: np.ndarray, model_textures: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``r = standardise(textures) - model_textures`` and ``E = sum(r * r)`` per row, computed in
     place with three temporaries instead of eight: the same operations in the same order, so

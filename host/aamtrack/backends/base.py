@@ -202,9 +202,12 @@ class Backend(ABC):
             return SampleResult(np.zeros((0, warp.tables.n_pixels), self.result_dtype), np.zeros(0, np.int32))
         return self._sample(warp, f, shapes)
 
-    def score(self, model: PreparedModel, frame, shapes: np.ndarray, c: np.ndarray, sigma_s: float) -> ScoreResult:
+    def score(self, model: PreparedModel, frame, shapes: np.ndarray, c: np.ndarray, sigma_s: float,
+              robust_scale: float | None = None) -> ScoreResult:
         """Fused per-particle score of ``(N, n, 2)`` shapes (x, y image pixels) with appearance
-        ``c (N, k)`` on a frame (a handle or an array); ``sigma_s > 0`` is eq. 16's scale."""
+        ``c (N, k)`` on a frame (a handle or an array); ``sigma_s > 0`` is eq. 16's scale.
+        ``robust_scale``: ``None`` for the paper's total error (eq. 4), or ``sigma_p > 0`` for
+        the per-pixel robust error (:func:`aamtrack.texture.robust_error`)."""
         model = self._own(model, None)
         if not isinstance(model, PreparedModel):
             raise TypeError(f"score takes a PreparedModel, got {type(model).__name__}")
@@ -218,10 +221,14 @@ class Backend(ABC):
         sigma_s = float(sigma_s)
         if not (np.isfinite(sigma_s) and sigma_s > 0):
             raise ValueError(f"sigma_s must be a positive number, got {sigma_s}")
+        if robust_scale is not None:
+            robust_scale = float(robust_scale)
+            if not (np.isfinite(robust_scale) and robust_scale > 0):
+                raise ValueError(f"robust_scale must be a positive number or None, got {robust_scale}")
         if n == 0:
             z = np.zeros(0, self.result_dtype)
             return ScoreResult(z, z, np.zeros(0, np.int32))
-        return self._score(model, f, shapes, c, sigma_s)
+        return self._score(model, f, shapes, c, sigma_s, robust_scale)
 
     def edge_search(self, edges, points: np.ndarray, normals: np.ndarray, length: int) -> EdgeResult:
         """For ``(N, M, 2)`` points and unit normals (x, y), the nearest edge along each normal,
@@ -260,7 +267,7 @@ class Backend(ABC):
 
     @abstractmethod
     def _score(self, model: PreparedModel, frame: UploadedImage, shapes: np.ndarray, c: np.ndarray,
-               sigma_s: float) -> ScoreResult: ...
+               sigma_s: float, robust_scale: float | None) -> ScoreResult: ...
 
     @abstractmethod
     def _edge_search(self, edges: UploadedImage, points: np.ndarray, normals: np.ndarray, length: int) -> EdgeResult: ...

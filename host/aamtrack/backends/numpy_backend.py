@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..mesh import warp_positions
-from ..texture import lorentzian, standardise
+from ..texture import lorentzian, robust_error, standardise
 from .base import (Backend, EdgeResult, ModelTables, PreparedModel, PreparedWarp, SampleResult, ScoreResult,
                    UploadedImage, WarpTables)
 
@@ -85,7 +85,7 @@ class NumpyBackend(Backend):
             tex[sl], nout[sl] = self._sample_chunk(warp.tables, frame.data, shapes[sl])
         return SampleResult(tex, nout)
 
-    def _score(self, model: PreparedModel, frame: UploadedImage, shapes, c, sigma_s) -> ScoreResult:
+    def _score(self, model: PreparedModel, frame: UploadedImage, shapes, c, sigma_s, robust_scale=None) -> ScoreResult:
         t = model.tables
         shapes = np.asarray(shapes, dtype=np.float64)
         c = np.asarray(c, dtype=np.float64)
@@ -95,7 +95,10 @@ class NumpyBackend(Backend):
         for sl in _chunks(n, t.n_pixels):
             values, nout[sl] = self._sample_chunk(t.warp, frame.data, shapes[sl])
             g_model = t.mean_texture[None, :] + c[sl] @ t.texture_basis.T
-            E[sl] = np.sum((g_model - standardise(values)) ** 2, axis=1)
+            if robust_scale is None:
+                E[sl] = np.sum((g_model - standardise(values)) ** 2, axis=1)
+            else:
+                E[sl] = robust_error(standardise(values) - g_model, robust_scale)
         return ScoreResult(E, lorentzian(E, sigma_s), nout)
 
     def _edge_search(self, edges: UploadedImage, points, normals, length) -> EdgeResult:

@@ -396,23 +396,28 @@ class OpenCLBackend(Backend):
                       np.int32(frame.height), sbuf, np.int32(n), d.pix_vert, d.pix_w, outs[0][1], outs[1][1])
         return SampleResult(*self._finish("sample", ev, outs))
 
-    def _score(self, model: PreparedModel, frame: UploadedImage, shapes, c, sigma_s) -> ScoreResult:
+    def _score(self, model: PreparedModel, frame: UploadedImage, shapes, c, sigma_s, robust_scale=None) -> ScoreResult:
         n = len(shapes)
         sbuf = self._to_device("shapes", shapes, np.float32)
         cbuf = self._to_device("c", c, np.float32)
         outs = self._outputs(("E", n, np.float32), ("rho", n, np.float32), ("n_outside", n, np.int32))
         inv = np.float32(1.0 / (2.0 * sigma_s**2))
+        inv_sp2 = np.float32(0.0 if robust_scale is None else 1.0 / robust_scale**2)
         head = (frame.data, np.int32(frame.width), np.int32(frame.height), sbuf, cbuf, np.int32(n))
-        tail = (inv, *(buf for _, buf in outs))
+        tail = (inv, inv_sp2, *(buf for _, buf in outs))
         d = model.data
-        if self.variant.kernel == "runs":
+        runs = self.variant.kernel == "runs"
+        knl = d.kernel
+        if robust_scale is not None:  # the robust build of the same kernel
+            knl = self.kernel("aam_score.cl", d.options + ["-DAAM_ROBUST=1"], "aam_score_runs" if runs else "aam_score_group")
+        if runs:
             gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
-            ev = d.kernel(self.queue, (gs,), (RUNS_LOCAL_SIZE,), *head, d.tri_vert, d.tri_run, d.run_ab, d.run_mean,
-                          d.run_basis, *tail)
+            ev = knl(self.queue, (gs,), (RUNS_LOCAL_SIZE,), *head, d.tri_vert, d.tri_run, d.run_ab, d.run_mean,
+                     d.run_basis, *tail)
         else:
             w = model.warp.data
-            ev = d.kernel(self.queue, (self.local_size, n), (self.local_size, 1), *head, w.pix_vert, w.pix_w, d.mean_tex,
-                          d.basis, *tail)
+            ev = knl(self.queue, (self.local_size, n), (self.local_size, 1), *head, w.pix_vert, w.pix_w, d.mean_tex,
+                     d.basis, *tail)
         return ScoreResult(*self._finish("score", ev, outs))
 
     def _edge_search(self, edges: UploadedImage, points, normals, length) -> EdgeResult:

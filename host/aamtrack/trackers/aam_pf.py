@@ -7,7 +7,8 @@ State ``x = [p, c]`` (pose and appearance). Each frame:
   computed on the new frame (``[R_p; R_c] dg``, ``dg`` the residual of the estimate sampled in
   the new frame), plus process noise ``S u``; while occluded, eq. 15: each particle random-walks
   from its own previous state;
-- measurement: the backend's fused ``score`` gives ``E`` (eq. 4) and the Lorentzian
+- measurement: the backend's fused ``score`` gives ``E`` (eq. 4; or, with ``error="robust"``,
+  the per-pixel robust error of Gross, Matthews and Baker 2006) and the Lorentzian
   ``rho = log(1 + E / 2 sigma_s^2)`` (eq. 16) of every particle; log-weights ``-rho / sigma^2``
   (eq. 17); a particle with more than half its samples off the image is implausible (-inf);
 - occlusion: declared when more than half of the particles have ``rho`` above the threshold;
@@ -72,6 +73,11 @@ class PFOptions:
     rotation_noise: float = rotation_noise_option(0.01)
     appearance_noise: float = option(0.1, "process noise std of each appearance parameter, in its training std",
                                      NON_NEGATIVE, metavar="SD")
+    error: str = option("total", "each particle's texture error: total (eq. 4, the paper's) or robust (per pixel, "
+                        "Gross, Matthews and Baker 2006: an occluded pixel counts once)", choices=("total", "robust"))
+    robust_scale: float | None = option(None, "sigma_p of the robust error, in standardised grey levels", POSITIVE,
+                                        default_text="the RMS per-pixel residual of small perturbations of the "
+                                        "training images")
     sigma_s: float | None = option(None, "Lorentzian scale sigma_s of eq. 16", POSITIVE,
                                    default_text="from the training residuals")
     sigma: float = option(0.2, "weight temperature sigma of eq. 17", POSITIVE)
@@ -97,12 +103,24 @@ class PFOptions:
 
 
 def resolve_options(model: AppearanceModel, opt: PFOptions) -> PFOptions:
-    """``opt`` with ``sigma_s`` and ``occlusion_threshold`` filled from the model where ``None``."""
+    """``opt`` with ``sigma_s``, ``occlusion_threshold`` (and, for the robust error,
+    ``robust_scale``) filled from the model where ``None``.
+
+    For the robust error the same choices are carried over: ``sigma_p^2 = E_ref / m`` (the
+    training perturbations' mean square per pixel); ``E_ref`` and ``0.8 m`` become the robust
+    errors of textures whose every pixel has that mean square (``m g(E_ref / m)`` and
+    ``m g(0.8)``, ``g(x) = x / (1 + x / sigma_p^2)``)."""
     m = model.n_pixels
     e_ref = float(model.stats.get("E_small_perturbation_median", 0.4 * m)) or 0.4 * m
+    e_bad = 0.8 * m
+    sp = opt.robust_scale
+    if opt.error == "robust":
+        sp = sp if sp is not None else float(np.sqrt(e_ref / m))
+        g = lambda x: x / (1.0 + x / sp**2)  # noqa: E731
+        e_ref, e_bad = m * g(e_ref / m), m * g(0.8)
     sigma_s = opt.sigma_s if opt.sigma_s is not None else float(np.sqrt(e_ref / 2))
-    thr = opt.occlusion_threshold if opt.occlusion_threshold is not None else float(np.log1p(0.8 * m / (2 * sigma_s**2)))
-    return replace(opt, sigma_s=sigma_s, occlusion_threshold=thr)
+    thr = opt.occlusion_threshold if opt.occlusion_threshold is not None else float(np.log1p(e_bad / (2 * sigma_s**2)))
+    return replace(opt, sigma_s=sigma_s, occlusion_threshold=thr, robust_scale=sp)
 
 
 @dataclass(frozen=True)
@@ -215,7 +233,8 @@ class AAMParticleFilter(Tracker):
     def _measure(self, frame, P, C) -> Measurement:
         m = self.model
         C = m.clip_appearance(C)
-        res = self.backend.score(self.prepared, frame, m.image_shape(P, C), C, self.opt.sigma_s)
+        robust = self.opt.robust_scale if self.opt.error == "robust" else None
+        res = self.backend.score(self.prepared, frame, m.image_shape(P, C), C, self.opt.sigma_s, robust)
         E = np.asarray(res.E, dtype=np.float64)
         rho = np.asarray(res.rho, dtype=np.float64)
         implausible = (res.n_outside > 0.5 * m.n_pixels) | ~np.isfinite(rho)
