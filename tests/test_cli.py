@@ -170,3 +170,23 @@ def test_switch_flags_take_on_and_off():
     from aamtrack.options import parse_switch
 
     assert [parse_switch(t) for t in ("on", "Yes", "1", "off", "no", "FALSE")] == [True] * 3 + [False] * 3
+
+
+def test_fit_and_track_with_init_auto(trained, sequence, sequence_files, tmp_path, caplog):
+    import cv2
+    img = tmp_path / "f.png"
+    cv2.imwrite(str(img), sequence.frames[90])  # the object far from where it starts the video
+    out = tmp_path / "fit.pts"
+    assert main(["fit", str(img), "-m", str(trained), "--init", "auto", "-o", str(out), "--backend", "opencl", "-q"]) == 0
+    assert normalised_error(read_pts(out), sequence.landmarks[90]) < 0.05
+    # a frame without the object: the search still answers, with a warning that its fit fails the check
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.full((240, 320), 128, np.uint8))
+    with caplog.at_level("WARNING", logger="aamtrack"):
+        assert main(["fit", str(blank), "-m", str(trained), "--init", "auto", "-o", str(tmp_path / "b.pts"), "-q"]) == 0
+    assert "fails the fit check" in caplog.text
+    track = tmp_path / "t.csv"
+    assert main(["track", sequence_files["video"], "-m", str(trained), "--init", "auto", "--tracker", "aam", "-o", str(track),
+                 "-q"]) == 0
+    _, _, shapes = read_track(track)
+    assert normalised_error(shapes[0], sequence.landmarks[0]) < 0.05
