@@ -388,6 +388,22 @@ __kernel void aam_score_runs(__global const float *frame, const int w, const int
  *   mean_tex [N_PIXELS] float, g_bar (standardised texture space)
  *   basis    [N_MODES][N_PIXELS] float, Phi_g Phi_c,g transposed
  */
+/* a and b summed over the work-group into sums[0][0] and sums[1][0] (a tree in local memory);
+ * every work-item of the group must call it. */
+inline void aam_group_sum2(__local float (*sums)[LOCAL_SIZE], const int lid, const float a, const float b)
+{
+    sums[0][lid] = a;
+    sums[1][lid] = b;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    for (int s = LOCAL_SIZE / 2; s > 0; s >>= 1) {
+        if (lid < s) {
+            sums[0][lid] += sums[0][lid + s];
+            sums[1][lid] += sums[1][lid + s];
+        }
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+}
+
 __kernel __attribute__((reqd_work_group_size(LOCAL_SIZE, 1, 1)))
 void aam_score_group(__global const float *frame, const int w, const int h,
                      __global const float *shapes, __global const float *c, const int n,
@@ -416,16 +432,7 @@ void aam_score_group(__global const float *frame, const int w, const int h,
             a2 = hv * hv + a2;
         }
     }
-    sums[0][lid] = a1;
-    sums[1][lid] = a2;
-    barrier(CLK_LOCAL_MEM_FENCE);
-    for (int s = LOCAL_SIZE / 2; s > 0; s >>= 1) {
-        if (lid < s) {
-            sums[0][lid] += sums[0][lid + s];
-            sums[1][lid] += sums[1][lid + s];
-        }
-        barrier(CLK_LOCAL_MEM_FENCE);
-    }
+    aam_group_sum2(sums, lid, a1, a2);
     const float m1 = sums[0][0] / (float)N_PIXELS;
     const float var = sums[1][0] / (float)N_PIXELS - m1 * m1;
     const float sd = var > 0.0f ? sqrt(var) : 0.0f;
@@ -472,16 +479,7 @@ void aam_score_group(__global const float *frame, const int w, const int h,
         const float2 pe = aam_warp(shape, pix_vert, pix_w, (int)(((long)lid * N_PIXELS) / LOCAL_SIZE));
         g_est = aam_bilinear(frame, w, h, pe.x, pe.y, &ignored);
     }
-    sums[0][lid] = g_est;
-    sums[1][lid] = g_est * g_est;
-    barrier(CLK_LOCAL_MEM_FENCE);
-    for (int s = LOCAL_SIZE / 2; s > 0; s >>= 1) {
-        if (lid < s) {
-            sums[0][lid] += sums[0][lid + s];
-            sums[1][lid] += sums[1][lid + s];
-        }
-        barrier(CLK_LOCAL_MEM_FENCE);
-    }
+    aam_group_sum2(sums, lid, g_est, g_est * g_est);
     const float mean_est = sums[0][0] / (float)LOCAL_SIZE;
     const float var_est = sums[1][0] / (float)LOCAL_SIZE - mean_est * mean_est;
     const float sd_est = var_est > 0.0f ? sqrt(var_est) : 0.0f;

@@ -103,15 +103,22 @@ def reference(tables):
     return ref, ref.prepare(tables)
 
 
-@pytest.mark.parametrize("variant", ["runs-pairs", "runs-4byte", "group"])
-@pytest.mark.parametrize("n_particles", [1, 7, 8, 9, 63, 64, 65, 1000])  # local sizes: 8 (runs), 64 (group)
-def test_score_matches_reference(device, variant, n_particles):
-    rng = np.random.default_rng(1000 + n_particles)
+def random_score_case(rng, n_particles):
+    """Random tables (300-2500 pixels, 1-15 modes), a frame of awkward size, shapes partly off
+    it and appearance parameters: ``(tables, frame, shapes, c)``, float32 inputs."""
     ref_pts, tables = random_tables(rng, target_pixels=int(rng.integers(300, 2500)), n_modes=int(rng.integers(1, 16)))
     w, h = int(rng.integers(40, 160)), int(rng.integers(30, 120))
     frame = frame_of(rng, w, h)
     shapes = random_shapes(rng, ref_pts, n_particles, w, h).astype(np.float32)
     c = rng.normal(size=(n_particles, tables.n_modes)).astype(np.float32)
+    return tables, frame, shapes, c
+
+
+@pytest.mark.parametrize("variant", ["runs-pairs", "runs-4byte", "group"])
+@pytest.mark.parametrize("n_particles", [1, 7, 8, 9, 63, 64, 65, 1000])  # local sizes: 8 (runs), 64 (group)
+def test_score_matches_reference(device, variant, n_particles):
+    rng = np.random.default_rng(1000 + n_particles)
+    tables, frame, shapes, c = random_score_case(rng, n_particles)
     be, h = backend_for(device, variant, tables)
     ref, rh = reference(tables)
     sigma_s = float(rng.uniform(1, 30))
@@ -130,11 +137,7 @@ def test_robust_score_matches_reference(device, variant, n_particles):
     """The per-pixel robust error (AAM_ROBUST) against the reference, on random tables, frames,
     shapes partly off the image and scales from tight to loose."""
     rng = np.random.default_rng(2000 + n_particles)
-    ref_pts, tables = random_tables(rng, target_pixels=int(rng.integers(300, 2500)), n_modes=int(rng.integers(1, 16)))
-    w, h = int(rng.integers(40, 160)), int(rng.integers(30, 120))
-    frame = frame_of(rng, w, h)
-    shapes = random_shapes(rng, ref_pts, n_particles, w, h).astype(np.float32)
-    c = rng.normal(size=(n_particles, tables.n_modes)).astype(np.float32)
+    tables, frame, shapes, c = random_score_case(rng, n_particles)
     be, hd = backend_for(device, variant, tables)  # outputs NaN-prefilled
     ref, rh = reference(tables)
     for sigma_p in (0.2, 0.7, 3.0):
