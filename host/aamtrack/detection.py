@@ -245,3 +245,16 @@ class Detector:
             if all(np.linalg.norm(centres[j] - centres[c]) > 0.3 * size for c in chosen):
                 chosen.append(j)
         return [shapes[j] for j in chosen]
+
+
+#: The grid of a re-detection while tracking: the object's scale is known from its last good
+#: fit, so fewer scales over a narrower range and fewer candidates (about a third of the
+#: first frame's search).
+TRACKING_SEARCH = DetectionOptions(n_scales=3, scale_range=1.3, n_candidates=3)
+
+
+def tracking_detector(fitter: Fitter, check: FitCheck) -> Detector:
+    """The detector a tracker re-detects with: its own fitter's model, backend and iteration
+    limit, searched coarse to fine, on the :data:`TRACKING_SEARCH` grid."""
+    return Detector(Fitter(fitter.model, fitter.backend, max_iter=fitter.max_iter), TRACKING_SEARCH, check)
+

@@ -45,7 +45,7 @@ from .. import particles as pf
 from .. import shapes as sh
 from ..backends import Backend
 from ..checks import check_memory
-from ..detection import (CheckOptions, Detector, FitCheck, accept_appearance_option, accept_error_option,
+from ..detection import (CheckOptions, Detector, FitCheck, tracking_detector, accept_appearance_option, accept_error_option,
                          redetect_after_option, redetect_every_option, verify_option)
 from ..fitting import DEFAULT_MAX_ITER, Fitter
 from ..model import AppearanceModel, apply_update
@@ -344,7 +344,7 @@ class AAMParticleFilter(Tracker):
     def detector(self) -> Detector:
         """The global search (made on first use)."""
         if self._detector is None:
-            self._detector = Detector(Fitter(self.model, self.backend, max_iter=self.fitter.max_iter), check=self.check)
+            self._detector = tracking_detector(self.fitter, self.check)
         return self._detector
 
     def _redetection_due(self) -> bool:
@@ -353,7 +353,7 @@ class AAMParticleFilter(Tracker):
 
     def _redetect(self, frame, res: FrameResult) -> FrameResult:
         """Search the whole frame; where the object is found, restart the filter on it."""
-        det = self.detector.detect(frame)
+        det = self.detector.detect(frame, scale=float(sh.pose_scale_angle(self.p_est)[0]))
         res.info.update(redetected=bool(det.verdict.good), detection_ms=1e3 * det.seconds)
         if not det.verdict.good:
             return res

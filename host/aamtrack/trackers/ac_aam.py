@@ -30,7 +30,7 @@ import numpy as np
 
 from .. import shapes as sh
 from ..backends import Backend
-from ..detection import (CheckOptions, Detector, FitCheck, accept_appearance_option, accept_error_option,
+from ..detection import (CheckOptions, Detector, FitCheck, tracking_detector, accept_appearance_option, accept_error_option,
                          redetect_after_option, redetect_every_option, verify_option)
 from ..fitting import DEFAULT_MAX_ITER, Fitter
 from ..model import AppearanceModel
@@ -83,7 +83,8 @@ class ACAAMTracker(Tracker):
         self.index = -1
         self.was_occluded = False
         self.lost_frames = 0
-        self.last_good = None  # (shape, contour centre at that frame)
+        self.last_good = None  # the last fit that passed the check, (n, 2)
+        self.last_scale = None  # and its pose scale
 
     @property
     def restarts(self) -> int:
@@ -92,7 +93,7 @@ class ACAAMTracker(Tracker):
     @property
     def detector(self) -> Detector:
         if self._detector is None:
-            self._detector = Detector(Fitter(self.model, self.backend, max_iter=self.fitter.max_iter), check=self.check)
+            self._detector = tracking_detector(self.fitter, self.check)
         return self._detector
 
     def start(self, frame, init_shape) -> FrameResult:
@@ -100,7 +101,7 @@ class ACAAMTracker(Tracker):
         self.was_occluded, self.lost_frames = False, 0
         fit = self.fitter.fit_from_shape(frame, init_shape)
         self.ac.reset(fit.shape)
-        self.last_good = fit.shape
+        self.last_good, self.last_scale = fit.shape, float(sh.pose_scale_angle(fit.pose)[0])
         return FrameResult(0, fit.shape, False, fit.error, fit.pose, fit.appearance,
                            {"contour": self.ac.curve(self.ac.estimate), "iterations": fit.iterations})
 
@@ -129,7 +130,7 @@ class ACAAMTracker(Tracker):
             # of the last good fit, as wide as the contour's noise has grown
             centre = self.last_good.mean(axis=0)
             radius = 0.5 * spread * float(sh.shape_size(self.last_good))
-            det = self.detector.detect(fh, centre=centre, radius=radius, candidates=o.restarts)
+            det = self.detector.detect(fh, scale=self.last_scale, centre=centre, radius=radius, candidates=o.restarts)
             if det.verdict.good:
                 fit, verdict = det.fit, det.verdict
         info.update(error_ratio=verdict.error_ratio, appearance_sd=verdict.appearance_sd, iterations=fit.iterations)
@@ -137,14 +138,14 @@ class ACAAMTracker(Tracker):
             self.lost_frames += 1
             after, every = o.redetect_after, o.redetect_every
             if after > 0 and self.lost_frames >= after and (self.lost_frames - after) % every == 0:
-                det = self.detector.detect(fh)
+                det = self.detector.detect(fh, scale=self.last_scale)
                 info.update(redetected=bool(det.verdict.good), detection_ms=1e3 * det.seconds)
                 if det.verdict.good:
                     fit, verdict = det.fit, det.verdict
         if not verdict.good:
             return FrameResult(self.index, None, True, None, None, None, info)
         self.lost_frames = 0
-        self.last_good = fit.shape
+        self.last_good, self.last_scale = fit.shape, float(sh.pose_scale_angle(fit.pose)[0])
         self.ac.reset(fit.shape, keep_template=True)
         return FrameResult(self.index, fit.shape, False, fit.error, fit.pose, fit.appearance, info)
 
