@@ -52,11 +52,11 @@ def test_a_restricted_search_stays_near_its_centre(sequence, model):
 def test_fit_check_limits(model):
     check = FitCheck(model)
     assert check(0.1 * check.e_ref, np.zeros(model.n_modes)).good
-    assert not check(0.6 * check.e_ref, np.zeros(model.n_modes)).good  # too large an error
+    assert not check(0.7 * check.e_ref, np.zeros(model.n_modes)).good  # too large an error
     assert not check(0.1 * check.e_ref, 2.5 * model.appearance_sd).good  # an implausible appearance
     assert not check(float("nan"), np.zeros(model.n_modes)).good
     loose = FitCheck(model, CheckOptions(accept_error=1.0, accept_appearance=3.0))
-    assert loose(0.6 * check.e_ref, 2.5 * model.appearance_sd).good
+    assert loose(0.7 * check.e_ref, 2.5 * model.appearance_sd).good
     v = check(0.25 * check.e_ref, model.appearance_sd)
     assert v.error_ratio == pytest.approx(0.25) and v.appearance_sd == pytest.approx(1.0)
     with pytest.raises(InputError):

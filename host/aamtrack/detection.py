@@ -16,7 +16,7 @@
 
 **Verification** (:class:`FitCheck`): a fit is taken for the object only where it explains the
 texture as the training images are explained and its appearance is one the training set makes
-plausible: ``E`` below ``accept_error`` times ``E_ref`` (the median error of small
+plausible: ``E`` below ``accept_error`` (0.6) times ``E_ref`` (the median error of small
 perturbations of the training images, the scale the particle filter's Lorentzian uses too), and
 the RMS of its appearance parameters, in training standard deviations, at most
 ``accept_appearance``. On an occluder (or on another face) the search lowers ``E`` by pushing the
@@ -54,7 +54,7 @@ def redetect_every_option():
 
 
 def accept_error_option():
-    return option(0.5, "a fit is the object only where its E is below this fraction of the median E of small "
+    return option(0.6, "a fit is the object only where its E is below this fraction of the median E of small "
                   "perturbations of the training images", POSITIVE, metavar="F", flag="--accept-error")
 
 
