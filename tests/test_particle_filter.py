@@ -61,3 +61,32 @@ def test_options_are_checked(model):
         AAMParticleFilter(model, NumpyBackend(), PFOptions(resampler="nope"))
     with pytest.raises(InputError):
         AAMParticleFilter(model, NumpyBackend(), PFOptions(sigma=-1.0))
+
+
+def test_partial_occlusion_weights_come_from_the_visible_part(model, sequence):
+    """Every particle fits badly by its total error (a threshold no particle passes): under a
+    partial occluder the robust error still weighs the particles near the object highest; under
+    a full one they stay close to uniform, and with ``partial_weights`` off they are uniform."""
+    from aamtrack.shapes import normalised_error
+
+    be = get_backend("opencl")
+    partial = int(np.flatnonzero((sequence.occluded_fraction > 0.3) & (sequence.occluded_fraction < 0.5))[0])
+    full = int(np.flatnonzero(sequence.occluded_fraction > 0.99)[0])
+    for on in (True, False):
+        pf = AAMParticleFilter(model, be, PFOptions(n_particles=300, seed=1, occlusion_threshold=1e-6,
+                                                    translation_noise=4.0, partial_weights=on))
+        fit = pf.fitter.fit_from_shape(sequence.frames[partial], sequence.landmarks[partial])
+        P, C = pf._around(fit.pose, fit.appearance)
+        for t in (partial, full):
+            frame = be.as_frame(sequence.frames[t])
+            meas = pf._measure(frame, P, C)
+            assert np.all(meas.bad)
+            w = pf._weights(meas, frame).w
+            if on and t == partial:
+                err = normalised_error(model.image_shape(P, C), sequence.landmarks[t])
+                assert w.max() > 2.0 / len(w)  # not uniform
+                assert np.sum(w * err) < 0.8 * np.mean(err)  # the weight is on the particles near the object
+            elif on:  # wholly hidden: nothing to follow, the weights stay (close to) uniform
+                assert 1.0 / np.sum(w * w) > 0.8 * len(w)
+            else:
+                np.testing.assert_allclose(w, 1.0 / len(w))

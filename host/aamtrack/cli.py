@@ -191,8 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, metavar="TRACK.csv")
     p.add_argument("--paper", action="store_true",
                    help="the tracker exactly as the paper wrote it: aam-pf without the fit check, re-detection, "
-                        "refinement, recovery updates and growing noise; ac-aam with the contour's own occlusion test "
-                        "(flags given beside it still apply)")
+                        "refinement, recovery updates, growing noise and partial-occlusion weights; ac-aam with the "
+                        "contour's own occlusion test (flags given beside it still apply)")
     p.add_argument("--max-iter", type=_ITERATIONS, default=None,
                    help=f"AAM search iterations per frame (aam, ac-aam; aam-pf's first frame) (default {DEFAULT_MAX_ITER})")
     p.add_argument("--overlay", default=None, metavar="OUT.mp4", help="also write the frames with the estimate drawn (.mp4 or .avi)")

@@ -28,7 +28,11 @@ Beyond the paper (each can be turned off, and ``--paper`` turns them all off):
 - re-detection: after ``redetect_after`` frames reported occluded, every ``redetect_every``-th
   frame runs the global search of :class:`~aamtrack.detection.Detector` over the whole frame;
   where its fit passes the check, the filter restarts there (the object came back somewhere
-  the random walk did not reach).
+  the random walk did not reach);
+- partial-occlusion weights: when every particle fits badly by its total error, but the best of
+  them still has fewer than half its pixels as outliers by the robust error (a partial
+  occluder), the particles are weighed by the robust error instead of uniformly, so that the
+  visible part of the object keeps the cloud on it.
 
 Noise is composed in the reference frame like the AAM update, with the translation given in
 image pixels (converted by the estimate's scale), the scale relative, the rotation in radians
@@ -49,7 +53,7 @@ from ..detection import (CheckOptions, Detector, FitCheck, tracking_detector, ac
                          redetect_after_option, redetect_every_option, verify_option)
 from ..fitting import DEFAULT_MAX_ITER, Fitter
 from ..model import AppearanceModel, apply_update
-from ..options import ITERATIONS, NON_NEGATIVE, POSITIVE, check_fields, option, with_overrides
+from ..options import ITERATIONS, NON_NEGATIVE, ON_OFF, POSITIVE, check_fields, option, with_overrides
 from .base import (FrameResult, Tracker, max_spread_option, occlusion_spread_option, particles_option, resampler_option,
                    rotation_noise_option, scale_noise_option, seed_option, translation_noise_option)
 
@@ -94,6 +98,9 @@ class PFOptions:
     verify: bool = verify_option()
     accept_error: float = accept_error_option()
     accept_appearance: float = accept_appearance_option()
+    partial_weights: bool = option(True, "when every particle fits badly, weigh them by the robust error where the "
+                                   "best still has most of its pixels fitting (a partial occlusion; off: uniform "
+                                   "weights, the paper's)", choices=ON_OFF)
     redetect_after: int = redetect_after_option()
     redetect_every: int = redetect_every_option()
     seed: int = seed_option()
@@ -168,6 +175,9 @@ class AAMParticleFilter(Tracker):
     """
 
     name = "aam-pf"
+    #: Particles (the best by the total error) whose robust error decides whether a frame where
+    #: every particle fits badly still shows part of the object.
+    PARTIAL_PROBE = 64
 
     def __init__(self, model: AppearanceModel, backend: Backend | None = None, options: PFOptions | None = None,
                  max_iter: int = DEFAULT_MAX_ITER, **overrides):
@@ -263,13 +273,46 @@ class AAMParticleFilter(Tracker):
             return meas
         return meas.with_rows(worst[:good.size], updated.take(good))
 
-    def _weights(self, meas: Measurement) -> pf.Weights:
+    def _weights(self, meas: Measurement, frame=None) -> pf.Weights:
+        if np.all(meas.bad) and self.opt.partial_weights and frame is not None:
+            # Every particle fits badly by its total error, but a partial occluder leaves part of
+            # the object to see: the robust error counts each covered pixel once, and where the
+            # best particle has fewer than half its pixels as outliers, it still says where the
+            # object is.
+            robust = self._robust_scores(frame, meas)
+            if robust is not None:
+                return pf.normalise(np.where(np.isfinite(meas.logw), -robust / self.opt.sigma**2, -np.inf))
         if np.all(meas.bad):
             # Every particle is an outlier: the frame says nothing about where the object is
             # (the differences in rho are the occluder's texture), so the weights stay uniform
             # and the cloud keeps random-walking around where the object was last seen.
             return pf.normalise(np.where(np.isfinite(meas.logw), 0.0, meas.logw))
         return pf.normalise(meas.logw)
+
+    def _robust_scores(self, frame, meas: Measurement):
+        """The particles' Lorentzian of the robust error, or ``None`` where even the best of them
+        has half its pixels or more as outliers (nothing of the object left to see)."""
+        m = self.model
+        sp2 = m.stats.get("E_small_perturbation_median", 0.4 * m.n_pixels) / m.n_pixels
+        sp = float(np.sqrt(sp2))
+        limit = 0.5 * m.n_pixels * sp2
+
+        def robust(rows):
+            res = self.backend.score(self.prepared, frame, m.image_shape(meas.P[rows], meas.C[rows]), meas.C[rows],
+                                     self.opt.sigma_s, sp)
+            return np.asarray(res.E, dtype=np.float64)
+
+        # the best few by the total error first: under a full occluder (the long case) none of
+        # them passes, and the whole cloud need not be scored again
+        few = np.argsort(meas.rho)[:self.PARTIAL_PROBE]
+        if not np.nanmin(robust(few)) < limit:
+            return None
+        E = robust(slice(None))
+        if not np.nanmin(E) < limit:
+            return None
+        # 2 sigma_s^2 = E_ref carried over to the robust error: m g(sigma_p^2) = m sigma_p^2 / 2
+        # (as resolve_options does for --error robust)
+        return np.log1p(E / (0.5 * m.n_pixels * sp2))
 
     def _update_occlusion(self, meas: Measurement) -> None:
         n_bad = int(np.sum(meas.bad))
@@ -307,7 +350,7 @@ class AAMParticleFilter(Tracker):
     def _finish(self, frame, meas: Measurement) -> FrameResult:
         if self.occluded:
             meas = self._recover(frame, meas)
-        weights = self._weights(meas)
+        weights = self._weights(meas, frame)
         self._update_occlusion(meas)
         p_est, c_est, error = self._estimate(frame, meas, weights.w)
         self.p_est, self.c_est = p_est, c_est
