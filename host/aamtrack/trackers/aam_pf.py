@@ -32,7 +32,8 @@ Beyond the paper (each can be turned off, and ``--paper`` turns them all off):
 - partial-occlusion weights: when every particle fits badly by its total error, but the best of
   them still has fewer than half its pixels as outliers by the robust error (a partial
   occluder), the particles are weighed by the robust error instead of uniformly, so that the
-  visible part of the object keeps the cloud on it.
+  visible part of the object keeps the cloud on it; not after 3 frames in a row with nothing
+  of it seen (a full occlusion) until the next good estimate.
 
 Noise is composed in the reference frame like the AAM update, with the translation given in
 image pixels (converted by the estimate's scale), the scale relative, the rotation in radians
@@ -178,6 +179,11 @@ class AAMParticleFilter(Tracker):
     #: Particles (the best by the total error) whose robust error decides whether a frame where
     #: every particle fits badly still shows part of the object.
     PARTIAL_PROBE = 64
+    #: Frames in a row with nothing of the object seen after which the partial-occlusion
+    #: weights wait for the next good estimate.
+    UNSEEN_LIMIT = 3
+    #: The robust error, in units of ``m sigma_p^2``, below which part of the object is seen.
+    PARTIAL_LIMIT = 0.7
 
     def __init__(self, model: AppearanceModel, backend: Backend | None = None, options: PFOptions | None = None,
                  max_iter: int = DEFAULT_MAX_ITER, **overrides):
@@ -204,6 +210,9 @@ class AAMParticleFilter(Tracker):
         self._detector: Detector | None = None
         #: frames in a row reported occluded (re-detection starts after ``redetect_after``)
         self.lost_frames = 0
+        #: frames in a row, since the last good estimate, on which nothing of the object was
+        #: seen (the partial-occlusion weights stop at ``UNSEEN_LIMIT``)
+        self.unseen = 0
 
     # -- prediction -------------------------------------------------------------------------------
     def _noise(self, n: int, pose_scale: np.ndarray, factor: float = 1.0):
@@ -274,12 +283,15 @@ class AAMParticleFilter(Tracker):
         return meas.with_rows(worst[:good.size], updated.take(good))
 
     def _weights(self, meas: Measurement, frame=None) -> pf.Weights:
-        if np.all(meas.bad) and self.opt.partial_weights and frame is not None:
+        if np.all(meas.bad) and self.opt.partial_weights and self.unseen < self.UNSEEN_LIMIT and frame is not None:
             # Every particle fits badly by its total error, but a partial occluder leaves part of
             # the object to see: the robust error counts each covered pixel once, and where the
             # best particle has fewer than half its pixels as outliers, it still says where the
-            # object is.
+            # object is. Only from a tracked state on: once nothing has been seen for a few
+            # frames (a full occlusion), an occluder's own texture could pass for the object
+            # half seen as it leaves.
             robust = self._robust_scores(frame, meas)
+            self.unseen = 0 if robust is not None else self.unseen + 1
             if robust is not None:
                 return pf.normalise(np.where(np.isfinite(meas.logw), -robust / self.opt.sigma**2, -np.inf))
         if np.all(meas.bad):
@@ -293,9 +305,12 @@ class AAMParticleFilter(Tracker):
         """The particles' Lorentzian of the robust error, or ``None`` where even the best of them
         has half its pixels or more as outliers (nothing of the object left to see)."""
         m = self.model
-        sp2 = m.stats.get("E_small_perturbation_median", 0.4 * m.n_pixels) / m.n_pixels
+        # half the training perturbations' RMS per pixel: a covered pixel then saturates, so the
+        # error counts the covered share of the object (a full cover by a smooth occluder
+        # would otherwise pass for a half-seen object)
+        sp2 = 0.25 * m.stats.get("E_small_perturbation_median", 0.4 * m.n_pixels) / m.n_pixels
         sp = float(np.sqrt(sp2))
-        limit = 0.5 * m.n_pixels * sp2
+        limit = self.PARTIAL_LIMIT * m.n_pixels * sp2
 
         def robust(rows):
             res = self.backend.score(self.prepared, frame, m.image_shape(meas.P[rows], meas.C[rows]), meas.C[rows],
@@ -371,6 +386,8 @@ class AAMParticleFilter(Tracker):
         idx = pf.resample(weights.w, self.rng, self.opt.resampler)
         self.P, self.C = meas.P[idx], meas.C[idx]
         self.lost_frames = self.lost_frames + 1 if reported else 0
+        if not self.occluded and not reported:
+            self.unseen = 0  # a good estimate: a partial occlusion from here is followed
         return FrameResult(self.index, self.model.image_shape(p_est, c_est), reported, error, p_est, c_est, info)
 
     def _restart(self, fit) -> None:
@@ -378,6 +395,7 @@ class AAMParticleFilter(Tracker):
         self.p_est, self.c_est = fit.pose, fit.appearance
         self.P, self.C = self._around(fit.pose, fit.appearance)
         self.occluded, self.occluded_frames, self.estimate_fits, self.lost_frames = False, 0, True, 0
+        self.unseen = 0
 
     def _error_of(self, frame, p, c) -> float:
         return float(self.fitter.residuals(frame, p[None], c[None]).E[0])
@@ -408,6 +426,7 @@ class AAMParticleFilter(Tracker):
     def start(self, frame, init_shape) -> FrameResult:
         self.index = 0
         self.occluded, self.occluded_frames, self.estimate_fits, self.lost_frames = False, 0, True, 0
+        self.unseen = 0
         fh = self.backend.as_frame(frame)
         fit = self.fitter.fit_from_shape(fh, init_shape)
         self.p_est, self.c_est = fit.pose, fit.appearance
