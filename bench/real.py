@@ -9,7 +9,7 @@ written as an MJPG video with 6 annotated training frames, a model is trained on
 ``aamtrack train --contour 0-16:open`` and each tracker runs with its defaults, as a user would
 run it, once per tracker seed.
 
-Between them the six sequences cover: busily textured occluders (a baboon, a chessboard, starry
+Between them the six sequences cover: busily textured occluders (a baboon, a circuit board, starry
 night, fruits), an occluder the model can partly fit (another face), full occlusions of 15-25
 frames while the object moves more than 15% of its size, partial occlusions of 30-60%, fast
 motion (5-9 pixels a frame) with motion blur, exposure drift, camera shake, cluttered static
@@ -135,7 +135,7 @@ def beside(pose: cp.Keyframes, rows):
 # -- the scenes --------------------------------------------------------------------------------------
 def street_fast():
     """Fast motion (5-9 px a frame) with motion blur in front of pedestrians (vtest.avi), exposure
-    drift, a partial occlusion peaking near 55% by a chessboard photograph, then a 20-frame full
+    drift, a partial occlusion peaking near 55% by a photograph of a circuit board, then a 20-frame full
     occlusion by a large photograph of fruit that slows down on top of the moving face."""
     layer, pts = face("lenna")
     pose = keys((0, 150, 170, 1.0, 0), (12, 215, 150, 1.0, 4), (24, 280, 185, 1.05, -3), (36, 215, 200, 1.0, 2),
