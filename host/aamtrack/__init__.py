@@ -13,6 +13,7 @@ per-particle work in OpenCL kernels and a NumPy reference.
 __version__ = "0.1.0"
 
 from . import synthetic
+from .detection import Detector, FitCheck
 from .errors import AamtrackError, BackendUnavailable, InputError, ModelFormatError
 from .fitting import Fitter, FitResult
 from .landmarks import read_asf, read_landmarks, read_pts, write_asf, write_pts
@@ -21,7 +22,8 @@ from .modelfile import load_model, save_model
 from .training import TrainingOptions, train
 
 __all__ = [
-    "AamtrackError", "AppearanceModel", "BackendUnavailable", "ContourSpec", "FitResult", "Fitter", "InputError",
+    "AamtrackError", "AppearanceModel", "BackendUnavailable", "ContourSpec", "Detector", "FitCheck", "FitResult", "Fitter",
+    "InputError",
     "ModelFormatError", "TrainingOptions", "load_model", "read_asf", "read_landmarks", "read_pts", "save_model",
     "synthetic", "train", "write_asf", "write_pts", "__version__",
 ]
