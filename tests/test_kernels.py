@@ -279,6 +279,53 @@ def test_edge_search_matches_reference(device, n_particles, n_points):
     assert np.all(got.dist[~got.found] == length) and np.all(got.dist <= length)
 
 
+@pytest.mark.parametrize("n_particles,n_points", [(1, 1), (9, 13), (70, 33)])
+def test_oriented_edge_search_matches_reference(device, n_particles, n_points):
+    """Direction codes 1-8, codes of no direction (255) and random per-point masks."""
+    from aamtrack.backends.numpy_backend import edge_search
+    rng = np.random.default_rng(500 + n_particles)
+    w, h = int(rng.integers(30, 140)), int(rng.integers(20, 100))
+    codes = np.where(rng.uniform(size=(h, w)) < 0.08, rng.integers(1, 9, size=(h, w)), 0).astype(np.uint8)
+    codes[rng.uniform(size=(h, w)) < 0.005] = 255
+    pts = rng.uniform([-20, -20], [w + 20, h + 20], size=(n_particles, n_points, 2)).astype(np.float32)
+    ang = rng.uniform(0, 2 * np.pi, size=(n_particles, n_points))
+    nrm = np.stack([np.cos(ang), np.sin(ang)], axis=-1).astype(np.float32)
+    accept = rng.integers(0, 256, size=(n_particles, n_points)).astype(np.uint8)
+    length = int(rng.integers(1, 15))
+    be = OpenCLBackend(device=device)
+    be.prefill_outputs = True
+    got = be.edge_search(be.upload_edges(codes), pts, nrm, length, accept)
+    exp = edge_search(codes, pts, nrm, length, accept)
+    np.testing.assert_array_equal(got.found, exp.found)
+    np.testing.assert_array_equal(got.dist, exp.dist)
+    every = edge_search(codes, pts, nrm, length)
+    assert np.all(exp.dist >= every.dist)  # accepting fewer directions never finds a nearer edge
+    none = edge_search(np.where(codes == 255, 0, codes), pts, nrm, length, np.zeros_like(accept))
+    assert not none.found.any()  # a point accepting no direction finds only edges of none
+
+
+def test_direction_masks_and_polarity():
+    from aamtrack.edgemap import contour_polarity, direction_bins, direction_masks, oriented_edge_map
+
+    assert list(direction_bins(np.array([1, 0, -1, 0, 1]), np.array([0, 1, 0, -1, 1]))) == [0, 2, 4, 6, 1]
+    n = np.array([[1.0, 0.0]])
+    assert direction_masks(n, 1)[0] == 0b10000011  # bins 7, 0, 1
+    assert direction_masks(n, -1)[0] == 0b00111000  # bins 3, 4, 5
+    assert direction_masks(n, 0)[0] == 0b10111011
+    # a bright disc on a dark ground: its edges' gradients point inwards
+    img = np.zeros((100, 100), np.float32)
+    yy, xx = np.mgrid[0:100, 0:100]
+    img[(xx - 50) ** 2 + (yy - 50) ** 2 < 30 ** 2] = 200.0
+    codes = oriented_edge_map(img)
+    assert set(np.unique(codes)) <= set(range(9)) and codes[50, 20] == 1 and codes[50, 79] == 5  # left: +x, right: -x
+    t = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    ring = np.stack([50 + 30 * np.cos(t), 50 + 30 * np.sin(t)], axis=1)  # counter-clockwise in (x, y)
+    pol = contour_polarity([img], [ring], range(12), closed=True)
+    # unit_normals turns the tangent +90 degrees: inwards for this order, where the disc is bright
+    assert np.all(pol == 1)
+    assert np.all(contour_polarity([img], [ring[::-1]], range(12), closed=True) == -1)
+
+
 def test_edge_search_finds_a_known_line(device):
     from aamtrack.backends.numpy_backend import edge_search
     edges = np.zeros((50, 60), np.uint8)

@@ -23,7 +23,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from . import pyramid
+from . import edgemap, pyramid
 from . import shapes as sh
 from .backends import Backend, NumpyBackend, WarpTables
 from .checks import as_frame, as_points, check_memory
@@ -189,6 +189,9 @@ def train(images, landmarks, options: TrainingOptions | None = None, contour: st
     given = None if triangles is None else check_triangles(triangles, n)
     backend = backend or NumpyBackend()
     model = _train_level(frames, pts, opt, spec, given, backend, progress)
+    # the side of the contour the grey levels rise to, per contour landmark: the contour
+    # tracker's oriented edges match it (aamtrack.edgemap.contour_polarity)
+    model.stats["contour_polarity"] = edgemap.contour_polarity(frames, pts, spec.indices, spec.closed).tolist()
     finer = model
     for level in range(1, opt.n_levels):
         frames = [pyramid.downsample(f) for f in frames]

@@ -177,11 +177,16 @@ class Backend(ABC):
         return UploadedImage(self, "frame", f.shape[1], f.shape[0], self._upload(f), f)
 
     def upload_edges(self, edges) -> UploadedImage:
-        """Take one binary edge map ``(rows, cols)`` (non-zero: edge); returns its handle."""
+        """Take one edge map ``(rows, cols)``: binary (non-zero: an edge; a bool map, or uint8
+        255), or the direction codes of :func:`aamtrack.edgemap.oriented_edge_map` (uint8
+        1-8); returns its handle."""
         e = np.asarray(edges)
         if e.ndim != 2:
             raise ValueError(f"edges must be a (rows, cols) map, got shape {e.shape}")
-        e = np.ascontiguousarray(e != 0)
+        if e.dtype == np.uint8:
+            e = np.ascontiguousarray(e)
+        else:  # any other map is binary: an edge of no known direction
+            e = np.ascontiguousarray(np.where(e != 0, 255, 0).astype(np.uint8))
         return UploadedImage(self, "edges", e.shape[1], e.shape[0], self._upload_edges(e))
 
     def as_frame(self, frame) -> UploadedImage:
@@ -230,9 +235,12 @@ class Backend(ABC):
             return ScoreResult(z, z, np.zeros(0, np.int32))
         return self._score(model, f, shapes, c, sigma_s, robust_scale)
 
-    def edge_search(self, edges, points: np.ndarray, normals: np.ndarray, length: int) -> EdgeResult:
+    def edge_search(self, edges, points: np.ndarray, normals: np.ndarray, length: int,
+                    accept: np.ndarray | None = None) -> EdgeResult:
         """For ``(N, M, 2)`` points and unit normals (x, y), the nearest edge along each normal,
-        both ways, within ``length`` one-pixel steps; ``edges`` a handle or a binary map."""
+        both ways, within ``length`` one-pixel steps; ``edges`` a handle or an edge map (binary,
+        or the direction codes of :func:`aamtrack.edgemap.oriented_edge_map`). ``accept``:
+        ``(N, M)`` masks of the direction bins each point accepts (bit b: bin b; ``None``: all)."""
         e = self._own(edges, "edges") if isinstance(edges, UploadedImage) else self.upload_edges(edges)
         p = np.asarray(points)
         nrm = np.asarray(normals)
@@ -240,9 +248,14 @@ class Backend(ABC):
             raise ValueError(f"points and normals must both be (..., 2), got {p.shape} and {nrm.shape}")
         if int(length) != length or length < 0:
             raise ValueError(f"length must be a non-negative whole number of steps, got {length}")
+        if accept is None:
+            accept = np.full(p.shape[:-1], 0xFF, np.uint8)
+        accept = np.asarray(accept)
+        if accept.shape != p.shape[:-1]:
+            raise ValueError(f"accept must have shape {p.shape[:-1]}, got {accept.shape}")
         if p.size == 0:
             return EdgeResult(np.zeros(p.shape[:-1], np.float32), np.zeros(p.shape[:-1], bool))
-        return self._edge_search(e, p, nrm, int(length))
+        return self._edge_search(e, p, nrm, int(length), accept.astype(np.uint8))
 
     # -- what a backend implements --------------------------------------------------------------
     #: dtype of the floating-point results
@@ -270,7 +283,8 @@ class Backend(ABC):
                sigma_s: float, robust_scale: float | None) -> ScoreResult: ...
 
     @abstractmethod
-    def _edge_search(self, edges: UploadedImage, points: np.ndarray, normals: np.ndarray, length: int) -> EdgeResult: ...
+    def _edge_search(self, edges: UploadedImage, points: np.ndarray, normals: np.ndarray, length: int,
+                     accept: np.ndarray) -> EdgeResult: ...
 
     def _own(self, handle, kind):
         """``handle`` if this backend made it (and, for images, it is of ``kind``)."""

@@ -101,22 +101,25 @@ class NumpyBackend(Backend):
                 E[sl] = robust_error(standardise(values) - g_model, robust_scale)
         return ScoreResult(E, lorentzian(E, sigma_s), nout)
 
-    def _edge_search(self, edges: UploadedImage, points, normals, length) -> EdgeResult:
-        return edge_search(edges.data, points, normals, length)
+    def _edge_search(self, edges: UploadedImage, points, normals, length, accept=None) -> EdgeResult:
+        return edge_search(edges.data, points, normals, length, accept)
 
 
-def edge_search(edges: np.ndarray, points: np.ndarray, normals: np.ndarray, length: int) -> EdgeResult:
+def edge_search(edges: np.ndarray, points: np.ndarray, normals: np.ndarray, length: int,
+                accept: np.ndarray | None = None) -> EdgeResult:
     """Reference of ``aam_edge_search`` (kernels/aam_edges.cl): for every point, step k = 0..L
-    visits p + k n then p - k n, rounded to the nearest pixel; the first edge pixel found gives
-    the distance k, else L. Positions are computed with the kernel's float32 operations so that
-    the rounding to pixels is the same."""
-    e = np.asarray(edges) != 0
-    h, w = e.shape
+    visits p + k n then p - k n, rounded to the nearest pixel; the first edge pixel it accepts
+    gives the distance k, else L. Positions are computed with the kernel's float32 operations so
+    that the rounding to pixels is the same. Edge codes: 0 none, 1-8 a direction bin (accepted
+    where bit ``code - 1`` of the point's ``accept`` mask is set), other values any direction."""
+    codes = np.asarray(edges).astype(np.int32)
+    h, w = codes.shape
     p = np.asarray(points, dtype=np.float32)
     n = np.asarray(normals, dtype=np.float32)
     shape = p.shape[:-1]
     dist = np.full(shape, np.float32(length), dtype=np.float32)
     found = np.zeros(shape, dtype=bool)
+    mask = np.full(shape, 0xFF, np.int32) if accept is None else np.asarray(accept).astype(np.int32)
     half = np.float32(0.5)
     for k in range(int(length) + 1):
         for sk in ((np.float32(k),) if k == 0 else (np.float32(k), np.float32(-k))):
@@ -126,7 +129,9 @@ def edge_search(edges: np.ndarray, points: np.ndarray, normals: np.ndarray, leng
                 inside = (x >= 0) & (x < np.float32(w)) & (y >= 0) & (y < np.float32(h))
             ix = np.where(inside, np.floor(np.where(inside, x, 0)), 0).astype(np.intp)
             iy = np.where(inside, np.floor(np.where(inside, y, 0)), 0).astype(np.intp)
-            hit = inside & e[iy, ix] & ~found
+            code = codes[iy, ix]
+            ok = (code != 0) & ((code > 8) | (((mask >> np.maximum(code - 1, 0)) & 1) == 1))
+            hit = inside & ok & ~found
             dist[hit] = k
             found |= hit
     return EdgeResult(dist, found)

@@ -420,15 +420,16 @@ class OpenCLBackend(Backend):
                      d.basis, *tail)
         return ScoreResult(*self._finish("score", ev, outs))
 
-    def _edge_search(self, edges: UploadedImage, points, normals, length) -> EdgeResult:
+    def _edge_search(self, edges: UploadedImage, points, normals, length, accept=None) -> EdgeResult:
         knl = self.kernel("aam_edges.cl", build_options(None, None, local_size=EDGE_LOCAL_SIZE), "aam_edge_search")
         shape = points.shape[:-1]
         total = int(np.prod(shape))
         pb = self._to_device("edge_points", points, np.float32)
         nb = self._to_device("edge_normals", normals, np.float32)
+        ab = self._to_device("edge_accept", np.full(shape, 0xFF) if accept is None else accept, np.uint8)
         outs = self._outputs(("edge_dist", shape, np.float32), ("edge_found", shape, np.int32))
         gs = -(-total // EDGE_LOCAL_SIZE) * EDGE_LOCAL_SIZE
         ev = knl(self.queue, (gs,), (EDGE_LOCAL_SIZE,), edges.data, np.int32(edges.width), np.int32(edges.height), pb, nb,
-                 np.int32(total), np.int32(length), *(buf for _, buf in outs))
+                 ab, np.int32(total), np.int32(length), *(buf for _, buf in outs))
         dist, found = self._finish("edge_search", ev, outs)
         return EdgeResult(dist, found.astype(bool))

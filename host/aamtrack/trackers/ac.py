@@ -21,7 +21,7 @@ from .. import shapes as sh
 from ..backends import Backend, NumpyBackend
 from ..checks import check_memory
 from ..contours import BSpline, ShapeSpace, unit_normals
-from ..edgemap import edge_map
+from ..edgemap import direction_masks, edge_map, oriented_edge_map
 from ..model import AppearanceModel
 from ..options import COUNT, FRACTION, NON_NEGATIVE, POSITIVE, check_fields, option, with_overrides
 from .base import (FrameResult, Tracker, particles_option, resampler_option, rotation_noise_option, scale_noise_option,
@@ -49,6 +49,9 @@ class ACOptions:
                                  default_text="the number of measurement points")
     occlusion_fraction: float = option(0.5, "occlusion when the normals that find no edge exceed this fraction of all",
                                        FRACTION)
+    edges: str = option("any", "edges the normals accept: any Canny edge (the paper's), or oriented: only those whose "
+                        "gradient lies within 67.5 degrees of the normal, on the side the training images' grey "
+                        "levels rise to", choices=("any", "oriented"))
     dynamics: str = option("random-walk", "contour process model: random-walk (eq. 11) or constant-velocity",
                            choices=("random-walk", "constant-velocity"))
     canny_low: float | None = option(None, "Canny low threshold", NON_NEGATIVE, default_text="half the high one")
@@ -84,6 +87,13 @@ class ACTracker(Tracker):
         self.dB = self.spline.basis_derivative(self.params)
         self.rng = np.random.default_rng(opt.seed)
         self.index = -1
+        # each measurement point takes the polarity of its nearest contour landmark (0: either
+        # side, for a model trained before polarities were kept)
+        n_c = len(model.contour.indices)
+        pol = np.asarray(model.stats.get("contour_polarity", np.zeros(n_c)), dtype=np.int8)
+        nearest = np.round(self.params).astype(int)
+        nearest = nearest % n_c if model.contour.closed else np.clip(nearest, 0, n_c - 1)
+        self.point_polarity = pol[nearest] if len(pol) == n_c else np.zeros(len(self.params), np.int8)
 
     # -- set-up and re-initialisation ----------------------------------------------------------------
     def reset(self, shape: np.ndarray, keep_template: bool = False) -> None:
@@ -127,8 +137,12 @@ class ACTracker(Tracker):
         tv = self._T0 + X @ self._H.T
         pts = np.stack([pv[:, :M], pv[:, M:]], axis=-1)
         nrm = unit_normals(np.stack([tv[:, :M], tv[:, M:]], axis=-1))
-        edges = edge_map(frame, self.opt.canny_low, self.opt.canny_high)
-        res = self.backend.edge_search(edges, pts, nrm, self.length)
+        if self.opt.edges == "oriented":
+            edges = oriented_edge_map(frame, self.opt.canny_low, self.opt.canny_high)
+            accept = direction_masks(nrm, self.point_polarity[None, :])
+        else:
+            edges, accept = edge_map(frame, self.opt.canny_low, self.opt.canny_high), None
+        res = self.backend.edge_search(edges, pts, nrm, self.length, accept)
         return res.dist.sum(axis=1, dtype=np.float64), (~res.found).sum(axis=1)
 
     def advance(self, frame, spread: float = 1.0, blind: bool = False) -> tuple[np.ndarray, bool, dict]:
