@@ -24,6 +24,7 @@ Who says the object is occluded:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,7 +35,7 @@ from ..detection import (CheckOptions, Detector, FitCheck, tracking_detector, ac
                          redetect_after_option, redetect_every_option, verify_option)
 from ..fitting import DEFAULT_MAX_ITER, Fitter
 from ..model import AppearanceModel
-from ..options import ITERATIONS, option
+from ..options import ITERATIONS, option, with_overrides
 from .ac import ACOptions, ACTracker
 from .base import FrameResult, Tracker, max_spread_option, occlusion_spread_option
 
@@ -66,10 +67,6 @@ class ACAAMTracker(Tracker):
 
     def __init__(self, model: AppearanceModel, backend: Backend | None = None, options: ACAAMOptions | None = None,
                  max_iter: int = DEFAULT_MAX_ITER, **overrides):
-        import dataclasses
-
-        from ..options import with_overrides
-
         if isinstance(options, ACOptions) and not isinstance(options, ACAAMOptions):
             # the contour tracker's options alone: AC-AAM's own take their defaults
             options = ACAAMOptions(**{f.name: getattr(options, f.name) for f in dataclasses.fields(ACOptions)})
