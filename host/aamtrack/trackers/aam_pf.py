@@ -30,8 +30,7 @@ Beyond the paper (each can be turned off, and ``--paper`` turns them all off):
   where its fit passes the check, the filter restarts there (the object came back somewhere
   the random walk did not reach);
 - partial-occlusion weights: when every particle fits badly by its total error, but the best of
-  them still has fewer than half its pixels as outliers by the robust error (a partial
-  occluder), the particles are weighed by the robust error instead of uniformly, so that the
+  them still has under 70% of its pixels as outliers by the robust error (a partial occluder), the particles are weighed by the robust error instead of uniformly, so that the
   visible part of the object keeps the cloud on it; not after 3 frames in a row with nothing
   of it seen (a full occlusion) until the next good estimate.
 
@@ -286,8 +285,8 @@ class AAMParticleFilter(Tracker):
         if np.all(meas.bad) and self.opt.partial_weights and self.unseen < self.UNSEEN_LIMIT and frame is not None:
             # Every particle fits badly by its total error, but a partial occluder leaves part of
             # the object to see: the robust error counts each covered pixel once, and where the
-            # best particle has fewer than half its pixels as outliers, it still says where the
-            # object is. Only from a tracked state on: once nothing has been seen for a few
+            # best particle has under PARTIAL_LIMIT of its pixels as outliers, it still says
+            # where the object is. Only from a tracked state on: once nothing has been seen for a few
             # frames (a full occlusion), an occluder's own texture could pass for the object
             # half seen as it leaves.
             robust = self._robust_scores(frame, meas)
@@ -303,7 +302,8 @@ class AAMParticleFilter(Tracker):
 
     def _robust_scores(self, frame, meas: Measurement):
         """The particles' Lorentzian of the robust error, or ``None`` where even the best of them
-        has half its pixels or more as outliers (nothing of the object left to see)."""
+        has ``PARTIAL_LIMIT`` of its pixels or more as outliers (too little of the object left
+        to see)."""
         m = self.model
         # half the training perturbations' RMS per pixel: a covered pixel then saturates, so the
         # error counts the covered share of the object (a full cover by a smooth occluder
