@@ -21,7 +21,8 @@ perturbations of the training images, the scale the particle filter's Lorentzian
 the RMS of its appearance parameters, in training standard deviations, at most
 ``accept_appearance``. On an occluder (or on another face) the search lowers ``E`` by pushing the
 appearance to the edge of its range, which this second test sees (bench/real.py: fits on the
-object stay below about 1.6 sd, fits on occluders reach 1.5-2.4 sd and 3-100 times the error).
+object stay below 0.12 of ``E_ref`` and about 1.6 sd, fits on occluders reach 2.6-5.4 times
+``E_ref`` and 1.4-2.4 sd).
 """
 
 from __future__ import annotations
@@ -94,15 +95,18 @@ class FitCheck:
         self.e_ref = float(model.stats.get("E_small_perturbation_median", 0.4 * m)) or 0.4 * m
 
     def __call__(self, error: float, appearance: np.ndarray) -> Verdict:
-        ratio = float(error) / self.e_ref
-        app = float(np.sqrt(np.mean((np.asarray(appearance) / self.model.appearance_sd) ** 2)))
-        return Verdict(bool(self.passes(np.array([error]), np.asarray(appearance)[None])[0]), ratio, app)
+        good, ratio, app = self._check(np.array([error]), np.asarray(appearance)[None])
+        return Verdict(bool(good[0]), float(ratio[0]), float(app[0]))
 
     def passes(self, E: np.ndarray, C: np.ndarray) -> np.ndarray:
         """The check of many fits at once: ``E (K,)``, ``C (K, k)`` -> ``(K,) bool``."""
+        return self._check(E, C)[0]
+
+    def _check(self, E, C):
+        """``(good, E / E_ref, RMS of c / sd)``, each ``(K,)``."""
         ratio = np.asarray(E, dtype=np.float64) / self.e_ref
         app = np.sqrt(np.mean((np.asarray(C, dtype=np.float64) / self.model.appearance_sd) ** 2, axis=-1))
-        return np.isfinite(ratio) & (ratio < self.opt.accept_error) & (app <= self.opt.accept_appearance)
+        return np.isfinite(ratio) & (ratio < self.opt.accept_error) & (app <= self.opt.accept_appearance), ratio, app
 
     def fit(self, fit: FitResult) -> Verdict:
         return self(fit.error, fit.appearance)
@@ -245,6 +249,12 @@ class Detector:
             if all(np.linalg.norm(centres[j] - centres[c]) > 0.3 * size for c in chosen):
                 chosen.append(j)
         return [shapes[j] for j in chosen]
+
+
+def redetection_due(lost_frames: int, after: int, every: int) -> bool:
+    """Whether a tracker that has reported ``lost_frames`` occluded frames in a row searches the
+    whole frame now: from the ``after``-th such frame on (0: never), every ``every``-th."""
+    return after > 0 and lost_frames >= after and (lost_frames - after) % every == 0
 
 
 #: The grid of a re-detection while tracking: the object's scale is known from its last good

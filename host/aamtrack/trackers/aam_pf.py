@@ -30,7 +30,8 @@ Beyond the paper (each can be turned off, and ``--paper`` turns them all off):
   where its fit passes the check, the filter restarts there (the object came back somewhere
   the random walk did not reach);
 - partial-occlusion weights: when every particle fits badly by its total error, but the best of
-  them still has under 70% of its pixels as outliers by the robust error (a partial occluder), the particles are weighed by the robust error instead of uniformly, so that the
+  them still has under 70% of its pixels as outliers by the robust error (a partial occluder),
+  the particles are weighed by the robust error instead of uniformly, so that the
   visible part of the object keeps the cloud on it; not after 3 frames in a row with nothing
   of it seen (a full occlusion) until the next good estimate.
 
@@ -49,8 +50,9 @@ from .. import particles as pf
 from .. import shapes as sh
 from ..backends import Backend
 from ..checks import check_memory
-from ..detection import (CheckOptions, Detector, FitCheck, tracking_detector, accept_appearance_option, accept_error_option,
-                         redetect_after_option, redetect_every_option, verify_option)
+from ..detection import (CheckOptions, Detector, FitCheck, accept_appearance_option, accept_error_option,
+                         redetect_after_option, redetect_every_option, redetection_due, tracking_detector,
+                         verify_option)
 from ..fitting import DEFAULT_MAX_ITER, Fitter
 from ..model import AppearanceModel, apply_update
 from ..options import ITERATIONS, NON_NEGATIVE, ON_OFF, POSITIVE, check_fields, option, with_overrides
@@ -391,7 +393,8 @@ class AAMParticleFilter(Tracker):
         return FrameResult(self.index, self.model.image_shape(p_est, c_est), reported, error, p_est, c_est, info)
 
     def _restart(self, fit) -> None:
-        """Put the cloud around a fit found by a search and end any occlusion."""
+        """Put the cloud around a fit (the first frame's, or one a search found) and end any
+        occlusion."""
         self.p_est, self.c_est = fit.pose, fit.appearance
         self.P, self.C = self._around(fit.pose, fit.appearance)
         self.occluded, self.occluded_frames, self.estimate_fits, self.lost_frames = False, 0, True, 0
@@ -408,10 +411,6 @@ class AAMParticleFilter(Tracker):
             self._detector = tracking_detector(self.fitter, self.check)
         return self._detector
 
-    def _redetection_due(self) -> bool:
-        after, every = self.opt.redetect_after, self.opt.redetect_every
-        return after > 0 and self.lost_frames >= after and (self.lost_frames - after) % every == 0
-
     def _redetect(self, frame, res: FrameResult) -> FrameResult:
         """Search the whole frame; where the object is found, restart the filter on it."""
         det = self.detector.detect(frame, scale=float(sh.pose_scale_angle(self.p_est)[0]))
@@ -425,19 +424,15 @@ class AAMParticleFilter(Tracker):
     # -- the tracker ------------------------------------------------------------------------------
     def start(self, frame, init_shape) -> FrameResult:
         self.index = 0
-        self.occluded, self.occluded_frames, self.estimate_fits, self.lost_frames = False, 0, True, 0
-        self.unseen = 0
         fh = self.backend.as_frame(frame)
-        fit = self.fitter.fit_from_shape(fh, init_shape)
-        self.p_est, self.c_est = fit.pose, fit.appearance
-        P, C = self._around(fit.pose, fit.appearance)
-        return self._finish(fh, self._measure(fh, P, C))
+        self._restart(self.fitter.fit_from_shape(fh, init_shape))
+        return self._finish(fh, self._measure(fh, self.P, self.C))
 
     def step(self, frame) -> FrameResult:
         self.index += 1
         fh = self.backend.as_frame(frame)
         P, C = self._predict(fh)
         res = self._finish(fh, self._measure(fh, P, C))
-        if self._redetection_due():
+        if redetection_due(self.lost_frames, self.opt.redetect_after, self.opt.redetect_every):
             res = self._redetect(fh, res)
         return res

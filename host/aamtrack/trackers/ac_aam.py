@@ -15,8 +15,8 @@ Who says the object is occluded:
   where no search reaches a fit that passes the check. The searches start from the AC estimate
   and, where that fails, from the last good fit; on the frames of an occlusion also from the
   ``restarts`` best places of a local search (:class:`~aamtrack.detection.Detector` restricted
-  to a square around the last good fit, as wide as the contour's noise has grown). While occluded the contour
-  random-walks blind (the edges are the occluder's), its noise growing by ``occlusion_spread``
+  to a square around the last good fit, as wide as the contour's noise has grown). While
+  occluded the contour random-walks blind (the edges are the occluder's), its noise growing by ``occlusion_spread``
   per frame up to ``max_spread``; after ``redetect_after`` occluded frames, every
   ``redetect_every``-th frame runs the global search (:class:`~aamtrack.detection.Detector`),
   and a detection that passes the check restarts the contour there.
@@ -31,8 +31,9 @@ import numpy as np
 
 from .. import shapes as sh
 from ..backends import Backend
-from ..detection import (CheckOptions, Detector, FitCheck, tracking_detector, accept_appearance_option, accept_error_option,
-                         redetect_after_option, redetect_every_option, verify_option)
+from ..detection import (CheckOptions, Detector, FitCheck, accept_appearance_option, accept_error_option,
+                         redetect_after_option, redetect_every_option, redetection_due, tracking_detector,
+                         verify_option)
 from ..fitting import DEFAULT_MAX_ITER, Fitter
 from ..model import AppearanceModel
 from ..options import ITERATIONS, option, with_overrides
@@ -59,8 +60,8 @@ class ACAAMOptions(ACOptions):
 class ACAAMTracker(Tracker):
     """AC-AAM; ``info["contour"]`` holds the AC contour of every frame for drawing.
 
-    ``options`` (:class:`ACAAMOptions`, or the contour tracker's :class:`ACOptions`) and keyword ``overrides`` of its fields; ``max_iter``:
-    the AAM search's iteration limit.
+    ``options`` (:class:`ACAAMOptions`, or the contour tracker's :class:`ACOptions`) and keyword
+    ``overrides`` of its fields; ``max_iter``: the AAM search's iteration limit.
     """
 
     name = "ac-aam"
@@ -82,10 +83,6 @@ class ACAAMTracker(Tracker):
         self.lost_frames = 0
         self.last_good = None  # the last fit that passed the check, (n, 2)
         self.last_scale = None  # and its pose scale
-
-    @property
-    def restarts(self) -> int:
-        return self.opt.restarts
 
     @property
     def detector(self) -> Detector:
@@ -133,8 +130,7 @@ class ACAAMTracker(Tracker):
         info.update(error_ratio=verdict.error_ratio, appearance_sd=verdict.appearance_sd, iterations=fit.iterations)
         if not verdict.good:
             self.lost_frames += 1
-            after, every = o.redetect_after, o.redetect_every
-            if after > 0 and self.lost_frames >= after and (self.lost_frames - after) % every == 0:
+            if redetection_due(self.lost_frames, o.redetect_after, o.redetect_every):
                 det = self.detector.detect(fh, scale=self.last_scale)
                 info.update(redetected=bool(det.verdict.good), detection_ms=1e3 * det.seconds)
                 if det.verdict.good:
@@ -158,8 +154,8 @@ class ACAAMTracker(Tracker):
             return FrameResult(self.index, None, True, None, None, None, info)
         fh = self.backend.as_frame(frame)
         fit = self.fitter.fit_from_shape(fh, self.model.shape_from_contour(contour))
-        if self.was_occluded and self.restarts > 0:
-            best = np.argsort(self.ac.last_weights)[::-1][: self.restarts]
+        if self.was_occluded and self.opt.restarts > 0:
+            best = np.argsort(self.ac.last_weights)[::-1][: self.opt.restarts]
             for X_i in self.ac.last_particles[best]:
                 cand = self.fitter.fit_from_shape(fh, self.model.shape_from_contour(self.ac.contour(X_i)))
                 if cand.error < fit.error:
