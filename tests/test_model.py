@@ -9,7 +9,7 @@ from aamtrack.errors import InputError
 from aamtrack.fitting import Fitter
 from aamtrack.mesh import build_texture_table, delaunay
 from aamtrack.model import ContourSpec
-from aamtrack.texture import standardise
+from aamtrack.texture import robust_error, standardise
 from aamtrack.training import TrainingOptions, train
 
 from conftest import similarity_jitter
@@ -232,3 +232,35 @@ def test_search_residuals_are_the_plain_expression_to_the_bit(dtype):
     np.testing.assert_array_equal(E, np.sum(plain * plain, axis=1))
     np.testing.assert_array_equal(g, g_before)
     assert r.dtype == E.dtype == np.float64
+
+
+def test_robust_search_minimises_the_robust_error(model, sequence):
+    """With ``robust_scale`` the search lowers the per-pixel robust error at every accepted
+    step, reports ``E`` of eq. 4 as its error, and converges on clean frames as the plain one."""
+    sp = float(np.sqrt(model.stats["E_small_perturbation_median"] / model.n_pixels))
+    fitter = Fitter(model, robust_scale=sp)
+    rng = np.random.default_rng(7)
+    errors = []
+    for f in (3, 37, 97):
+        fh = fitter.backend.upload(sequence.frames[f])
+        for _ in range(4):
+            res = fitter.fit_from_shape(fh, similarity_jitter(sequence.landmarks[f], rng, 0.05, 0.05, 5))
+            assert len(res.history) > 1 and np.all(np.diff(res.history) <= 0)
+            final = fitter.residuals(fh, res.pose[None], res.appearance[None])
+            assert res.history[-1] == pytest.approx(robust_error(final.r, sp)[0], rel=1e-12)
+            assert res.error == pytest.approx(final.E[0], rel=1e-12)
+            assert res.history[-1] < res.error  # the robust error is below E wherever r != 0
+            errors.append(sh.normalised_error(res.shape, sequence.landmarks[f]))
+    assert np.mean(np.array(errors) < 0.05) >= 0.9
+
+
+def test_robust_pixel_weights(model):
+    """IRLS weights of the Geman-McClure function: 1 at r = 0, 1/4 at r = sigma_p, about
+    (sigma_p / r)^4 far out; the plain search has none. A bad scale is refused."""
+    r = np.array([[0.0, 0.5, -0.5, 10.0]])
+    w = Fitter(model, robust_scale=0.5).pixel_weights(r)
+    np.testing.assert_allclose(w, [[1.0, 0.25, 0.25, 1 / (1 + 400) ** 2]])
+    assert Fitter(model).pixel_weights(r) is None
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="robust_scale"):
+            Fitter(model, robust_scale=bad)

@@ -16,13 +16,18 @@ def run(tracker, seq, n=None):
 
 @pytest.mark.slow
 def test_particle_filter_tracks_through_the_occlusion(model, sequence):
-    tracker = AAMParticleFilter(model, get_backend("opencl"), PFOptions(n_particles=1000, seed=3))
+    # seed 0: the seed on which frame 65 (20% still covered) was reported occluded before the
+    # occlusion could end on a fit that passes the check
+    tracker = AAMParticleFilter(model, get_backend("opencl"), PFOptions(n_particles=1000, seed=0))
     res, shapes, occ = run(tracker, sequence)
     assert len(res) == sequence.n_frames and np.all(np.isfinite(shapes))  # an estimate on every frame
     s = score_track(shapes, occ, sequence.landmarks, sequence.occluded(0.25))
     assert s.tracked_outside >= 0.95
     assert s.tracked_after == 1.0
     assert s.precision >= 0.8 and s.recall >= 0.8
+    # the occlusion ends as soon as a fit passes the check again, not when most particles have
+    # caught up with the object
+    assert s.precision == 1.0
     # the deterministic tracker beside it on the same sequence does not recover
     det = AAMTracker(model, get_backend("opencl"))
     _, dshapes, docc = run(det, sequence)

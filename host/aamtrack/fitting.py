@@ -10,6 +10,14 @@
    central-difference Jacobian of ``r`` with respect to the state (again one backend call for
    all the differences, and one for the four damping values tried).
 
+With ``robust_scale`` (``sigma_p``) the search minimises the per-pixel robust error instead
+(:func:`aamtrack.texture.robust_error`, Geman-McClure, after Gross, Matthews and Baker 2006), by
+iteratively reweighted least squares: each pixel's residual is weighed by
+``w = 1 / (1 + r^2 / sigma_p^2)^2`` (the function's ``psi(r) / 2r``), the regression update is
+``R (w r)``, the Levenberg-Marquardt step solves ``(J^T W J + mu D) dx = -J^T W r``, and a step is
+taken where it lowers the robust error. An occluded pixel then pulls the fit no more than a
+pixel that fits, so the search follows the visible part of a partly covered object.
+
 3. From a starting shape (:meth:`Fitter.fit_from_shape`), a model with pyramid levels is
    searched coarse to fine (:mod:`aamtrack.pyramid`): the regression search at each coarser
    level, on the frame at that level's resolution, starts the next finer one; the finest does
@@ -34,6 +42,7 @@ from .backends import Backend, NumpyBackend
 from .checks import as_shape
 from .model import AppearanceModel, apply_update
 from .texture import residuals as texture_residuals
+from .texture import robust_error
 
 #: Search iterations per fit, unless told otherwise (the trackers' and the command line's default).
 DEFAULT_MAX_ITER = 30
@@ -46,9 +55,10 @@ class FitResult:
     """Result of one search.
 
     shape : ``(n, 2)`` (x, y) image pixels. pose : ``(4,)``. appearance : ``(k,)``.
-    error : final ``E`` (eq. 4). iterations : regression iterations used. converged : whether it
-    stopped because no damped step lowered ``E`` (or the decrease fell below ``tol``).
-    n_outside : texture samples that fell off the image. history : ``E`` after each accepted step.
+    error : final ``E`` (eq. 4, also after a robust search). iterations : regression iterations
+    used. converged : whether it stopped because no damped step lowered the objective (or the
+    decrease fell below ``tol``). n_outside : texture samples that fell off the image.
+    history : the objective (``E``, or the robust error) after each accepted step.
     """
 
     shape: np.ndarray
@@ -63,11 +73,17 @@ class FitResult:
 
 @dataclass(frozen=True)
 class Residuals:
-    """Residuals of ``K`` states: ``r (K, m)`` float64, ``E (K,)`` float64, ``n_outside (K,) int32``."""
+    """Residuals of ``K`` states: ``r (K, m)`` float64, ``E (K,)`` float64 (eq. 4),
+    ``n_outside (K,) int32``, and ``objective (K,)`` float64: what the search minimises (``E``,
+    or the robust error of a robust search)."""
 
     r: np.ndarray
     E: np.ndarray
     n_outside: np.ndarray
+    objective: np.ndarray
+
+    def take(self, rows) -> "Residuals":
+        return Residuals(self.r[rows], self.E[rows], self.n_outside[rows], self.objective[rows])
 
 
 @dataclass(frozen=True)
@@ -89,16 +105,23 @@ class Fitter:
     uploaded to ``backend``; a search uploads a plain array once. ``pyramid``: search a model's
     coarser levels first in :meth:`fit_from_shape` (``coarse``: the next coarser level's
     fitter, which stops at a relative decrease of ``COARSE_TOL`` and does no fine-tuning).
+    ``robust_scale``: ``None`` to minimise ``E`` (eq. 4), or ``sigma_p > 0`` (standardised grey
+    levels) to minimise the per-pixel robust error (the module docstring).
     """
 
     #: The coarser levels' stopping tolerance: they only need to bring the start close.
     COARSE_TOL = 1e-3
 
     def __init__(self, model: AppearanceModel, backend: Backend | None = None, max_iter: int = DEFAULT_MAX_ITER,
-                 tol: float = 1e-4, fine_tune_steps: int = 2, damping=DAMPING, pyramid: bool = True):
+                 tol: float = 1e-4, fine_tune_steps: int = 2, damping=DAMPING, pyramid: bool = True,
+                 robust_scale: float | None = None):
         self.model = model
         self.backend = backend or NumpyBackend()
-        self.coarse = (Fitter(model.coarser, self.backend, max_iter, self.COARSE_TOL, 0, damping)
+        if robust_scale is not None and not (np.isfinite(robust_scale) and robust_scale > 0):
+            raise ValueError(f"robust_scale must be a positive number or None, got {robust_scale}")
+        self.robust_scale = None if robust_scale is None else float(robust_scale)
+        self.coarse = (Fitter(model.coarser, self.backend, max_iter, self.COARSE_TOL, 0, damping,
+                              robust_scale=self.robust_scale)
                        if pyramid and model.coarser is not None else None)
         self.prepared = self.backend.prepare(model.backend_tables())
         self.max_iter = int(max_iter)
@@ -116,7 +139,15 @@ class Fitter:
         shapes = self.model.image_shape(P, C)
         res = self.backend.sample(self.prepared, frame, shapes)
         r, E = texture_residuals(res.textures, self.model.model_texture(C))
-        return Residuals(r, E, res.n_outside)
+        objective = E if self.robust_scale is None else robust_error(r, self.robust_scale)
+        return Residuals(r, E, res.n_outside, objective)
+
+    def pixel_weights(self, r: np.ndarray) -> np.ndarray | None:
+        """The robust search's per-pixel weights ``(..., m)`` of residuals ``r (..., m)``
+        (``None`` for the plain search: every pixel weighs 1)."""
+        if self.robust_scale is None:
+            return None
+        return 1.0 / np.square(1.0 + np.square(r) / self.robust_scale**2)
 
     def damped_step(self, frame, P: np.ndarray, C: np.ndarray, res: Residuals | None = None) -> DampedStep:
         """One AAM update of each of ``K`` states (eqs. 5, 6): ``[dp; dc] = R r``, tried with
@@ -129,17 +160,19 @@ class Fitter:
         K, D = len(P), len(self.damping)
         if res is None:
             res = self.residuals(frame, P, C)
-        delta = res.r @ self.R.T  # (K, 4 + k)
+        w = self.pixel_weights(res.r)
+        delta = (res.r if w is None else w * res.r) @ self.R.T  # (K, 4 + k)
         steps = (self.damping[None, :, None] * delta[:, None, :]).reshape(K * D, -1)
         Pk, Ck = apply_update(np.repeat(P, D, axis=0), np.repeat(C, D, axis=0), steps)
         Ck = m.clip_appearance(Ck)
         cand = self.residuals(frame, Pk, Ck)
-        better = cand.E.reshape(K, D) < res.E[:, None]
+        better = cand.objective.reshape(K, D) < res.objective[:, None]
         improved = better.any(axis=1)
         rows = np.arange(K) * D + np.argmax(better, axis=1)
         keep = improved[:, None]
         out = Residuals(np.where(keep, cand.r[rows], res.r), np.where(improved, cand.E[rows], res.E),
-                        np.where(improved, cand.n_outside[rows], res.n_outside).astype(np.int32))
+                        np.where(improved, cand.n_outside[rows], res.n_outside).astype(np.int32),
+                        np.where(improved, cand.objective[rows], res.objective))
         return DampedStep(np.where(keep, Pk[rows], P), np.where(keep, Ck[rows], C), out, improved)
 
     def initial_state(self, frame, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -161,7 +194,7 @@ class Fitter:
         P = np.asarray(p, dtype=np.float64).reshape(1, 4).copy()
         C = m.clip_appearance(np.asarray(c, dtype=np.float64).reshape(1, m.n_modes).copy())
         res = self.residuals(frame, P, C)
-        history = [float(res.E[0])]
+        history = [float(res.objective[0])]
         converged = False
         it = 0
         for it in range(1, (self.max_iter if max_iter is None else int(max_iter)) + 1):
@@ -169,9 +202,9 @@ class Fitter:
             if not step.improved[0]:
                 converged = True
                 break
-            rel = (res.E[0] - step.res.E[0]) / max(res.E[0], 1e-300)
+            rel = (res.objective[0] - step.res.objective[0]) / max(res.objective[0], 1e-300)
             P, C, res = step.P, step.C, step.res
-            history.append(float(res.E[0]))
+            history.append(float(res.objective[0]))
             if rel < self.tol:
                 converged = True
                 break
@@ -180,12 +213,13 @@ class Fitter:
             if step is None:
                 break
             P, C, res = step
-            history.append(float(res.E[0]))
+            history.append(float(res.objective[0]))
         return FitResult(m.image_shape(P[0], C[0]), P[0], C[0], float(res.E[0]), it, converged, int(res.n_outside[0]), history)
 
     def _lm_step(self, frame, P, C, res: Residuals):
         """One Levenberg-Marquardt step of a single state ``P (1, 4)``, ``C (1, k)``: the best of
-        four damping values ``mu``, or ``None`` where none lowers ``E``."""
+        four damping values ``mu``, or ``None`` where none lowers the objective (a robust
+        search: one reweighted step, the weights from the current residuals)."""
         m = self.model
         K = m.n_params
         h = self.jacobian_steps
@@ -193,8 +227,10 @@ class Fitter:
         Pd, Cd = apply_update(np.repeat(P, 2 * K, axis=0), np.repeat(C, 2 * K, axis=0), deltas)
         rr = self.residuals(frame, Pd, Cd).r
         J = ((rr[:K] - rr[K:]) / (2 * h[:, None])).T  # (m, K)
-        JtJ = J.T @ J
-        g = J.T @ res.r[0]
+        w = self.pixel_weights(res.r[0])
+        WJ = J if w is None else w[:, None] * J
+        JtJ = WJ.T @ J
+        g = WJ.T @ res.r[0]
         dia = np.diag(np.diag(JtJ) + 1e-12)
         steps = []
         for mu in (1e-3, 1e-2, 1e-1, 1.0):
@@ -207,10 +243,10 @@ class Fitter:
         Ps, Cs = apply_update(np.repeat(P, len(steps), axis=0), np.repeat(C, len(steps), axis=0), np.array(steps))
         Cs = m.clip_appearance(Cs)
         cand = self.residuals(frame, Ps, Cs)
-        j = int(np.argmin(cand.E))
-        if not cand.E[j] < res.E[0]:
+        j = int(np.argmin(cand.objective))
+        if not cand.objective[j] < res.objective[0]:
             return None
-        return Ps[j:j + 1], Cs[j:j + 1], Residuals(cand.r[j:j + 1], cand.E[j:j + 1], cand.n_outside[j:j + 1])
+        return Ps[j:j + 1], Cs[j:j + 1], cand.take(slice(j, j + 1))
 
     def fit_from_shape(self, frame, points: np.ndarray, max_iter: int | None = None, pyramid: bool = True) -> FitResult:
         """Search from a starting shape ``(n, 2)`` (x, y image pixels), coarse to fine where the

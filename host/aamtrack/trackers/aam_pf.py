@@ -8,7 +8,8 @@ State ``x = [p, c]`` (pose and appearance). Each frame:
   the new frame), plus process noise ``S u``; while occluded, eq. 15: each particle random-walks
   from its own previous state;
 - measurement: the backend's fused ``score`` gives ``E`` (eq. 4; or, with ``error="robust"``,
-  the per-pixel robust error of Gross, Matthews and Baker 2006) and the Lorentzian
+  the per-pixel robust error of Gross, Matthews and Baker 2006, which the AAM updates and the
+  refinement then minimise too) and the Lorentzian
   ``rho = log(1 + E / 2 sigma_s^2)`` (eq. 16) of every particle; log-weights ``-rho / sigma^2``
   (eq. 17); a particle with more than half its samples off the image is implausible (-inf);
 - occlusion: declared when more than half of the particles have ``rho`` above the threshold;
@@ -24,7 +25,10 @@ Beyond the paper (each can be turned off, and ``--paper`` turns them all off):
   perturbations, its appearance in training standard deviations). A frame whose estimate fails
   is reported occluded even where most particles still fit (a partial occlusion, or the filter
   drawn onto an occluder that the appearance modes can half explain), and the next prediction
-  random-walks (eq. 15) instead of following the AAM update onto it;
+  random-walks (eq. 15) instead of following the AAM update onto it. The other way round, while
+  most particles fit badly, an estimate (or else the best particle) that passes the check after
+  the short search ends the occlusion: as an occluder leaves, the cloud lags on its edge and
+  only the few recovered particles are on the object;
 - re-detection: after ``redetect_after`` frames reported occluded, every ``redetect_every``-th
   frame runs the global search of :class:`~aamtrack.detection.Detector` over the whole frame;
   where its fit passes the check, the filter restarts there (the object came back somewhere
@@ -191,7 +195,10 @@ class AAMParticleFilter(Tracker):
         self.model = model
         self.opt = resolve_options(model, with_overrides(options, PFOptions, overrides))
         check_memory(self.opt.n_particles * bytes_per_particle(model), f"a particle filter of {self.opt.n_particles} particles")
-        self.fitter = Fitter(model, backend, max_iter=max_iter, pyramid=False)  # trackers search the finest level
+        # trackers search the finest level; with the robust error the refinement and the AAM
+        # updates minimise it too
+        self.fitter = Fitter(model, backend, max_iter=max_iter, pyramid=False,
+                             robust_scale=self.opt.robust_scale if self.opt.error == "robust" else None)
         self.backend = self.fitter.backend
         self.prepared = self.fitter.prepared
         self.rng = np.random.default_rng(self.opt.seed)
@@ -277,7 +284,8 @@ class AAMParticleFilter(Tracker):
         # model half well).
         ok = ~updated.bad
         if self.opt.verify:
-            ok &= self.check.passes(updated.E, updated.C)
+            # the check judges E of eq. 4; with the robust error the measurement's E is the robust one
+            ok &= self.check.passes(updated.E if self.opt.error == "total" else step.res.E, updated.C)
         good = np.flatnonzero(ok)
         if good.size == 0:
             return meas
@@ -364,19 +372,39 @@ class AAMParticleFilter(Tracker):
         est = self._measure(frame, p[None], c[None])
         return not bool(est.bad[0])
 
+    def _found_while_occluded(self, frame, meas: Measurement, p, c):
+        """While most particles fit badly: the estimate ``p, c`` (or, where it does not fit, the
+        best particle), refined by the short search, where it passes the fit check:
+        ``(p, c, E)``; else ``None``. As an occluder leaves, the cloud lags on its edge and only
+        the few recovered particles fit, but they can be the object again."""
+        if not self.estimate_fits:
+            best = int(np.argmin(meas.rho))
+            if meas.bad[best]:
+                return None
+            p, c = meas.P[best], meas.C[best]
+        if self.opt.refine_iterations > 0:
+            fit = self.fitter.fit(frame, p, c, max_iter=self.opt.refine_iterations)
+            p, c, error = fit.pose, fit.appearance, fit.error
+        else:
+            error = self._error_of(frame, p, c)
+        return (p, c, error) if self.check(error, c).good else None
+
     def _finish(self, frame, meas: Measurement) -> FrameResult:
         if self.occluded:
             meas = self._recover(frame, meas)
         weights = self._weights(meas, frame)
         self._update_occlusion(meas)
         p_est, c_est, error = self._estimate(frame, meas, weights.w)
-        self.p_est, self.c_est = p_est, c_est
         self.estimate_fits = self._estimate_fits(frame, p_est, c_est)
         reported = self.occluded
         info = {"n_bad": int(np.sum(meas.bad)), "ess": weights.ess, "degenerate": weights.degenerate,
                 "min_rho": float(np.min(meas.rho)), "median_rho": float(np.median(meas.rho)),
                 "n_outside_median": int(np.median(meas.n_outside))}
-        if self.opt.verify and not self.occluded:
+        found = self._found_while_occluded(frame, meas, p_est, c_est) if self.opt.verify and self.occluded else None
+        if found is not None:
+            # the object as trained is seen again: the occlusion is over
+            (p_est, c_est, error), reported, self.estimate_fits = found, False, True
+        elif self.opt.verify and not self.occluded:
             verdict = self.check(error if error is not None else self._error_of(frame, p_est, c_est), c_est)
             info.update(error_ratio=verdict.error_ratio, appearance_sd=verdict.appearance_sd)
             if not verdict.good:
@@ -385,6 +413,7 @@ class AAMParticleFilter(Tracker):
                 # rather than follow the AAM update onto the occluder.
                 reported = True
                 self.estimate_fits = False
+        self.p_est, self.c_est = p_est, c_est
         idx = pf.resample(weights.w, self.rng, self.opt.resampler)
         self.P, self.C = meas.P[idx], meas.C[idx]
         self.lost_frames = self.lost_frames + 1 if reported else 0
