@@ -7,12 +7,10 @@ Exit status: 0 on success, 2 on bad input (a one-line message naming the file an
 from __future__ import annotations
 
 import argparse
-import itertools
 import logging
 import sys
 from pathlib import Path
 
-import numpy as np
 
 from . import __version__
 from .errors import AamtrackError, InputError, OutputError
@@ -33,6 +31,14 @@ EXAMPLES_TRACK = """examples:
   aamtrack track video.avi -m model.npz --init auto --tracker aam-pf -o track.csv
 TRACK.csv: header frame,occluded,x0,y0,...; one row per frame from 0; 0-based pixel coordinates,
 empty on frames without an estimate."""
+
+EXAMPLES_BATCH = """examples:
+  aamtrack batch clips.csv -o tracks/ --tracker aam-pf
+  aamtrack batch videos/*.avi -m model.npz --init-dir inits/ -o tracks/ --workers 2
+  aamtrack batch clips.csv -o tracks/ --scheduler tcp://10.0.0.5:8786
+clips.csv: header video,init,model[,tracker,particles,seed]; init is a .pts path or auto.
+Exit status: 0 when every video is done, 2 when any failed on bad input, 1 otherwise, 130 after
+Ctrl-C (the finished videos are kept; a rerun skips them)."""
 
 EXAMPLES_FIT = """examples:
   aamtrack fit image.png -m model.npz --init start.pts -o fitted.pts"""
@@ -207,6 +213,34 @@ def build_parser() -> argparse.ArgumentParser:
     _add_backend(p)
     _add_common(p)
 
+    p = sub.add_parser("batch", help="track many videos on Dask (a local cluster, or --scheduler)", epilog=EXAMPLES_BATCH,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("inputs", nargs="+", metavar="MANIFEST.csv | VIDEO",
+                   help="a manifest CSV (columns video, init, model; optional tracker, particles, seed; paths relative "
+                        "to it), or with -m the videos themselves")
+    p.add_argument("-o", "--output", required=True, metavar="OUTDIR",
+                   help="folder of the outputs: <stem>.csv per video, summary.csv, report.md")
+    p.add_argument("-m", "--model", default=None, metavar="MODEL.npz", help="the model of every VIDEO (the shorthand)")
+    p.add_argument("--init-dir", default=None, metavar="DIR",
+                   help="with -m: each VIDEO's first-frame landmarks are DIR/<stem>.pts ('auto': a global search "
+                        "of each video's first frame)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="a running Dask scheduler, e.g. tcp://host:8786 (default: a local cluster of worker processes)")
+    p.add_argument("--workers", type=_COUNT, default=None, metavar="N",
+                   help="worker processes of the local cluster (default: one per core; each gets cores / N PoCL threads)")
+    p.add_argument("--tracker", default="aam", choices=("aam", "ac", "ac-aam", "aam-pf"),
+                   help="the tracker of rows (and videos) that name none; default aam")
+    p.add_argument("--paper", action="store_true", help="the trackers exactly as the paper wrote them (as for track)")
+    p.add_argument("--max-iter", type=_ITERATIONS, default=None,
+                   help=f"AAM search iterations per frame (aam, ac-aam; aam-pf's first frame) (default {DEFAULT_MAX_ITER})")
+    p.add_argument("--overlay", action="store_true", help="also write OUTDIR/<stem>.mp4 with the estimate drawn")
+    _add_option_flags(p, TRACKER_OPTIONS, {
+        frozenset(TRACKER_OPTIONS): "particle trackers (ac, ac-aam, aam-pf); defaults derived from the model where it says so",
+        frozenset({"aam-pf"}): "the AAM particle filter (aam-pf)",
+        frozenset({"ac", "ac-aam"}): "active contours (ac, ac-aam)"})
+    _add_backend(p)
+    _add_common(p)
+
     p = sub.add_parser("fit", help="one AAM search on one image", epilog=EXAMPLES_FIT,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("image", metavar="IMAGE")
@@ -314,34 +348,6 @@ def _backend(args):
     return get_backend(args.backend, device=args.device)
 
 
-def _read_init(path, n_points):
-    from .checks import as_shape
-    from .landmarks import read_landmarks
-
-    pts = read_landmarks(path)
-    if len(pts) != n_points:
-        raise InputError(f"{path}: {len(pts)} points, but the model has {n_points}")
-    return as_shape(pts, str(path), n_points)
-
-
-def _find_object(model, backend, frame, what: str):
-    """``--init auto``: the object's shape on ``frame`` by the global search, with a line on
-    what was found (a warning where the fit fails the check: the track starts there anyway)."""
-    from .detection import Detector
-    from .fitting import Fitter
-
-    det = Detector(Fitter(model, backend)).detect(frame)
-    v = det.verdict
-    text = (f"--init auto: {what}: {det.n_hypotheses} hypotheses in {1e3 * det.seconds:.0f} ms; best fit at "
-            f"({det.fit.shape[:, 0].mean():.1f}, {det.fit.shape[:, 1].mean():.1f}), E {v.error_ratio:.2f} of the "
-            f"training perturbations', appearance {v.appearance_sd:.2f} sd")
-    if v.good:
-        log.info("%s", text)
-    else:
-        log.warning("%s: it fails the fit check (the object may not be in view); starting there anyway", text)
-    return det.fit.shape
-
-
 def _warn_unused_flags(args) -> None:
     """Say which of the tracker flags given do not apply to the tracker chosen (they are ignored)."""
     import dataclasses
@@ -360,75 +366,82 @@ def _warn_unused_flags(args) -> None:
 
 def cmd_track(args) -> int:
     from .modelfile import load_model
-    from .output import TrackWriter, check_writable
+    from .output import check_writable
     from .progress import Progress
-    from .trackers import TRACKER_OPTIONS, make_tracker
-    from .video import FrameSource
+    from .runner import TrackInterrupted, track_video
+    from .trackers import TRACKER_OPTIONS
 
     for out in (args.output, args.overlay, args.plot):
         if out is not None:
             check_writable(out, force=args.force)
     model = load_model(args.model)
-    auto = args.init == "auto"
-    init = None if auto else _read_init(args.init, model.n_points)
-    source = FrameSource.open(args.video)
     options = _given_options(args, TRACKER_OPTIONS[args.tracker]) if args.tracker in TRACKER_OPTIONS else {}
     _warn_unused_flags(args)
-    tracker = make_tracker(args.tracker, model, _backend(args), max_iter=args.max_iter, paper=args.paper, **options)
-    from . import render
-
-    frames = iter(source)
-    if auto:
-        first = next(frames, None)
-        if first is None:
-            raise InputError(f"{args.video}: no frames to find the object in")
-        init = _find_object(model, tracker.backend, first[1], f"{args.video} frame 0")
-        frames = itertools.chain([first], frames)
-
-    writer = TrackWriter(args.output, model.n_points, force=args.force)
-    overlay = render.OverlayWriter(args.overlay, fps=source.fps, force=args.force) if args.overlay else None
-    bar = Progress("tracking", source.reported_count, enabled=_show_progress(args))
-    shapes, flags = [], []
+    bar = Progress("tracking", None, enabled=_show_progress(args))
     try:
-        for frame, res in tracker.track_with_frames(frames, init):
-            writer.write(res.index, res.occluded, res.shape)
-            if overlay is not None:
-                overlay.write(render.annotate(frame, res.index, res.shape, res.occluded, closed=model.contour.closed,
-                                              contour=res.info.get("contour"), title=args.tracker))
-            shapes.append(res.shape)
-            flags.append(res.occluded)
-            bar.update(res.index + 1)
-            log.debug("frame %d: occluded=%d E=%s %s", res.index, res.occluded, res.error, res.info)
-    except BaseException as e:
+        run = track_video(args.video, model, args.init, args.output, args.tracker, _backend(args), options=options,
+                          paper=args.paper, max_iter=args.max_iter, overlay=args.overlay, plot=args.plot,
+                          force=args.force, progress=lambda done, total: bar.update(done, total))
+    except TrackInterrupted as e:
         bar.close()
-        if overlay is not None:
-            overlay.abandon()
-        kept = writer.abandon(keep=not isinstance(e, OutputError))  # a full disk keeps nothing, not half a row
-        where = f"the rows so far are in {kept}" if kept else "nothing was kept"
-        if isinstance(e, KeyboardInterrupt):
-            print(f"aamtrack: interrupted after {writer.rows} frames; {where}", file=sys.stderr)
-            return 130
-        if isinstance(e, AamtrackError) and not isinstance(e, OutputError):
-            raise InputError(f"{e} (stopped after {writer.rows} frames; {where})") from None
+        where = f"the rows so far are in {e.kept}" if e.kept else "nothing was kept"
+        print(f"aamtrack: interrupted after {e.rows} frames; {where}", file=sys.stderr)
+        return 130
+    except BaseException:
+        bar.close()
         raise
     bar.close()
-    writer.commit()
-    if overlay is not None:
-        overlay.commit()
-    if args.plot:
-        render.write_image(args.plot, render.track_plot(shapes, np.array(flags)), force=args.force)
-    if source.stopped_early:
-        print(f"aamtrack: {args.video}: reading stopped after {source.n_read} of {source.reported_count} frames "
-              f"(corrupt or truncated file); {args.output} has {writer.rows} rows", file=sys.stderr)
+    if run.stopped_early:
+        print(f"aamtrack: {args.video}: reading stopped after {run.frames} of {run.reported_frames} frames "
+              f"(corrupt or truncated file); {args.output} has {run.frames} rows", file=sys.stderr)
     elif not args.quiet:
-        print(f"{args.output}: {writer.rows} frames tracked with {args.tracker}")
+        print(f"{args.output}: {run.frames} frames tracked with {args.tracker}")
     return 0
+
+
+def cmd_batch(args) -> int:
+    import importlib.util
+
+    from . import batch
+
+    if importlib.util.find_spec("distributed") is None:
+        print("aamtrack: error: batch needs Dask's distributed scheduler: pip install 'aamtrack[batch]'", file=sys.stderr)
+        return 2
+    from .trackers import TRACKER_OPTIONS
+
+    if args.model is not None:
+        if args.init_dir is None:
+            raise InputError("with -m MODEL, --init-dir DIR names the folder of the videos' <stem>.pts files (or 'auto')")
+        if args.init_dir != "auto" and not Path(args.init_dir).is_dir():
+            raise InputError(f"{args.init_dir}: no such folder (--init-dir)")
+        jobs = batch.jobs_from_videos(args.inputs, args.model, args.init_dir, args.tracker)
+    else:
+        if len(args.inputs) != 1:
+            raise InputError(f"{len(args.inputs)} inputs without -m MODEL: give one manifest CSV, or the videos with "
+                             "-m MODEL --init-dir DIR")
+        if args.init_dir is not None:
+            log.warning("--init-dir: used with -m MODEL only; the manifest names each video's init")
+        jobs = batch.read_manifest(args.inputs[0], args.tracker)
+    out = Path(args.output)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: not a folder (-o names the output folder)")
+    settings = batch.BatchSettings(options={t: _given_options(args, cls) for t, cls in TRACKER_OPTIONS.items()},
+                                   paper=args.paper, max_iter=args.max_iter, backend=args.backend,
+                                   device=args.device, overlay=args.overlay)
+    if not args.verbose:  # Dask's own INFO lines (workers starting, comms) are not for the user
+        import distributed  # its import sets its loggers' levels: set ours after it
+
+        logging.getLogger(distributed.__name__).setLevel(logging.ERROR)
+    say = (lambda text: None) if args.quiet else (lambda text: print(text, file=sys.stderr))
+    return batch.run_batch(jobs, out, settings, scheduler=args.scheduler, workers=args.workers,
+                           show_progress=_show_progress(args), say=say)
 
 
 def cmd_fit(args) -> int:
     from .fitting import Fitter
     from .landmarks import write_pts
     from .modelfile import load_model
+    from .runner import find_object, read_init
     from .output import check_writable
     from .video import read_image
 
@@ -436,11 +449,11 @@ def cmd_fit(args) -> int:
         if out is not None:
             check_writable(out, force=args.force)
     model = load_model(args.model)
-    init = None if args.init == "auto" else _read_init(args.init, model.n_points)
+    init = None if args.init == "auto" else read_init(args.init, model.n_points)
     frame = read_image(args.image)
     fitter = Fitter(model, _backend(args), max_iter=args.max_iter)
     if init is None:
-        init = _find_object(model, fitter.backend, frame, args.image)
+        init = find_object(model, fitter.backend, frame, args.image)
     res = fitter.fit_from_shape(frame, init)
     write_pts(args.output, res.shape)
     if args.overlay:
@@ -527,7 +540,7 @@ def _command_line_hint(e: AamtrackError) -> str:
     return ""
 
 
-COMMANDS = {"train": cmd_train, "track": cmd_track, "fit": cmd_fit, "demo": cmd_demo, "devices": cmd_devices, "bench": cmd_bench}
+COMMANDS = {"train": cmd_train, "track": cmd_track, "batch": cmd_batch, "fit": cmd_fit, "demo": cmd_demo, "devices": cmd_devices, "bench": cmd_bench}
 
 
 def main(argv=None) -> int:

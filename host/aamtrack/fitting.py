@@ -42,7 +42,7 @@ from .backends import Backend, NumpyBackend
 from .checks import as_shape
 from .model import AppearanceModel, apply_update
 from .texture import residuals as texture_residuals
-from .texture import robust_error
+from .texture import robust_error, standardise
 
 #: Search iterations per fit, unless told otherwise (the trackers' and the command line's default).
 DEFAULT_MAX_ITER = 30
@@ -225,8 +225,11 @@ class Fitter:
         h = self.jacobian_steps
         deltas = np.vstack([np.diag(h), -np.diag(h)])
         Pd, Cd = apply_update(np.repeat(P, 2 * K, axis=0), np.repeat(C, 2 * K, axis=0), deltas)
-        rr = self.residuals(frame, Pd, Cd).r
-        J = ((rr[:K] - rr[K:]) / (2 * h[:, None])).T  # (m, K)
+        # r = standardise(texture) - model_texture(c), and the model texture is linear in c, so
+        # only the image's part is differenced; the model's part of J is its texture basis
+        S = standardise(self.backend.sample(self.prepared, frame, m.image_shape(Pd, Cd)).textures)
+        J = ((S[:K] - S[K:]) / (2 * h[:, None])).T  # (m, K)
+        J[:, 4:] -= m.texture_basis
         w = self.pixel_weights(res.r[0])
         WJ = J if w is None else w[:, None] * J
         JtJ = WJ.T @ J

@@ -1,0 +1,223 @@
+"""``aamtrack batch`` on a real Dask LocalCluster of worker processes, with real video files."""
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+distributed = pytest.importorskip("distributed")
+
+from aamtrack.batch import (BatchSettings, Job, PROGRESS_TOPIC, exit_status, jobs_from_videos,  # noqa: E402
+                            local_cluster, read_manifest, track_many)
+from aamtrack.cli import main  # noqa: E402
+from aamtrack.errors import InputError  # noqa: E402
+from aamtrack.landmarks import write_pts  # noqa: E402
+
+PARTICLES = 100
+
+
+def write_clip(path, sequence, start, n):
+    """Frames ``start .. start + n - 1`` of the synthetic sequence as an MJPG video, and the
+    first frame's true landmarks beside it as ``<stem>.pts``."""
+    h, w = sequence.frames.shape[1:3]
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 25, (w, h))
+    for f in sequence.frames[start:start + n]:
+        g = np.clip(f, 0, 255).astype(np.uint8)
+        out.write(cv2.cvtColor(g, cv2.COLOR_GRAY2BGR) if g.ndim == 2 else g)
+    out.release()
+    write_pts(path.with_suffix(".pts"), sequence.landmarks[start])
+    return path
+
+
+@pytest.fixture
+def clips(tmp_path, sequence, model_file):
+    """Three short good clips, one corrupt file, and a manifest of the four (aam-pf, per-row seeds)."""
+    d = tmp_path / "clips"
+    d.mkdir()
+    for k, start in enumerate((0, 30, 50)):
+        write_clip(d / f"clip{k}.avi", sequence, start, 14)
+    (d / "broken.avi").write_bytes(np.random.default_rng(0).bytes(4000))
+    write_pts(d / "broken.pts", sequence.landmarks[0])
+    rows = [f"clip{k}.avi,clip{k}.pts,{model_file},aam-pf,{PARTICLES},{k}" for k in range(3)]
+    rows.append(f"broken.avi,broken.pts,{model_file},,,")
+    (d / "manifest.csv").write_text("video,init,model,tracker,particles,seed\n" + "\n".join(rows) + "\n")
+    return d
+
+
+def summary(outdir):
+    with open(outdir / "summary.csv") as fh:
+        return {os.path.basename(r["video"]): r for r in csv.DictReader(fh)}
+
+
+def track_reference(clip, model_file, out, seed, particles=PARTICLES):
+    rc = main(["track", str(clip), "-m", str(model_file), "--init", str(clip.with_suffix(".pts")), "--tracker", "aam-pf",
+               "--particles", str(particles), "--seed", str(seed), "-o", str(out), "-q"])
+    assert rc == 0
+    return out.read_bytes()
+
+
+@pytest.mark.slow
+def test_two_workers_four_videos_one_corrupt_then_a_rerun_that_does_no_work(clips, model_file, tmp_path, capsys):
+    out = tmp_path / "out"
+    rc = main(["batch", str(clips / "manifest.csv"), "-o", str(out), "--workers", "2", "-q"])
+    assert rc == 2  # a video failed on bad input
+    s = summary(out)
+    assert [s[f"clip{k}.avi"]["status"] for k in range(3)] == ["done"] * 3
+    assert s["broken.avi"]["status"] == "failed" and "not a video" in s["broken.avi"]["error"]
+    assert {int(s[f"clip{k}.avi"]["frames"]) for k in range(3)} == {14}
+    assert len({s[f"clip{k}.avi"]["worker"] for k in range(3)} | {s["broken.avi"]["worker"]}) == 2  # both worked
+    report = (out / "report.md").read_text()
+    assert "3 done, 1 failed of 4 videos" in report and "broken.avi | failed |" in report
+    # each CSV byte-identical to `aamtrack track` with the same seed
+    for k in range(3):
+        ref = track_reference(clips / f"clip{k}.avi", model_file, tmp_path / f"ref{k}.csv", seed=k)
+        assert (out / f"clip{k}.csv").read_bytes() == ref
+    assert not list(out.glob(".*part*"))
+
+    # a rerun: the done videos are skipped (not rewritten), the broken one is tried and fails again
+    mtimes = {k: (out / f"clip{k}.csv").stat().st_mtime_ns for k in range(3)}
+    assert main(["batch", str(clips / "manifest.csv"), "-o", str(out), "--workers", "2"]) == 2
+    s = summary(out)
+    assert [s[f"clip{k}.avi"]["status"] for k in range(3)] == ["skipped"] * 3
+    assert [int(s[f"clip{k}.avi"]["frames"]) for k in range(3)] == [14] * 3  # read back from the CSVs
+    assert {k: (out / f"clip{k}.csv").stat().st_mtime_ns for k in range(3)} == mtimes
+    # without the broken row there is nothing to do: no cluster is started, exit 0
+    good = clips / "good.csv"
+    good.write_text("\n".join((clips / "manifest.csv").read_text().splitlines()[:4]) + "\n")
+    capsys.readouterr()
+    assert main(["batch", str(good), "-o", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "3 of 3 videos already done" in err and "local cluster" not in err
+    # an input newer than its output is tracked again
+    os.utime(clips / "clip1.pts")
+    assert main(["batch", str(good), "-o", str(out), "-q"]) == 0
+    s = summary(out)
+    assert [s[f"clip{k}.avi"]["status"] for k in range(3)] == ["skipped", "done", "skipped"]
+
+
+def test_manifest_and_shorthand_inputs(clips, model_file, tmp_path):
+    jobs = read_manifest(clips / "manifest.csv")
+    assert [j.video for j in jobs] == [clips / f"clip{k}.avi" for k in range(3)] + [clips / "broken.avi"]
+    assert [(j.tracker, j.particles, j.seed) for j in jobs] == [("aam-pf", PARTICLES, k) for k in range(3)] + [("aam", None, None)]
+    assert jobs[0].init == clips / "clip0.pts" and jobs[0].model == model_file
+    short = jobs_from_videos([clips / "clip0.avi", clips / "clip1.avi"], model_file, clips, "ac")
+    assert [j.init for j in short] == [clips / "clip0.pts", clips / "clip1.pts"] and short[0].tracker == "ac"
+    assert jobs_from_videos([clips / "clip0.avi"], model_file, "auto")[0].init == "auto"
+    # two videos of one stem in two folders get their folder's name; one video twice is refused
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    named = jobs_from_videos([tmp_path / "a" / "x.avi", tmp_path / "b" / "x.avi"], model_file, "auto")
+    assert [j.name for j in named] == ["a_x", "b_x"]
+    with pytest.raises(InputError, match="listed 2 times"):
+        jobs_from_videos([clips / "clip0.avi", clips / "clip0.avi"], model_file, clips)
+
+    bad = {
+        "video,model\nx.avi,m.npz\n": "no column init",
+        "video,init,model,colour\nx.avi,x.pts,m.npz,red\n": "unknown manifest column",
+        "video,init,model\n": "lists no video",
+        "video,init,model,tracker\nx.avi,x.pts,m.npz,kalman\n": "line 2: unknown tracker 'kalman'",
+        "video,init,model,particles\nx.avi,x.pts,m.npz,many\n": "line 2: particles 'many' is not a whole number",
+        "video,init,model,seed\nx.avi,x.pts,m.npz,-1\n": "seed -1 must be at least 0",
+        "video,init,model\nx.avi,,m.npz\n": "line 2: empty init",
+    }
+    for text, message in bad.items():
+        m = tmp_path / "bad.csv"
+        m.write_text(text)
+        with pytest.raises(InputError, match=message):
+            read_manifest(m)
+    with pytest.raises(InputError, match="no such manifest"):
+        read_manifest(tmp_path / "missing.csv")
+
+
+def test_command_line_errors(clips, model_file, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["batch", str(clips / "clip0.avi"), str(clips / "clip1.avi"), "-o", str(out)]) == 2
+    assert "without -m MODEL" in capsys.readouterr().err
+    assert main(["batch", str(clips / "clip0.avi"), "-m", str(model_file), "-o", str(out)]) == 2
+    assert "--init-dir" in capsys.readouterr().err
+    assert main(["batch", str(clips / "clip0.avi"), "-m", str(model_file), "--init-dir", str(tmp_path / "nope"), "-o", str(out)]) == 2
+    assert "no such folder" in capsys.readouterr().err
+    (tmp_path / "file").write_text("")
+    assert main(["batch", str(clips / "manifest.csv"), "-o", str(tmp_path / "file")]) == 2
+    assert "not a folder" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_exit_status():
+    done, skipped = {"status": "done"}, {"status": "skipped"}
+    bad = {"status": "failed", "bad_input": True}
+    ours = {"status": "failed", "bad_input": False}
+    assert exit_status([done, skipped]) == 0
+    assert exit_status([done, bad, ours]) == 2
+    assert exit_status([done, ours]) == 1
+    assert exit_status([done, {"status": "cancelled"}]) == 1
+
+
+@pytest.mark.slow
+def test_a_killed_worker_has_its_video_rerun(sequence, model_file, tmp_path):
+    """SIGKILL the worker process that is tracking a video, halfway: the scheduler reruns the
+    task (on the restarted or the other worker) and the video is done, its CSV the same as
+    ``aamtrack track``'s."""
+    clip = write_clip(tmp_path / "long.avi", sequence, 0, 60)
+    job = Job(clip, clip.with_suffix(".pts"), model_file, "aam-pf", 300, 4)
+    out = tmp_path / "out"
+    cluster, how = local_cluster(2)
+    assert "2 worker processes x 1 PoCL thread" in how or os.cpu_count() != 2
+    started = threading.Event()
+    try:
+        with distributed.Client(cluster) as client:
+            client.subscribe_topic(PROGRESS_TOPIC, lambda event: started.set() if event[1]["frames"] >= 10 else None)
+            (future,) = track_many([job], client, out, BatchSettings())
+            assert started.wait(120), "no progress event from the worker"
+            busy = [w for w, keys in client.processing().items() if future.key in keys]
+            assert len(busy) == 1
+            pids = client.run(os.getpid)
+            os.kill(pids[busy[0]], signal.SIGKILL)
+            row = future.result(timeout=300)
+    finally:
+        cluster.close()
+    assert row["status"] == "done" and row["frames"] == 60
+    ref = track_reference(clip, model_file, tmp_path / "ref.csv", seed=4, particles=300)
+    assert (out / "long.csv").read_bytes() == ref
+
+
+@pytest.mark.slow
+def test_ctrl_c_cancels_the_rest_and_keeps_what_is_finished(sequence, model_file, tmp_path):
+    """SIGINT to the whole process group, as a terminal's Ctrl-C sends it: exit 130, the finished
+    videos' CSVs complete and kept, the others cancelled and not left half-written under
+    their names; summary.csv says which is which."""
+    d = tmp_path / "clips"
+    d.mkdir()
+    clips = [write_clip(d / f"c{k}.avi", sequence, 0, 12 if k == 0 else 80) for k in range(4)]
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "aamtrack", "batch", *map(str, clips), "-m", str(model_file), "--init-dir", str(d),
+           "--tracker", "aam-pf", "--particles", "500", "--workers", "1", "-o", str(out), "-q"]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "c0.csv").exists():
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, "the first video did not finish"
+            time.sleep(0.1)
+        time.sleep(0.5)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, err
+    s = summary(out)
+    assert s["c0.avi"]["status"] == "done"
+    assert len((out / "c0.csv").read_text().splitlines()) == 13  # header + 12 frames
+    assert {s[f"c{k}.avi"]["status"] for k in (1, 2, 3)} <= {"cancelled", "done"}
+    assert "cancelled" in {s[f"c{k}.avi"]["status"] for k in (1, 2, 3)}
+    for k in (1, 2, 3):
+        if s[f"c{k}.avi"]["status"] == "cancelled":
+            assert not (out / f"c{k}.csv").exists()
