@@ -221,3 +221,25 @@ def test_ctrl_c_cancels_the_rest_and_keeps_what_is_finished(sequence, model_file
     for k in (1, 2, 3):
         if s[f"c{k}.avi"]["status"] == "cancelled":
             assert not (out / f"c{k}.csv").exists()
+
+
+def _worker_caches():
+    from aamtrack import batch
+
+    return len(batch._BACKENDS), len(batch._MODELS), sorted(id(b) for b in batch._BACKENDS.values())
+
+
+@pytest.mark.slow
+def test_a_worker_builds_its_backend_and_loads_its_model_once(clips, model_file, tmp_path):
+    jobs = read_manifest(clips / "manifest.csv")[:3]
+    cluster, _ = local_cluster(1)
+    try:
+        with distributed.Client(cluster) as client:
+            rows = client.gather(track_many(jobs, client, tmp_path / "out"))
+            caches = client.run(_worker_caches)
+    finally:
+        cluster.close()
+    assert [r["status"] for r in rows] == ["done"] * 3
+    assert len({r["worker"] for r in rows}) == 1
+    (n_backends, n_models, _), = caches.values()
+    assert (n_backends, n_models) == (1, 1)  # three videos, one OpenCL context, one model load

@@ -15,7 +15,8 @@ here is a pool of our own.
   the terminal reaches the client alone, which then stops the videos in progress.
 - PoCL's CPU device starts one thread per core in every process; a local cluster of ``W``
   workers on ``C`` cores gives each ``max(1, C // W)`` (``POCL_MAX_PTHREAD_COUNT``,
-  ``POCL_CPU_MAX_CU_NUM``), so the workers do not oversubscribe the cores.
+  ``POCL_CPU_MAX_CU_NUM``, and the same for the BLAS), so the workers do not oversubscribe
+  the cores.
 - Outputs (``OUTDIR/<stem>.csv``, ``<stem>.mp4`` with ``overlay``) are written atomically; a
   video whose CSV exists and is newer than its video, init and model files is skipped.
 - A video that fails (unreadable, truncated, a bad init) is reported with its error and the
@@ -370,8 +371,9 @@ def local_cluster(workers: int | None = None, **kwargs):
     c = cores()
     n = int(workers) if workers else c
     threads = max(1, c // n)
-    env = {"POCL_MAX_PTHREAD_COUNT": str(threads), "POCL_CPU_MAX_CU_NUM": str(threads),
-           "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    # the same bound for the host's BLAS (the search's matrix products) as for PoCL
+    env = {name: str(threads) for name in ("POCL_MAX_PTHREAD_COUNT", "POCL_CPU_MAX_CU_NUM", "OMP_NUM_THREADS",
+                                           "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
     with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, env=env, preload=[__name__],
                                dashboard_address=kwargs.pop("dashboard_address", ":0"),
