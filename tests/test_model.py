@@ -6,7 +6,7 @@ from aamtrack import shapes as sh
 from aamtrack.backends import NumpyBackend, WarpTables
 from aamtrack.backends.numpy_backend import bilinear
 from aamtrack.errors import InputError
-from aamtrack.fitting import Fitter
+from aamtrack.fitting import TRACKING_TOL, Fitter
 from aamtrack.mesh import build_texture_table, delaunay
 from aamtrack.model import ContourSpec
 from aamtrack.texture import robust_error, standardise
@@ -236,9 +236,12 @@ def test_search_residuals_are_the_plain_expression_to_the_bit(dtype):
 
 def test_robust_search_minimises_the_robust_error(model, sequence):
     """With ``robust_scale`` the search lowers the per-pixel robust error at every accepted
-    step, reports ``E`` of eq. 4 as its error, and converges on clean frames as the plain one."""
+    step, reports ``E`` of eq. 4 as its error, and converges on clean frames (less precisely
+    than the plain search: median error about 0.02 against 0.005 here, the weights discounting
+    the pixels that fit least). Built as ``aam-pf --error robust`` builds it (the trackers'
+    tolerance)."""
     sp = float(np.sqrt(model.stats["E_small_perturbation_median"] / model.n_pixels))
-    fitter = Fitter(model, robust_scale=sp)
+    fitter = Fitter(model, robust_scale=sp, tol=TRACKING_TOL)
     rng = np.random.default_rng(7)
     errors = []
     for f in (3, 37, 97):

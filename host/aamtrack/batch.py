@@ -525,7 +525,7 @@ def run_batch(jobs: list[Job], outdir, settings: BatchSettings | None = None, sc
         if scheduler:
             client = Client(scheduler, timeout="20s")
             n = len(client.scheduler_info().get("workers", {}))
-            how = f"scheduler {scheduler}: {n} worker{'s' if n != 1 else ''}"
+            how = f"scheduler {scheduler}: {n} worker{'s' if n != 1 else ''} connected"
         else:
             cluster, how = local_cluster(workers)
             client = Client(cluster)

@@ -266,5 +266,5 @@ TRACKING_SEARCH = DetectionOptions(n_scales=3, scale_range=1.3, n_candidates=3)
 def tracking_detector(fitter: Fitter, check: FitCheck) -> Detector:
     """The detector a tracker re-detects with: its own fitter's model, backend and iteration
     limit, searched coarse to fine, on the :data:`TRACKING_SEARCH` grid."""
-    return Detector(Fitter(fitter.model, fitter.backend, max_iter=fitter.max_iter), TRACKING_SEARCH, check)
+    return Detector(Fitter(fitter.model, fitter.backend, max_iter=fitter.max_iter, tol=fitter.tol), TRACKING_SEARCH, check)
 

@@ -47,6 +47,16 @@ from .texture import robust_error, standardise
 #: Search iterations per fit, unless told otherwise (the trackers' and the command line's default).
 DEFAULT_MAX_ITER = 30
 
+#: The regression phase's stopping tolerance (relative decrease of the objective per step) of a
+#: single fit. Its steps make the big moves and then lower E by 1-2% each, for all 30
+#: iterations, while the two Levenberg-Marquardt steps do the final convergence; stopping the
+#: regression at a 3% step kept convergence and precision (bench/fit_real.py's faces, side by
+#: side: 100% / 100% / 96% at 5 / 10 / 20% starts against 100% / 100% / 98%, median error
+#: 0.0050-0.0051 both, 25% and 30% sweeps 94% and 79% both) at 0.63 of the time.
+DEFAULT_TOL = 0.03
+#: The trackers' tolerance: their frame-to-frame searches stay as they were measured.
+TRACKING_TOL = 1e-4
+
 DAMPING = (1.0, 0.5, 0.25, 0.125)
 
 
@@ -113,7 +123,7 @@ class Fitter:
     COARSE_TOL = 1e-3
 
     def __init__(self, model: AppearanceModel, backend: Backend | None = None, max_iter: int = DEFAULT_MAX_ITER,
-                 tol: float = 1e-4, fine_tune_steps: int = 2, damping=DAMPING, pyramid: bool = True,
+                 tol: float = DEFAULT_TOL, fine_tune_steps: int = 2, damping=DAMPING, pyramid: bool = True,
                  robust_scale: float | None = None):
         self.model = model
         self.backend = backend or NumpyBackend()

@@ -6,7 +6,7 @@ Fig. 1)."""
 from __future__ import annotations
 
 from ..backends import Backend
-from ..fitting import DEFAULT_MAX_ITER, Fitter
+from ..fitting import DEFAULT_MAX_ITER, TRACKING_TOL, Fitter
 from ..model import AppearanceModel
 from .base import FrameResult, Tracker
 
@@ -18,7 +18,7 @@ class AAMTracker(Tracker):
 
     def __init__(self, model: AppearanceModel, backend: Backend | None = None, max_iter: int = DEFAULT_MAX_ITER):
         self.model = model
-        self.fitter = Fitter(model, backend, max_iter=max_iter, pyramid=False)  # trackers search the finest level
+        self.fitter = Fitter(model, backend, max_iter=max_iter, tol=TRACKING_TOL, pyramid=False)  # trackers search the finest level
         self.backend = self.fitter.backend
         self.index = -1
         self.pose = None

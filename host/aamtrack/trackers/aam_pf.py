@@ -57,7 +57,7 @@ from ..checks import check_memory
 from ..detection import (CheckOptions, Detector, FitCheck, accept_appearance_option, accept_error_option,
                          redetect_after_option, redetect_every_option, redetection_due, tracking_detector,
                          verify_option)
-from ..fitting import DEFAULT_MAX_ITER, Fitter
+from ..fitting import DEFAULT_MAX_ITER, TRACKING_TOL, Fitter
 from ..model import AppearanceModel, apply_update
 from ..options import ITERATIONS, NON_NEGATIVE, ON_OFF, POSITIVE, check_fields, option, with_overrides
 from .base import (FrameResult, Tracker, max_spread_option, occlusion_spread_option, particles_option, resampler_option,
@@ -197,7 +197,7 @@ class AAMParticleFilter(Tracker):
         check_memory(self.opt.n_particles * bytes_per_particle(model), f"a particle filter of {self.opt.n_particles} particles")
         # trackers search the finest level; with the robust error the refinement and the AAM
         # updates minimise it too
-        self.fitter = Fitter(model, backend, max_iter=max_iter, pyramid=False,
+        self.fitter = Fitter(model, backend, max_iter=max_iter, tol=TRACKING_TOL, pyramid=False,
                              robust_scale=self.opt.robust_scale if self.opt.error == "robust" else None)
         self.backend = self.fitter.backend
         self.prepared = self.fitter.prepared

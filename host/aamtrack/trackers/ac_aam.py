@@ -34,7 +34,7 @@ from ..backends import Backend
 from ..detection import (CheckOptions, Detector, FitCheck, accept_appearance_option, accept_error_option,
                          redetect_after_option, redetect_every_option, redetection_due, tracking_detector,
                          verify_option)
-from ..fitting import DEFAULT_MAX_ITER, Fitter
+from ..fitting import DEFAULT_MAX_ITER, TRACKING_TOL, Fitter
 from ..model import AppearanceModel
 from ..options import ITERATIONS, option, with_overrides
 from .ac import ACOptions, ACTracker
@@ -73,7 +73,7 @@ class ACAAMTracker(Tracker):
             options = ACAAMOptions(**{f.name: getattr(options, f.name) for f in dataclasses.fields(ACOptions)})
         self.opt = with_overrides(options, ACAAMOptions, overrides)
         self.model = model
-        self.fitter = Fitter(model, backend, max_iter=max_iter, pyramid=False)  # trackers search the finest level
+        self.fitter = Fitter(model, backend, max_iter=max_iter, tol=TRACKING_TOL, pyramid=False)  # trackers search the finest level
         self.backend = self.fitter.backend
         self.ac = ACTracker(model, self.backend, self.opt)
         self.check = FitCheck(model, CheckOptions(self.opt.accept_error, self.opt.accept_appearance))
