@@ -40,6 +40,12 @@ clips.csv: header video,init,model[,tracker,particles,seed]; init is a .pts path
 Exit status: 0 when every video is done, 2 when any failed on bad input, 1 otherwise, 130 after
 Ctrl-C (the finished videos are kept; a rerun skips them)."""
 
+EXAMPLES_ANNOTATE = """examples:
+  aamtrack annotate video.mp4 -o frames/ --points 14 --contour 0-13:closed
+  aamtrack annotate face.mp4 -o frames/ --points 68 --contour 0-16:open --frames 8
+  aamtrack annotate video.mp4 -o frames/ --like model.npz --no-browser --port 8000
+then: aamtrack train frames/ -o model.npz --contour SPEC"""
+
 EXAMPLES_FIT = """examples:
   aamtrack fit image.png -m model.npz --init start.pts -o fitted.pts"""
 
@@ -241,6 +247,27 @@ def build_parser() -> argparse.ArgumentParser:
     _add_backend(p)
     _add_common(p)
 
+    p = sub.add_parser("annotate", help="annotate training frames of a video on a local web page", epilog=EXAMPLES_ANNOTATE,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("video", metavar="VIDEO", help="a video file OpenCV can read, or a directory of frames")
+    p.add_argument("-o", "--output", required=True, metavar="DIR",
+                   help="the folder of the frames (frame_NNNNNN.png) and their points (frame_NNNNNN.pts); "
+                        "an existing one is taken up again")
+    p.add_argument("--frames", type=_COUNT, default=6, metavar="N",
+                   help="frames to pick, far apart in time and appearance (default 6; the page adds and drops frames)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--points", type=_arg_type(Kind(True, lambda v: v >= 3, "a whole number of at least 3")), default=None,
+                   metavar="N", help="landmarks per frame")
+    g.add_argument("--like", default=None, metavar="MODEL.npz", help="as many landmarks as this model has (and its contour)")
+    g.add_argument("--template", default=None, metavar="FILE.pts",
+                   help="as many landmarks as this file has; its shape is drawn as a guide on empty frames")
+    p.add_argument("--contour", default=None, metavar="SPEC",
+                   help="the outline drawn on the page, e.g. 0-13:closed or 0-16:open (default all points, closed)")
+    p.add_argument("--port", type=_arg_type(Kind(True, lambda v: 0 <= v <= 65535, "a port number")), default=0,
+                   help="the port on 127.0.0.1 (default: a free one)")
+    p.add_argument("--no-browser", action="store_true", help="print the address only, do not open a browser")
+    _add_common(p)
+
     p = sub.add_parser("fit", help="one AAM search on one image", epilog=EXAMPLES_FIT,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("image", metavar="IMAGE")
@@ -283,9 +310,10 @@ def _show_progress(args) -> bool | None:
     return False if getattr(args, "quiet", False) else None
 
 
-def _training_images(paths) -> list[Path]:
+def _training_images(paths) -> list[tuple[Path, bool]]:
     """The images named, with every annotated image of each folder named in its place (in
-    natural order); a folder with no annotated image is an error."""
+    natural order), each with whether it came from a folder; a folder with no annotated image
+    is an error."""
     from .landmarks import find_landmarks_for
     from .video import image_files
 
@@ -293,7 +321,7 @@ def _training_images(paths) -> list[Path]:
     for arg in paths:
         p = Path(arg)
         if not p.is_dir():
-            out.append(p)
+            out.append((p, False))
             continue
         found = []
         for f in image_files(p):
@@ -304,7 +332,7 @@ def _training_images(paths) -> list[Path]:
             found.append(f)
         if not found:
             raise InputError(f"{p}: the folder holds no image with a .pts or .asf landmark file of the same stem beside it")
-        out.extend(found)
+        out.extend((f, True) for f in found)
     return out
 
 
@@ -317,13 +345,23 @@ def cmd_train(args) -> int:
     from .video import read_image
 
     check_writable(args.output, force=args.force)
-    images, lms, names = [], [], []
-    for path in _training_images(args.images):
+    images, lms, names, in_folder = [], [], [], []
+    for path, from_folder in _training_images(args.images):
         img = read_image(path)
         lm_path = find_landmarks_for(path)
         lms.append(read_landmarks(lm_path, (img.shape[1], img.shape[0])))
         images.append(img)
         names.append(str(path))
+        in_folder.append(from_folder)
+    # a folder's frames with fewer points than the others are annotations still in progress
+    # (aamtrack annotate writes the points placed so far): left out, with a warning
+    most = max((len(p) for p in lms), default=0)
+    short = [i for i, p in enumerate(lms) if in_folder[i] and len(p) < most]
+    for i in short:
+        log.warning("%s: %d of %d points (an annotation in progress); left out", names[i], len(lms[i]), most)
+    if short:
+        keep = [i for i in range(len(lms)) if i not in set(short)]
+        images, lms, names = [images[i] for i in keep], [lms[i] for i in keep], [names[i] for i in keep]
     opt = TrainingOptions(**_given_options(args, TrainingOptions))
     bar = Progress("training", len(images), enabled=_show_progress(args))
     triangles = None
@@ -437,6 +475,19 @@ def cmd_batch(args) -> int:
                            show_progress=_show_progress(args), say=say)
 
 
+def cmd_annotate(args) -> int:
+    from .annotate import Annotation, serve
+
+    out = Path(args.output)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: not a folder (-o names the annotation folder)")
+    ann = Annotation.create(out, args.video, args.frames, n_points=args.points, contour=args.contour, like=args.like,
+                            template=args.template)
+    say = (lambda text: None) if args.quiet else (lambda text: print(text, file=sys.stderr, flush=True))
+    serve(ann, args.port, open_browser=not args.no_browser, say=say)
+    return 0
+
+
 def cmd_fit(args) -> int:
     from .fitting import Fitter
     from .landmarks import write_pts
@@ -540,7 +591,7 @@ def _command_line_hint(e: AamtrackError) -> str:
     return ""
 
 
-COMMANDS = {"train": cmd_train, "track": cmd_track, "batch": cmd_batch, "fit": cmd_fit, "demo": cmd_demo, "devices": cmd_devices, "bench": cmd_bench}
+COMMANDS = {"train": cmd_train, "track": cmd_track, "batch": cmd_batch, "annotate": cmd_annotate, "fit": cmd_fit, "demo": cmd_demo, "devices": cmd_devices, "bench": cmd_bench}
 
 
 def main(argv=None) -> int:

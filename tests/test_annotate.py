@@ -1,0 +1,256 @@
+"""``aamtrack annotate``: the frames it picks, the files it writes, and the page in a real
+browser (headless Chromium through selenium; skipped where either is missing)."""
+
+import http.client
+import json
+import os
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from aamtrack import shapes as sh
+from aamtrack.annotate import MAX_BODY, Annotation, Server, pick_frames, point_names
+from aamtrack.cli import main
+from aamtrack.landmarks import read_pts
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+CHROMEDRIVER = shutil.which("chromedriver")
+#: Where the browser tests save their screenshots (the README's pictures); default: the test's tmp folder.
+SHOTS = os.environ.get("AAMTRACK_SCREENSHOTS")
+
+
+@pytest.fixture
+def served(tmp_path, sequence_files):
+    """An annotation folder of the synthetic sequence (6 frames, 14 points), served on a free port."""
+    ann = Annotation.create(tmp_path / "ann", sequence_files["video"], 6, n_points=14, contour="0-13:closed")
+    server = Server(ann, 0)
+    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.1}, daemon=True)
+    thread.start()
+    yield ann, server
+    server.shutdown()
+    server.server_close()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not (CHROMIUM and CHROMEDRIVER):
+        pytest.skip("chromium and chromium-driver are not installed (apt install chromium chromium-driver)")
+    webdriver = pytest.importorskip("selenium.webdriver")
+    from selenium.webdriver.chrome.options import Options
+    from selenium.webdriver.chrome.service import Service
+
+    opt = Options()
+    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1200,800"):
+        opt.add_argument(a)
+    opt.binary_location = CHROMIUM
+    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opt)
+    yield driver
+    driver.quit()
+
+
+def wait_for(driver, script, timeout=30.0):
+    """Poll a JavaScript expression until it is truthy; returns its value."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        v = driver.execute_script("return " + script)
+        if v:
+            return v
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for: {script}")
+
+
+def open_page(driver, server):
+    driver.get(server.url)
+    wait_for(driver, "!!(window.annotate && window.annotate.image && window.annotate.frames.length)")
+
+
+def click_at(driver, x, y, hold_to=None):
+    """Click the canvas at image point (x, y); with ``hold_to`` drag from there to that image point."""
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.by import By
+
+    canvas = driver.find_element(By.ID, "canvas")
+    w, h = canvas.size["width"], canvas.size["height"]
+    sx, sy = driver.execute_script("return window.annotate.toClient(arguments[0], arguments[1])", float(x), float(y))
+    chain = ActionChains(driver).move_to_element_with_offset(canvas, int(round(sx - w / 2)), int(round(sy - h / 2)))
+    if hold_to is None:
+        chain.click().perform()
+        return
+    tx, ty = driver.execute_script("return window.annotate.toClient(arguments[0], arguments[1])", *map(float, hold_to))
+    chain.click_and_hold().move_by_offset(int(round(tx - sx)), int(round(ty - sy))).release().perform()
+
+
+def screenshot(driver, tmp_path, name):
+    folder = Path(SHOTS) if SHOTS else tmp_path
+    folder.mkdir(parents=True, exist_ok=True)
+    driver.save_screenshot(str(folder / name))
+
+
+def wait_saved(driver):
+    wait_for(driver, "window.annotate.busy === 0")
+
+
+def files_under(root):
+    return sorted(str(p.relative_to(root)) for p in Path(root).rglob("*"))
+
+
+# -- without a browser ------------------------------------------------------------------------------------
+def test_picked_frames_spread_over_the_video(sequence_files, sequence):
+    idx = pick_frames(sequence_files["video"], 6)
+    assert len(idx) == 6 and idx == sorted(set(idx)) and idx[0] == 0
+    assert max(idx) >= sequence.n_frames - 10  # the end of the video too
+    assert min(np.diff(idx)) >= 5  # no two neighbours
+    assert point_names(68)[0] == "jaw 1" and point_names(68)[67] == "inner lip 8" and point_names(5)[4] == "point 5"
+
+
+def test_points_are_saved_at_once_and_the_folder_trains(tmp_path, sequence_files, sequence, caplog):
+    ann = Annotation.create(tmp_path / "ann", sequence_files["video"], 4, n_points=14, contour="0-13:closed")
+    # a frame with the object mostly hidden is no training frame: drop it (its files move to
+    # dropped/), and add another
+    hidden = [n for n in ann.frames if sequence.occluded_fraction[ann.frames[n]["index"]] > 0.1]
+    for n in hidden:
+        ann.drop_frame(n)
+        assert (tmp_path / "ann" / "dropped" / f"{n}.png").is_file() and not (tmp_path / "ann" / f"{n}.png").exists()
+    for i in (30, 44)[:len(hidden)]:
+        ann.add_frame(i)
+    names = sorted(ann.frames)
+    assert len(names) == 4
+    assert [ann.frames[n]["index"] for n in names] == sorted(ann.frames[n]["index"] for n in names)
+    truth = {n: sequence.landmarks[ann.frames[n]["index"]] for n in names}
+    for n in names[:3]:
+        ann.set_points(n, truth[n].tolist())
+    # the fourth: partial, with a hole after point 4 -> its .pts holds points 0-3 (1-based on disk)
+    for i in (0, 1, 2, 3, 5):
+        ann.set_point(names[3], i, truth[names[3]][i].tolist())
+    np.testing.assert_allclose(read_pts(tmp_path / "ann" / f"{names[3]}.pts"), truth[names[3]][:4], atol=1e-3)
+    first = (tmp_path / "ann" / f"{names[3]}.pts").read_text().splitlines()[3].split()  # 1-based on disk
+    assert float(first[0]) == pytest.approx(truth[names[3]][0, 0] + 1, abs=1e-3)
+    # a reload (a new session on the folder) has every point, the hole too
+    again = Annotation.create(tmp_path / "ann", sequence_files["video"])
+    assert again.frames[names[3]]["points"][4] is None
+    np.testing.assert_allclose(again.frames[names[3]]["points"][5], truth[names[3]][5], atol=1e-3)
+    assert [again.state_of(n) for n in names] == ["complete"] * 3 + ["partial"]
+    # `aamtrack train DIR` on the folder as written: the partial frame is left out, with a warning
+    assert main(["train", str(tmp_path / "ann"), "-o", str(tmp_path / "m.npz"), "--contour", "0-13:closed"]) == 0
+    assert f"{names[3]}.png: 4 of 14 points (an annotation in progress); left out" in caplog.text
+    # the proposal for the partial frame from the three complete ones lands near the truth
+    prop = ann.propose(names[3])
+    err = sh.normalised_error(np.array(prop["points"]), truth[names[3]])
+    assert err < 0.05, (err, prop["how"])
+    assert prop["start"] in names[:3] and prop["moved_px"] > 0 and prop["fits"]
+
+
+# -- the page in a real browser ---------------------------------------------------------------------------
+def test_place_drag_reload_in_the_browser(browser, served, sequence, tmp_path):
+    ann, server = served
+    open_page(browser, server)
+    name = browser.execute_script("return window.annotate.frames[window.annotate.current].name")
+    truth = sequence.landmarks[ann.frames[name]["index"]]
+    for i, (x, y) in enumerate(truth):  # 14 clicks, in point order
+        click_at(browser, x, y)
+        if i == 6:
+            screenshot(browser, tmp_path, "annotate-partial.png")
+    wait_saved(browser)
+    pts = read_pts(ann.dir / f"{name}.pts")
+    assert pts.shape == (14, 2)
+    scale = browser.execute_script("return window.annotate.view.s")
+    np.testing.assert_allclose(pts, truth, atol=1.0 / scale + 0.05)  # a click lands on a CSS pixel
+    assert browser.execute_script("return window.annotate.frames[0].state") == "complete"
+    screenshot(browser, tmp_path, "annotate-complete.png")
+
+    # drag point 3 by (+12, +6) image pixels
+    click_at(browser, *pts[3], hold_to=pts[3] + [12, 6])
+    wait_saved(browser)
+    moved = read_pts(ann.dir / f"{name}.pts")
+    np.testing.assert_allclose(moved[3], pts[3] + [12, 6], atol=1.5 / scale + 0.05)
+    np.testing.assert_allclose(np.delete(moved, 3, axis=0), np.delete(pts, 3, axis=0), atol=1e-3)
+
+    # undo puts it back (and saves), redo moves it again
+    browser.execute_script("document.getElementById('undo').click()")
+    wait_saved(browser)
+    np.testing.assert_allclose(read_pts(ann.dir / f"{name}.pts")[3], pts[3], atol=1e-3)
+    browser.execute_script("document.getElementById('redo').click()")
+    wait_saved(browser)
+    np.testing.assert_allclose(read_pts(ann.dir / f"{name}.pts")[3], moved[3], atol=1e-3)
+
+    # a reload shows every point again
+    browser.refresh()
+    wait_for(browser, "!!(window.annotate && window.annotate.image)")
+    again = np.array(browser.execute_script(f"return window.annotate.frames.find(f => f.name === '{name}').points"))
+    np.testing.assert_allclose(again, moved, atol=1e-3)
+    states = browser.execute_script("return [...document.querySelectorAll('#frames li')].map(li => li.dataset.state)")
+    assert states[0] == "complete" and states[1:] == ["empty"] * 5
+
+
+def test_a_proposal_on_a_fourth_frame(browser, served, sequence, tmp_path):
+    ann, server = served
+    for n in [n for n in ann.frames if sequence.occluded_fraction[ann.frames[n]["index"]] > 0.1]:
+        ann.drop_frame(n)  # the object hidden: no frame to annotate
+    names = sorted(ann.frames, key=lambda n: ann.frames[n]["index"])
+    for n in names[:3]:  # three complete frames (the clicks are the test above)
+        ann.set_points(n, sequence.landmarks[ann.frames[n]["index"]].tolist())
+    open_page(browser, server)  # it opens the first frame that is not complete: the fourth
+    assert browser.execute_script("return window.annotate.frames[window.annotate.current].name") == names[3]
+    prop = wait_for(browser, "window.annotate.lastProposal", timeout=120)  # the automatic suggestion
+    wait_saved(browser)
+    truth = sequence.landmarks[ann.frames[names[3]]["index"]]
+    err = sh.normalised_error(np.array(prop["points"]), truth)
+    assert err < 0.05, err  # within 5% of the object's size
+    np.testing.assert_allclose(read_pts(ann.dir / f"{names[3]}.pts"), np.array(prop["points"]), atol=1e-3)
+    msg = browser.execute_script("return document.getElementById('message').textContent")
+    assert "moved" in msg and "% of the object's size" in msg
+    screenshot(browser, tmp_path, "annotate-proposal.png")
+
+
+def request(server, method, path, body=None, token=True, host=None, raw=None, headers=None):
+    c = http.client.HTTPConnection("127.0.0.1", server.server_address[1], timeout=30)
+    h = {"Host": host or f"127.0.0.1:{server.server_address[1]}", "Content-Type": "application/json"}
+    if token:
+        h["X-Annotate-Token"] = server.token
+    h.update(headers or {})
+    data = raw if raw is not None else (None if body is None else json.dumps(body).encode())
+    c.request(method, path, body=data, headers=h)
+    r = c.getresponse()
+    out = r.status, r.read()
+    c.close()
+    return out
+
+
+def test_malformed_requests_are_refused(served, tmp_path):
+    ann, server = served
+    name = sorted(ann.frames)[0]
+    before = files_under(tmp_path)
+    bad = [
+        ("GET", "/frames/..%2F..%2Fetc%2Fpasswd.png", None, {}),
+        ("GET", "/frames/../annotations.json", None, {}),
+        ("POST", "/api/frames/..%2F..%2Fevil/point", {"index": 0, "point": [1, 1]}, {}),
+        ("POST", "/api/frames/../../evil/point", {"index": 0, "point": [1, 1]}, {}),
+        ("POST", "/api/frames/frame_999999/point", {"index": 0, "point": [1, 1]}, {}),
+        ("POST", f"/api/frames/{name}/point", {"index": 0, "point": ["12", 5]}, {}),
+        ("POST", f"/api/frames/{name}/point", {"index": 0, "point": ["NaN", 5]}, {}),
+        ("POST", f"/api/frames/{name}/point", {"index": 0, "point": [1e9, 5]}, {}),
+        ("POST", f"/api/frames/{name}/point", {"index": 14, "point": [1, 1]}, {}),
+        ("POST", f"/api/frames/{name}/point", {"index": -1, "point": [1, 1]}, {}),
+        ("POST", f"/api/frames/{name}/point", {"index": "3", "point": [1, 1]}, {}),
+        ("PUT", f"/api/frames/{name}/points", {"points": [[1, 1]] * 13}, {}),
+        ("POST", f"/api/frames/{name}/point", [1, 2], {}),
+        ("POST", "/api/frames", {"index": -4}, {}),
+        ("POST", f"/api/frames/{name}/propose", {}, {}),  # no complete frames yet
+        ("POST", f"/api/frames/{name}/nothing", {}, {}),
+    ]
+    for method, path, body, kw in bad:
+        status, text = request(server, method, path, body, **kw)
+        assert 400 <= status < 500, (method, path, status, text)
+    assert request(server, "POST", f"/api/frames/{name}/point", raw=b"{not json")[0] == 400
+    assert request(server, "POST", f"/api/frames/{name}/point", raw=b"x" * (MAX_BODY + 1))[0] == 413
+    assert request(server, "POST", f"/api/frames/{name}/point", {"index": 0, "point": [1, 1]}, token=False)[0] == 403
+    assert request(server, "GET", "/api/state", host="evil.example:80")[0] == 403  # DNS rebinding
+    assert files_under(tmp_path) == before  # nothing written, inside or outside the folder
+    assert all(p is None for p in ann.frames[name]["points"])
+    # and a good request still works
+    status, text = request(server, "POST", f"/api/frames/{name}/point", {"index": 0, "point": [10.5, 20.25]})
+    assert status == 200 and json.loads(text)["points"][0] == [10.5, 20.25]
