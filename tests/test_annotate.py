@@ -191,9 +191,15 @@ def test_a_proposal_on_a_fourth_frame(browser, served, sequence, tmp_path):
     for n in [n for n in ann.frames if sequence.occluded_fraction[ann.frames[n]["index"]] > 0.1]:
         ann.drop_frame(n)  # the object hidden: no frame to annotate
     names = sorted(ann.frames, key=lambda n: ann.frames[n]["index"])
-    for n in names[:3]:  # three complete frames (the clicks are the test above)
-        ann.set_points(n, sequence.landmarks[ann.frames[n]["index"]].tolist())
-    open_page(browser, server)  # it opens the first frame that is not complete: the fourth
+    open_page(browser, server)
+    for k, n in enumerate(names[:3]):  # three frames completed by clicks, the next frame by the arrow key
+        assert browser.execute_script("return window.annotate.frames[window.annotate.current].name") == n
+        for x, y in sequence.landmarks[ann.frames[n]["index"]]:
+            click_at(browser, x, y)
+        wait_saved(browser)
+        assert ann.state_of(n) == "complete"
+        browser.find_element("tag name", "body").send_keys("\ue014")  # ArrowRight
+        wait_for(browser, f"window.annotate.current === {k + 1} && !!window.annotate.image")
     assert browser.execute_script("return window.annotate.frames[window.annotate.current].name") == names[3]
     prop = wait_for(browser, "window.annotate.lastProposal", timeout=120)  # the automatic suggestion
     wait_saved(browser)
