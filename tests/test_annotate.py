@@ -160,7 +160,6 @@ def test_place_drag_reload_in_the_browser(browser, served, sequence, tmp_path):
     scale = browser.execute_script("return window.annotate.view.s")
     np.testing.assert_allclose(pts, truth, atol=1.0 / scale + 0.05)  # a click lands on a CSS pixel
     assert browser.execute_script("return window.annotate.frames[0].state") == "complete"
-    screenshot(browser, tmp_path, "annotate-complete.png")
 
     # drag point 3 by (+12, +6) image pixels
     click_at(browser, *pts[3], hold_to=pts[3] + [12, 6])
