@@ -159,6 +159,20 @@ def _add_backend(p: argparse.ArgumentParser) -> None:
                         "default: $PYOPENCL_CTX, else the first device")
 
 
+def _add_tracker_flags(p: argparse.ArgumentParser) -> None:
+    """``--max-iter``, every tracker option's flag, the backend's and the common ones (track, batch)."""
+    from .trackers import TRACKER_OPTIONS
+
+    p.add_argument("--max-iter", type=_ITERATIONS, default=None,
+                   help=f"AAM search iterations per frame (aam, ac-aam; aam-pf's first frame) (default {DEFAULT_MAX_ITER})")
+    _add_option_flags(p, TRACKER_OPTIONS, {
+        frozenset(TRACKER_OPTIONS): "particle trackers (ac, ac-aam, aam-pf); defaults derived from the model where it says so",
+        frozenset({"aam-pf"}): "the AAM particle filter (aam-pf)",
+        frozenset({"ac", "ac-aam"}): "active contours (ac, ac-aam)"})
+    _add_backend(p)
+    _add_common(p)
+
+
 class _Parser(argparse.ArgumentParser):
     """Option errors as one line on standard error and exit status 2, like every bad input."""
 
@@ -205,19 +219,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the tracker exactly as the paper wrote it: aam-pf without the fit check, re-detection, "
                         "refinement, recovery updates, growing noise and partial-occlusion weights; ac-aam with the "
                         "contour's own occlusion test (flags given beside it still apply)")
-    p.add_argument("--max-iter", type=_ITERATIONS, default=None,
-                   help=f"AAM search iterations per frame (aam, ac-aam; aam-pf's first frame) (default {DEFAULT_MAX_ITER})")
     p.add_argument("--overlay", default=None, metavar="OUT.mp4", help="also write the frames with the estimate drawn (.mp4 or .avi)")
     p.add_argument("--plot", default=None, metavar="OUT.png", help="also write a plot of the track (centroid per frame, occlusion shaded)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
-    from .trackers import TRACKER_OPTIONS
-
-    _add_option_flags(p, TRACKER_OPTIONS, {
-        frozenset(TRACKER_OPTIONS): "particle trackers (ac, ac-aam, aam-pf); defaults derived from the model where it says so",
-        frozenset({"aam-pf"}): "the AAM particle filter (aam-pf)",
-        frozenset({"ac", "ac-aam"}): "active contours (ac, ac-aam)"})
-    _add_backend(p)
-    _add_common(p)
+    _add_tracker_flags(p)
 
     p = sub.add_parser("batch", help="track many videos on Dask (a local cluster, or --scheduler)", epilog=EXAMPLES_BATCH,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -237,15 +242,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tracker", default="aam", choices=("aam", "ac", "ac-aam", "aam-pf"),
                    help="the tracker of rows (and videos) that name none; default aam")
     p.add_argument("--paper", action="store_true", help="the trackers exactly as the paper wrote them (as for track)")
-    p.add_argument("--max-iter", type=_ITERATIONS, default=None,
-                   help=f"AAM search iterations per frame (aam, ac-aam; aam-pf's first frame) (default {DEFAULT_MAX_ITER})")
     p.add_argument("--overlay", action="store_true", help="also write OUTDIR/<stem>.mp4 with the estimate drawn")
-    _add_option_flags(p, TRACKER_OPTIONS, {
-        frozenset(TRACKER_OPTIONS): "particle trackers (ac, ac-aam, aam-pf); defaults derived from the model where it says so",
-        frozenset({"aam-pf"}): "the AAM particle filter (aam-pf)",
-        frozenset({"ac", "ac-aam"}): "active contours (ac, ac-aam)"})
-    _add_backend(p)
-    _add_common(p)
+    _add_tracker_flags(p)
 
     p = sub.add_parser("annotate", help="annotate training frames of a video on a local web page", epilog=EXAMPLES_ANNOTATE,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
