@@ -259,3 +259,37 @@ def test_malformed_requests_are_refused(served, tmp_path):
     # and a good request still works
     status, text = request(server, "POST", f"/api/frames/{name}/point", {"index": 0, "point": [10.5, 20.25]})
     assert status == 200 and json.loads(text)["points"][0] == [10.5, 20.25]
+
+
+@pytest.mark.slow
+def test_the_command_serves_until_ctrl_c_with_everything_saved(tmp_path, sequence_files):
+    import re
+    import signal
+    import subprocess
+    import sys
+    import urllib.request
+
+    out = tmp_path / "frames"
+    proc = subprocess.Popen([sys.executable, "-m", "aamtrack", "annotate", sequence_files["video"], "-o", str(out),
+                             "--points", "14", "--contour", "0-13:closed", "--frames", "3", "--no-browser"],
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stderr.readline()
+        url = re.search(r"http://127\.0\.0\.1:\d+/", line).group(0)
+        page = urllib.request.urlopen(url, timeout=30).read().decode()
+        token = re.search(r'name="annotate-token" content="([^"]+)"', page).group(1)
+        state = json.loads(urllib.request.urlopen(url + "api/state", timeout=30).read())
+        name = state["frames"][0]["name"]
+        req = urllib.request.Request(url + f"api/frames/{name}/point", method="POST",
+                                     data=json.dumps({"index": 0, "point": [40.0, 50.0]}).encode(),
+                                     headers={"X-Annotate-Token": token, "Content-Type": "application/json"})
+        assert urllib.request.urlopen(req, timeout=30).status == 200
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "0 of 3 frames complete" in err and "aamtrack train" in err
+    np.testing.assert_allclose(read_pts(out / f"{name}.pts"), [[40.0, 50.0]])
+    assert len(list(out.glob("frame_*.png"))) == 3

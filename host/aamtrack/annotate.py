@@ -169,7 +169,11 @@ class Annotation:
         folder = Path(folder)
         state = folder / STATE_FILE
         if state.exists():
-            return cls.load(folder, video)
+            ann = cls.load(folder, video)
+            if n_points and int(n_points) != ann.n_points:
+                raise InputError(f"{folder}: its frames have {ann.n_points} points, not {n_points}; annotate into "
+                                 "another folder, or leave --points out to go on with this one")
+            return ann
         tmpl = None
         if like is not None:
             from .modelfile import load_model
@@ -520,7 +524,10 @@ class Server(http.server.ThreadingHTTPServer):
 
 def serve(annotation: Annotation, port: int = 0, open_browser: bool = True, say=print) -> None:
     """Serve the page until Ctrl-C (everything is saved already, at every change)."""
-    server = Server(annotation, port)
+    try:
+        server = Server(annotation, port)
+    except OSError as e:
+        raise InputError(f"port {port} on 127.0.0.1: {e.strerror}; pass another --port, or 0 for a free one") from None
     say(f"aamtrack annotate: {server.url}  ({len(annotation.frames)} frames in {annotation.dir}; every change is "
         "saved at once; Ctrl-C stops)")
     if open_browser:

@@ -461,6 +461,10 @@ def cmd_batch(args) -> int:
     out = Path(args.output)
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: not a folder (-o names the output folder)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"{out}: cannot make the output folder ({e.strerror})") from None
     settings = batch.BatchSettings(options={t: _given_options(args, cls) for t, cls in TRACKER_OPTIONS.items()},
                                    paper=args.paper, max_iter=args.max_iter, backend=args.backend,
                                    device=args.device, overlay=args.overlay)
@@ -479,6 +483,10 @@ def cmd_annotate(args) -> int:
     out = Path(args.output)
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: not a folder (-o names the annotation folder)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"{out}: cannot make the annotation folder ({e.strerror})") from None
     ann = Annotation.create(out, args.video, args.frames, n_points=args.points, contour=args.contour, like=args.like,
                             template=args.template)
     say = (lambda text: None) if args.quiet else (lambda text: print(text, file=sys.stderr, flush=True))
