@@ -307,6 +307,14 @@ def _progress_reporter(name: str, stop=None):
     return report
 
 
+def summary_row(job: Job, status: str, **values) -> dict:
+    """A row of the summary (:data:`SUMMARY_COLUMNS`, and ``bad_input``: a failure on bad input)."""
+    row = {"video": str(job.video), "status": status, "frames": 0, "fps": "", "occluded": 0, "no_estimate": 0,
+           "error": "", "worker": "", "output": "", "bad_input": False}
+    row.update(values)
+    return row
+
+
 def job_options(job: Job, settings: BatchSettings) -> dict:
     """The tracker options of one job: the batch's for its tracker, with the row's particles and seed."""
     from .trackers import TRACKER_OPTIONS
@@ -330,8 +338,7 @@ def run_job(job: Job, outdir, settings: BatchSettings, stop: str | None = None) 
     ``<stem>.incomplete.csv``) and the row says ``cancelled``."""
     from .runner import track_video
 
-    row = {"video": str(job.video), "status": "failed", "frames": 0, "fps": "", "occluded": 0,
-           "no_estimate": 0, "error": "", "worker": _worker_name(), "output": "", "bad_input": False}
+    row = summary_row(job, "failed", worker=_worker_name())
     try:
         flag = _stop_event(stop)
         if flag is not None and flag.is_set():
@@ -405,8 +412,7 @@ def _skipped_row(job: Job, outdir) -> dict:
 
     from .output import read_track
 
-    row = {"video": str(job.video), "status": "skipped", "frames": 0, "fps": "", "occluded": 0, "no_estimate": 0,
-           "error": "", "worker": "", "output": str(job.output(outdir)), "bad_input": False}
+    row = summary_row(job, "skipped", output=str(job.output(outdir)))
     try:
         _, occluded, shapes = read_track(job.output(outdir))
         row.update(frames=len(occluded), occluded=int(occluded.sum()),
@@ -417,8 +423,7 @@ def _skipped_row(job: Job, outdir) -> dict:
 
 
 def _failed_row(job: Job, error: str, status: str = "failed") -> dict:
-    return {"video": str(job.video), "status": status, "frames": 0, "fps": "", "occluded": 0, "no_estimate": 0,
-            "error": error, "worker": "", "output": "", "bad_input": False}
+    return summary_row(job, status, error=error)
 
 
 def exit_status(rows: list[dict]) -> int:
