@@ -190,3 +190,22 @@ def test_fit_and_track_with_init_auto(trained, sequence, sequence_files, tmp_pat
                  "-q"]) == 0
     _, _, shapes = read_track(track)
     assert normalised_error(shapes[0], sequence.landmarks[0]) < 0.05
+
+
+def test_kernel_variant_and_autotune_flags():
+    from conftest import opencl_devices
+
+    from aamtrack import cli
+
+    if not opencl_devices():
+        pytest.skip("no OpenCL device")
+    args = cli.build_parser().parse_args(["track", "v.avi", "-m", "m.npz", "--init", "i.pts", "-o", "t.csv",
+                                          "--backend", "opencl", "--kernel-variant", "group"])
+    be = cli._backend(args)
+    assert be.variant.name == "group" and not be.autotune
+    args = cli.build_parser().parse_args(["fit", "i.png", "-m", "m.npz", "--init", "i.pts", "-o", "o.pts",
+                                          "--backend", "opencl", "--no-autotune"])
+    assert not cli._backend(args).autotune
+    with pytest.raises(SystemExit) as e:  # argparse's own refusal: one line, exit 2
+        cli.main(["track", "v.avi", "-m", "m.npz", "--init", "i.pts", "-o", "t.csv", "--kernel-variant", "fast"])
+    assert e.value.code == 2

@@ -531,3 +531,52 @@ def test_programs_are_cached_per_backend(device):
     del be
     gc.collect()
     assert ctx() is None, "a dropped backend's context must not be kept alive"
+
+
+def test_the_variant_is_chosen_by_measurement_and_cached(device, tmp_path, monkeypatch):
+    """The first score of a backend with no variant asked times every variant the device runs
+    on that call's inputs, keeps the fastest (and computes the reference's function with it),
+    and caches the choice: a second backend reads it and builds that variant's program only.
+    A corrupt cache is measured again; autotune off (or $AAMTRACK_AUTOTUNE=0), or a variant
+    asked for, keeps the device rule."""
+    from aamtrack.backends import tuning
+    from aamtrack.backends.opencl import applicable_variants
+
+    monkeypatch.setenv("AAMTRACK_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv("AAMTRACK_AUTOTUNE", raising=False)
+    rng = np.random.default_rng(77)
+    tables, frame, shapes, c = random_score_case(rng, 300)
+    ref, rh = reference(tables)
+    exp = ref.score(rh, frame, shapes.astype(np.float64), c.astype(np.float64), 5.0)
+    names = applicable_variants(OpenCLBackend(device=device, autotune=False).device)
+
+    be = OpenCLBackend(device=device)
+    assert be.autotune == (len(names) > 1) and be.tuning is None
+    got = be.score(be.prepare(tables), be.upload(frame), shapes, c, 5.0)
+    check_close("E (tuned variant)", got.E, exp.E, E_RTOL)
+    if len(names) == 1:
+        assert be.tuning is None and be.variant.name == "group"
+        return
+    t = be.tuning
+    assert t["source"] == "measured" and set(t["times_ms"]) == set(names)
+    assert t["variant"] == min(t["times_ms"], key=t["times_ms"].get) == be.variant.name
+    assert tuning.read_cache()[t["key"]]["variant"] == t["variant"]
+
+    be2 = OpenCLBackend(device=device)
+    h2 = be2.prepare(tables)
+    check_close("E (cached variant)", be2.score(h2, be2.upload(frame), shapes, c, 5.0).E, exp.E, E_RTOL)
+    assert be2.tuning["source"] == "cache" and be2.variant.name == t["variant"]
+    assert len(h2.data.by_variant) == 1  # one program built, not three
+
+    tuning.cache_path().write_text("{not json")
+    be3 = OpenCLBackend(device=device)
+    be3.score(be3.prepare(tables), be3.upload(frame), shapes, c, 5.0)
+    assert be3.tuning["source"] == "measured"
+
+    rule = choose_variant(be.device).name
+    for off in (OpenCLBackend(device=device, autotune=False), OpenCLBackend(device=device, variant="group")):
+        off.score(off.prepare(tables), off.upload(frame), shapes, c, 5.0)
+        assert off.tuning is None
+    assert OpenCLBackend(device=device, autotune=False).variant.name == rule
+    monkeypatch.setenv("AAMTRACK_AUTOTUNE", "0")
+    assert not OpenCLBackend(device=device).autotune

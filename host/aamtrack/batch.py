@@ -104,7 +104,8 @@ class Job:
 class BatchSettings:
     """What every video of a batch shares: ``options`` by tracker name, each a dict of that
     tracker's option fields (the command line's tracker flags); ``paper``, ``max_iter`` as for
-    ``aamtrack track``; the ``backend`` and OpenCL ``device`` of each worker; ``overlay``: also
+    ``aamtrack track``; the ``backend``, OpenCL ``device``, kernel ``variant`` and ``autotune``
+    of each worker (as :func:`aamtrack.backends.get_backend` takes them); ``overlay``: also
     write ``<stem>.mp4``."""
 
     options: dict = field(default_factory=dict)
@@ -113,6 +114,8 @@ class BatchSettings:
     backend: str = "auto"
     device: str | None = None
     overlay: bool = False
+    variant: str | None = None
+    autotune: bool | None = None
 
 
 # -- jobs ---------------------------------------------------------------------------------------------
@@ -251,14 +254,15 @@ def worker_model(path):
     return _MODELS[key]
 
 
-def worker_backend(kind: str = "auto", device: str | None = None):
-    """This process's backend of that kind and device, made on first use and kept: the OpenCL
-    context and programs are built once per worker, not once per video."""
+def worker_backend(kind: str = "auto", device: str | None = None, variant: str | None = None,
+                   autotune: bool | None = None):
+    """This process's backend of that kind, device and kernel variant, made on first use and
+    kept: the OpenCL context and programs are built once per worker, not once per video."""
     from .backends import get_backend
 
-    key = (kind, device)
+    key = (kind, device, variant, autotune)
     if key not in _BACKENDS:
-        _BACKENDS[key] = get_backend(kind, device=device)
+        _BACKENDS[key] = get_backend(kind, device=device, variant=variant, autotune=autotune)
     return _BACKENDS[key]
 
 
@@ -344,7 +348,7 @@ def run_job(job: Job, outdir, settings: BatchSettings, stop: str | None = None) 
         if flag is not None and flag.is_set():
             raise Cancelled("cancelled before it started")
         model = worker_model(job.model)
-        backend = worker_backend(settings.backend, settings.device)
+        backend = worker_backend(settings.backend, settings.device, settings.variant, settings.autotune)
         run = track_video(job.video, model, job.init, job.output(outdir), job.tracker, backend,
                           options=job_options(job, settings), paper=settings.paper, max_iter=settings.max_iter,
                           overlay=job.overlay(outdir) if settings.overlay else None, force=True,

@@ -157,6 +157,10 @@ def _add_backend(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default=None,
                    help="OpenCL device in PYOPENCL_CTX syntax, e.g. '0' or '0:1' (platform:device); "
                         "default: $PYOPENCL_CTX, else the first device")
+    p.add_argument("--kernel-variant", default=None, choices=("runs-pairs", "runs-4byte", "group"),
+                   help="the score kernel's variant (default: the fastest measured on the device, see 'aamtrack devices')")
+    p.add_argument("--no-autotune", action="store_true",
+                   help="do not time the kernel variants: the device rule decides (reproducible runs)")
 
 
 def _add_tracker_flags(p: argparse.ArgumentParser) -> None:
@@ -381,7 +385,8 @@ def cmd_train(args) -> int:
 def _backend(args):
     from .backends import get_backend
 
-    return get_backend(args.backend, device=args.device)
+    return get_backend(args.backend, device=args.device, variant=args.kernel_variant,
+                       autotune=False if args.no_autotune else None)
 
 
 def _warn_unused_flags(args) -> None:
@@ -467,7 +472,8 @@ def cmd_batch(args) -> int:
         raise InputError(f"{out}: cannot make the output folder ({e.strerror})") from None
     settings = batch.BatchSettings(options={t: _given_options(args, cls) for t, cls in TRACKER_OPTIONS.items()},
                                    paper=args.paper, max_iter=args.max_iter, backend=args.backend,
-                                   device=args.device, overlay=args.overlay)
+                                   device=args.device, overlay=args.overlay, variant=args.kernel_variant,
+                                   autotune=False if args.no_autotune else None)
     if not args.verbose:  # Dask's own INFO lines (workers starting, comms) are not for the user
         import distributed  # its import sets its loggers' levels: set ours after it
 
@@ -529,15 +535,16 @@ def cmd_fit(args) -> int:
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
-    run_demo(args.out, quick=args.quick, seed=args.seed, backend=args.backend, device=args.device,
-             quiet=args.quiet, show_progress=_show_progress(args))
+    run_demo(args.out, quick=args.quick, seed=args.seed, backend=_backend(args), quiet=args.quiet,
+             show_progress=_show_progress(args))
     return 0
 
 
 def cmd_devices(args) -> int:
     import os
 
-    from .backends.opencl import RUNS_VECTOR, choose_device, choose_variant, list_devices
+    from .backends.opencl import RUNS_VECTOR, applicable_variants, choose_device, choose_variant, list_devices
+    from .backends.tuning import autotune_default, cache_path, cached_for
     from .errors import BackendUnavailable
 
     try:
@@ -561,6 +568,15 @@ def cmd_devices(args) -> int:
                   f"vectors, {loads}): {v.reason}")
         else:
             print(f"        kernel: aam_score_group, variant {v.name}: {v.reason}")
+        tuned = cached_for(d)
+        if tuned:
+            for size, entry in sorted(tuned.items()):
+                times = ", ".join(f"{k} {t:.2f} ms" for k, t in sorted(entry.get("times_ms", {}).items(), key=lambda kv: kv[1]))
+                print(f"        measured at {size} ({entry.get('when', '?')}): {entry.get('variant')} is used ({times})")
+        elif len(applicable_variants(d)) > 1:
+            print("        not measured yet: the first score on it times each variant and keeps the fastest "
+                  f"({'on' if autotune_default() else 'off: $AAMTRACK_AUTOTUNE'})")
+    print(f"variant choices cached in {cache_path()}; --kernel-variant NAME overrides them, --no-autotune keeps the rule above")
     why = ("--device " + args.device) if args.device else ("PYOPENCL_CTX=" + os.environ["PYOPENCL_CTX"]) if os.environ.get("PYOPENCL_CTX") else "the first device found"
     print(f"* would be used ({why}).")
     print("choose another with --device P:D or PYOPENCL_CTX=P:D (platform:device as listed), e.g. --device 0:0")

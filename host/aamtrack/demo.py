@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from . import render, synthetic
-from .backends import get_backend
+from .backends import Backend, get_backend
 from .evaluation import score_track
 from .landmarks import read_pts
 from .modelfile import load_model, save_model
@@ -53,7 +53,8 @@ QUICK_PARTICLES = {"aam-pf": 300, "ac-aam": 200, "ac": 200}
 
 def run_demo(out="aamtrack-demo", quick: bool = False, seed: int = 0, backend: str = "auto", device=None,
              quiet: bool = False, show_progress=None, trackers=DEMO_TRACKERS) -> dict:
-    """Run the demo into folder ``out``; returns the per-tracker summaries."""
+    """Run the demo into folder ``out``; returns the per-tracker summaries. ``backend``: a
+    :class:`~aamtrack.backends.Backend`, or its name (with ``device``) for ``get_backend``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     seq = synthetic.make_sequence(seed=seed)
@@ -64,7 +65,7 @@ def run_demo(out="aamtrack-demo", quick: bool = False, seed: int = 0, backend: s
     save_model(model, out / "model.npz")
     model = load_model(out / "model.npz")
     init = read_pts(files["init"])
-    be = get_backend(backend, device=device)
+    be = backend if isinstance(backend, Backend) else get_backend(backend, device=device)
     results, shapes_by, occ_by, errors_by, contours_by = {}, {}, {}, {}, {}
     paths = {"model": str(out / "model.npz"), "sequence": files["video"]}
     for name in trackers:

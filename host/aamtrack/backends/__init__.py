@@ -14,10 +14,11 @@ BACKENDS = ("auto", "opencl", "numpy")
 
 
 def get_backend(name: str = "opencl", device: str | None = None, profile: bool = False,
-                variant: str | None = None) -> Backend:
+                variant: str | None = None, autotune: bool | None = None) -> Backend:
     """Make a backend by name: ``"numpy"``, ``"opencl"`` (``device`` in ``PYOPENCL_CTX`` syntax,
-    ``variant`` as :func:`aamtrack.backends.opencl.choose_variant`) or ``"auto"`` (OpenCL where
-    a device is found, else NumPy with a warning)."""
+    ``variant`` as :func:`aamtrack.backends.opencl.choose_variant`, ``autotune`` as
+    :mod:`aamtrack.backends.tuning`) or ``"auto"`` (OpenCL where a device is found, else NumPy
+    with a warning)."""
     from ..errors import InputError
 
     if name == "numpy":
@@ -30,14 +31,14 @@ def get_backend(name: str = "opencl", device: str | None = None, profile: bool =
         try:
             from .opencl import OpenCLBackend
 
-            return OpenCLBackend(device=device, profile=profile, variant=variant)
+            return OpenCLBackend(device=device, profile=profile, variant=variant, autotune=autotune)
         except BackendUnavailable as e:  # no OpenCL platform or device: the reference runs instead
             logging.getLogger(__name__).warning("OpenCL unavailable (%s); using the NumPy backend", e)
             return NumpyBackend()
     if name == "opencl":
         from .opencl import OpenCLBackend
 
-        return OpenCLBackend(device=device, profile=profile, variant=variant)
+        return OpenCLBackend(device=device, profile=profile, variant=variant, autotune=autotune)
     raise InputError(f"unknown backend {name!r}; choose one of {', '.join(BACKENDS)}")
 
 

@@ -16,6 +16,7 @@ import hashlib
 import logging
 import os
 import re
+import time
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -24,6 +25,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from ..errors import BackendUnavailable
+from . import tuning
 from .base import (Backend, EdgeResult, ModelTables, PreparedModel, PreparedWarp, SampleResult, ScoreResult,
                    UploadedImage, WarpTables)
 
@@ -55,6 +57,16 @@ def kernel_dir() -> Path:
         if (cand / "aam_common.h").is_file():
             return cand
     raise BackendUnavailable(f"the OpenCL kernel sources are missing (looked in {here / 'kernels'} and {here.parent.parent / 'kernels'})")
+
+
+@lru_cache(maxsize=1)
+def kernel_sources_hash() -> str:
+    """SHA-256 of every kernel source and header (the variant tuning's cache key)."""
+    h = hashlib.sha256()
+    for f in sorted(kernel_dir().iterdir()):
+        if f.suffix in (".cl", ".h"):
+            h.update(f.name.encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()
 
 
 def _cl():
@@ -135,6 +147,14 @@ class KernelVariant:
 
 
 VARIANTS = ("runs", "runs-pairs", "runs-4byte", "group")
+
+
+def applicable_variants(device) -> list[str]:
+    """The variants ``device`` can run (the runs kernel needs a CPU device with 32-byte aligned buffers)."""
+    cl = _cl()
+    if bool(device.type & cl.device_type.CPU) and device.mem_base_addr_align >= 256:
+        return ["runs-pairs", "runs-4byte", "group"]
+    return ["group"]
 
 
 def choose_variant(device, variant: str | None = None) -> KernelVariant:
@@ -264,7 +284,7 @@ class OpenCLBackend(Backend):
     result_dtype = np.float32
 
     def __init__(self, device: str | None = None, profile: bool = False, local_size: int = 64,
-                 variant: str | None = None):
+                 variant: str | None = None, autotune: bool | None = None):
         cl = _cl()
         self.cl = cl
         self.device = choose_device(device)
@@ -280,6 +300,12 @@ class OpenCLBackend(Backend):
             raise ValueError(f"local_size must be a power of two, got {local_size}")
         self.local_size = min(local_size, self.device.max_work_group_size)
         self.variant = choose_variant(self.device, variant)
+        #: time the variants at the first ``score`` and keep the fastest (:mod:`.tuning`); only
+        #: where no variant was asked for and the device runs more than one
+        self.autotune = ((tuning.autotune_default() if autotune is None else bool(autotune)) and variant is None
+                         and len(applicable_variants(self.device)) > 1)
+        #: once decided: ``{"variant", "times_ms", "source": "measured" | "cache", "key"}``
+        self.tuning: dict | None = None
         self._programs: dict = {}  # (source hash, options) -> Program, for this backend's context only
         self._kernels: dict = {}  # (file, options, name) -> Kernel
         self._bufs: dict = {}
@@ -326,15 +352,34 @@ class OpenCLBackend(Backend):
                                pix_w=self._const(warp.pixel_weights.T, np.float32))  # [3][m]
 
     def _prepare_model(self, tables: ModelTables, warp: PreparedWarp):
-        runs = triangle_runs(tables) if self.variant.kernel == "runs" else None
-        opts = build_options(tables, self.variant, runs, self.local_size)
+        # the tables of each variant are made when it is first run; the variant is the
+        # backend's, decided at the first score where it is to be tuned
+        handle = SimpleNamespace(tables=tables, warp=warp, by_variant={}, variant=None)
+        if not (self.autotune and self.tuning is None):
+            handle.variant = self.variant
+            self._variant_data(handle, self.variant)
+        return handle
+
+    def _variant_data(self, handle, variant: KernelVariant):
+        """The score kernel and tables of one variant for a prepared model (made once)."""
+        key = (variant.kernel, variant.pair_loads)
+        data = handle.by_variant.get(key)
+        if data is not None:
+            return data
+        tables = handle.tables
+        runs = triangle_runs(tables) if variant.kernel == "runs" else None
+        opts = build_options(tables, variant, runs, self.local_size)
         if runs is not None:
-            return SimpleNamespace(options=opts, kernel=self.kernel("aam_score.cl", opts, "aam_score_runs"), tri_vert=self._const(runs.tri_vert, np.int32),
-                                   tri_run=self._const(runs.tri_run, np.int32), run_ab=self._const(runs.run_ab, np.float32),
-                                   run_mean=self._const(runs.run_mean, np.float32),
+            data = SimpleNamespace(options=opts, kernel=self.kernel("aam_score.cl", opts, "aam_score_runs"),
+                                   tri_vert=self._const(runs.tri_vert, np.int32), tri_run=self._const(runs.tri_run, np.int32),
+                                   run_ab=self._const(runs.run_ab, np.float32), run_mean=self._const(runs.run_mean, np.float32),
                                    run_basis=self._const(runs.run_basis, np.float32))
-        return SimpleNamespace(options=opts, kernel=self.kernel("aam_score.cl", opts, "aam_score_group"), mean_tex=self._const(tables.mean_texture, np.float32),
-                               basis=self._const(tables.texture_basis.T, np.float32))  # [k][m]
+        else:
+            data = SimpleNamespace(options=opts, kernel=self.kernel("aam_score.cl", opts, "aam_score_group"),
+                                   mean_tex=self._const(tables.mean_texture, np.float32),
+                                   basis=self._const(tables.texture_basis.T, np.float32))  # [k][m]
+        handle.by_variant[key] = data
+        return data
 
     def _upload(self, frame):
         return self._const(frame, np.float32)
@@ -397,6 +442,15 @@ class OpenCLBackend(Backend):
         return SampleResult(*self._finish("sample", ev, outs))
 
     def _score(self, model: PreparedModel, frame: UploadedImage, shapes, c, sigma_s, robust_scale=None) -> ScoreResult:
+        handle = model.data
+        if handle.variant is None:
+            if self.tuning is None:
+                self._tune(handle, frame, shapes, c, sigma_s)
+            handle.variant = self.variant
+        return self._run_score(handle, handle.variant, frame, shapes, c, sigma_s, robust_scale)
+
+    def _run_score(self, handle, variant: KernelVariant, frame: UploadedImage, shapes, c, sigma_s, robust_scale,
+                   record: bool = True) -> ScoreResult:
         n = len(shapes)
         sbuf = self._to_device("shapes", shapes, np.float32)
         cbuf = self._to_device("c", c, np.float32)
@@ -405,8 +459,8 @@ class OpenCLBackend(Backend):
         inv_sp2 = np.float32(0.0 if robust_scale is None else 1.0 / robust_scale**2)
         head = (frame.data, np.int32(frame.width), np.int32(frame.height), sbuf, cbuf, np.int32(n))
         tail = (inv, inv_sp2, *(buf for _, buf in outs))
-        d = model.data
-        runs = self.variant.kernel == "runs"
+        d = self._variant_data(handle, variant)
+        runs = variant.kernel == "runs"
         knl = d.kernel
         if robust_scale is not None:  # the robust build of the same kernel
             knl = self.kernel("aam_score.cl", d.options + ["-DAAM_ROBUST=1"], "aam_score_runs" if runs else "aam_score_group")
@@ -415,10 +469,40 @@ class OpenCLBackend(Backend):
             ev = knl(self.queue, (gs,), (RUNS_LOCAL_SIZE,), *head, d.tri_vert, d.tri_run, d.run_ab, d.run_mean,
                      d.run_basis, *tail)
         else:
-            w = model.warp.data
+            w = handle.warp.data
             ev = knl(self.queue, (self.local_size, n), (self.local_size, 1), *head, w.pix_vert, w.pix_w, d.mean_tex,
                      d.basis, *tail)
+        if not record:
+            for host, buf in outs:
+                self.cl.enqueue_copy(self.queue, host, buf)
+            return ScoreResult(*(host for host, _ in outs))
         return ScoreResult(*self._finish("score", ev, outs))
+
+    def _tune(self, handle, frame: UploadedImage, shapes, c, sigma_s) -> None:
+        """Decide the backend's variant: the cached choice for this device, driver, source and
+        size, else the fastest of the variants timed on this call's frame and particles."""
+        tables = handle.tables
+        n = min(len(shapes), tuning.TUNE_PARTICLES)
+        key = tuning.tuning_key(self.device, kernel_sources_hash(), tables.n_pixels, tables.n_modes, n)
+        names = applicable_variants(self.device)
+        entry = tuning.read_cache().get(key)
+        if isinstance(entry, dict) and entry.get("variant") in names:
+            source = "cache"
+        else:
+            times = {}
+            for name in names:
+                v = choose_variant(self.device, name)
+                times[name] = 1e3 * tuning.time_call(
+                    lambda v=v: self._run_score(handle, v, frame, shapes[:n], c[:n], sigma_s, None, record=False))
+            entry = {"variant": min(times, key=times.get), "times_ms": {k: round(t, 4) for k, t in times.items()},
+                     "particles": int(n), "when": time.strftime("%Y-%m-%d %H:%M:%S")}
+            tuning.write_cache(key, entry)
+            source = "measured"
+        best = choose_variant(self.device, entry["variant"])
+        times = ", ".join(f"{k} {t:.2f} ms" for k, t in entry.get("times_ms", {}).items())
+        self.variant = KernelVariant(best.kernel, best.pair_loads,
+                                     f"the fastest measured here ({times}; {source})")
+        self.tuning = {**entry, "source": source, "key": key}
 
     def _edge_search(self, edges: UploadedImage, points, normals, length, accept=None) -> EdgeResult:
         knl = self.kernel("aam_edges.cl", build_options(None, None, local_size=EDGE_LOCAL_SIZE), "aam_edge_search")

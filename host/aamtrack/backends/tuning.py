@@ -1,0 +1,105 @@
+"""The score kernel's variant chosen by measurement, once per device, driver and kernel source.
+
+The rule of :func:`aamtrack.backends.opencl.choose_variant` picks a variant from what the device
+is; it was right on PyPI's PoCL 3.0 and wrong by 2.2x on Debian's PoCL 3.1 on the same CPU. So
+at the first ``score`` of a backend whose variant was not asked for, every variant the device
+can run is timed on that call's own frame and particles (at most :data:`TUNE_PARTICLES` of
+them, for about :data:`TUNE_SECONDS` each after a warm-up call that builds its program), the
+fastest is kept for the backend, and the choice and its times are cached on disk
+(:func:`cache_path`), keyed by the platform, device, driver version, the kernel sources' hash
+and the size (texture pixels to the nearest power of two, modes, particles to the nearest
+power of ten). Later processes read the choice and build one program only.
+
+``AAMTRACK_AUTOTUNE=0`` (or ``OpenCLBackend(autotune=False)``, the command line's
+``--no-autotune``) turns it off for reproducible runs: the rule decides, as it did before.
+The variants compute the same function to float32 rounding, so only the last bits of a
+track depend on the choice.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+#: The particles of a timing call (the first call's, up to this many).
+TUNE_PARTICLES = 1000
+#: Seconds each variant is timed for, after its warm-up call.
+TUNE_SECONDS = 0.12
+#: The environment variable that turns the tuning off (``0``, ``off``, ``false``, ``no``).
+AUTOTUNE_ENV = "AAMTRACK_AUTOTUNE"
+CACHE_FILE = "kernel-variants.json"
+
+
+def autotune_default() -> bool:
+    """Whether tuning is on unless a backend says otherwise (``$AAMTRACK_AUTOTUNE``)."""
+    return os.environ.get(AUTOTUNE_ENV, "1").strip().lower() not in ("0", "off", "false", "no")
+
+
+def cache_path() -> Path:
+    """``$AAMTRACK_CACHE/kernel-variants.json``, else under ``$XDG_CACHE_HOME/aamtrack`` or
+    ``~/.cache/aamtrack``."""
+    root = os.environ.get("AAMTRACK_CACHE") or os.path.join(os.environ.get("XDG_CACHE_HOME") or
+                                                            os.path.join(os.path.expanduser("~"), ".cache"), "aamtrack")
+    return Path(root) / CACHE_FILE
+
+
+def size_class(n_pixels: int, n_modes: int, n_particles: int) -> str:
+    m = 2 ** round(math.log2(max(n_pixels, 1)))
+    n = 10 ** round(math.log10(max(n_particles, 1)))
+    return f"m{m}-k{n_modes}-n{n}"
+
+
+def tuning_key(device, source_hash: str, n_pixels: int, n_modes: int, n_particles: int) -> str:
+    p = device.platform
+    return " | ".join((p.name.strip(), p.version.strip(), device.name.strip(), device.driver_version.strip(),
+                       source_hash[:16], size_class(n_pixels, n_modes, n_particles)))
+
+
+def read_cache() -> dict:
+    """The cached choices (``{}`` where the file is missing or unreadable: it is only a cache)."""
+    try:
+        data = json.loads(cache_path().read_text())
+        return data if isinstance(data, dict) else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def write_cache(key: str, entry: dict) -> None:
+    """Add one choice to the cache file (atomically; a cache that cannot be written is skipped)."""
+    path = cache_path()
+    data = read_cache()
+    data[key] = entry
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.part")
+        tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
+        os.replace(tmp, path)
+    except OSError:
+        pass
+
+
+def cached_for(device) -> dict:
+    """The cached choices of one device (for ``aamtrack devices``), ``{size class: entry}``."""
+    head = " | ".join((device.platform.name.strip(), device.platform.version.strip(), device.name.strip(),
+                       device.driver_version.strip()))
+    out = {}
+    for key, entry in read_cache().items():
+        if key.startswith(head + " | "):
+            out[key.rsplit(" | ", 1)[-1]] = entry
+    return out
+
+
+def time_call(call, seconds: float = TUNE_SECONDS, max_repeats: int = 50) -> float:
+    """Median seconds of ``call()`` after one warm-up call, repeated for about ``seconds``."""
+    call()
+    times = []
+    t_end = time.perf_counter() + seconds
+    while len(times) < 3 or (time.perf_counter() < t_end and len(times) < max_repeats):
+        t0 = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - t0)
+    times.sort()
+    return times[len(times) // 2]
