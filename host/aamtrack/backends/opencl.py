@@ -489,11 +489,10 @@ class OpenCLBackend(Backend):
         if isinstance(entry, dict) and entry.get("variant") in names:
             source = "cache"
         else:
-            times = {}
-            for name in names:
-                v = choose_variant(self.device, name)
-                times[name] = 1e3 * tuning.time_call(
-                    lambda v=v: self._run_score(handle, v, frame, shapes[:n], c[:n], sigma_s, None, record=False))
+            calls = {name: (lambda v=choose_variant(self.device, name):
+                            self._run_score(handle, v, frame, shapes[:n], c[:n], sigma_s, None, record=False))
+                     for name in names}
+            times = {name: 1e3 * t for name, t in tuning.time_interleaved(calls).items()}
             entry = {"variant": min(times, key=times.get), "times_ms": {k: round(t, 4) for k, t in times.items()},
                      "particles": int(n), "when": time.strftime("%Y-%m-%d %H:%M:%S")}
             tuning.write_cache(key, entry)

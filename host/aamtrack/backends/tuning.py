@@ -26,8 +26,8 @@ from pathlib import Path
 
 #: The particles of a timing call (the first call's, up to this many).
 TUNE_PARTICLES = 1000
-#: Seconds each variant is timed for, after its warm-up call.
-TUNE_SECONDS = 0.12
+#: Seconds each variant is timed for, after its warm-up call (in turns with the others).
+TUNE_SECONDS = 0.15
 #: The environment variable that turns the tuning off (``0``, ``off``, ``false``, ``no``).
 AUTOTUNE_ENV = "AAMTRACK_AUTOTUNE"
 CACHE_FILE = "kernel-variants.json"
@@ -92,14 +92,19 @@ def cached_for(device) -> dict:
     return out
 
 
-def time_call(call, seconds: float = TUNE_SECONDS, max_repeats: int = 50) -> float:
-    """Median seconds of ``call()`` after one warm-up call, repeated for about ``seconds``."""
-    call()
-    times = []
-    t_end = time.perf_counter() + seconds
-    while len(times) < 3 or (time.perf_counter() < t_end and len(times) < max_repeats):
-        t0 = time.perf_counter()
+def time_interleaved(calls: dict, seconds: float = TUNE_SECONDS, max_rounds: int = 50) -> dict:
+    """Median seconds of each of ``calls`` (``{name: call}``): one warm-up call each (it builds
+    the program), then rounds that call each once in turn, for about ``seconds`` per call in
+    all (at least 3 rounds): taking turns, a shared machine's slow moments fall on all of them."""
+    for call in calls.values():
         call()
-        times.append(time.perf_counter() - t0)
-    times.sort()
-    return times[len(times) // 2]
+    times: dict = {name: [] for name in calls}
+    t_end = time.perf_counter() + seconds * len(calls)
+    rounds = 0
+    while rounds < 3 or (time.perf_counter() < t_end and rounds < max_rounds):
+        for name, call in calls.items():
+            t0 = time.perf_counter()
+            call()
+            times[name].append(time.perf_counter() - t0)
+        rounds += 1
+    return {name: sorted(ts)[len(ts) // 2] for name, ts in times.items()}
