@@ -485,18 +485,19 @@ class OpenCLBackend(Backend):
         n = min(len(shapes), tuning.TUNE_PARTICLES)
         key = tuning.tuning_key(self.device, kernel_sources_hash(), tables.n_pixels, tables.n_modes, n)
         names = applicable_variants(self.device)
-        entry = tuning.read_cache().get(key)
-        if isinstance(entry, dict) and entry.get("variant") in names:
-            source = "cache"
-        else:
-            calls = {name: (lambda v=choose_variant(self.device, name):
-                            self._run_score(handle, v, frame, shapes[:n], c[:n], sigma_s, None, record=False))
-                     for name in names}
-            times = {name: 1e3 * t for name, t in tuning.time_interleaved(calls).items()}
-            entry = {"variant": min(times, key=times.get), "times_ms": {k: round(t, 4) for k, t in times.items()},
-                     "particles": int(n), "when": time.strftime("%Y-%m-%d %H:%M:%S")}
-            tuning.write_cache(key, entry)
-            source = "measured"
+        with tuning.locked():  # another process measuring the same key: wait for its choice
+            entry = tuning.read_cache().get(key)
+            if isinstance(entry, dict) and entry.get("variant") in names:
+                source = "cache"
+            else:
+                calls = {name: (lambda v=choose_variant(self.device, name):
+                                self._run_score(handle, v, frame, shapes[:n], c[:n], sigma_s, None, record=False))
+                         for name in names}
+                times = {name: 1e3 * t for name, t in tuning.time_interleaved(calls).items()}
+                entry = {"variant": min(times, key=times.get), "times_ms": {k: round(t, 4) for k, t in times.items()},
+                         "particles": int(n), "when": time.strftime("%Y-%m-%d %H:%M:%S")}
+                tuning.write_cache(key, entry)
+                source = "measured"
         best = choose_variant(self.device, entry["variant"])
         times = ", ".join(f"{k} {t:.2f} ms" for k, t in entry.get("times_ms", {}).items())
         self.variant = KernelVariant(best.kernel, best.pair_loads,

@@ -6,7 +6,7 @@ at the first ``score`` of a backend whose variant was not asked for, every varia
 can run is timed on that call's own frame and particles (at most :data:`TUNE_PARTICLES` of
 them, for about :data:`TUNE_SECONDS` each after a warm-up call that builds its program), the
 fastest is kept for the backend, and the choice and its times are cached on disk
-(:func:`cache_path`), keyed by the platform, device, driver version, the kernel sources' hash
+(:func:`cache_path`; one process measures at a time, :func:`locked`), keyed by the platform, device, driver version, the kernel sources' hash
 and the size (texture pixels to the nearest power of two, modes, particles to the nearest
 power of ten). Later processes read the choice and build one program only.
 
@@ -22,6 +22,7 @@ import json
 import math
 import os
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 #: The particles of a timing call (the first call's, up to this many).
@@ -56,6 +57,27 @@ def tuning_key(device, source_hash: str, n_pixels: int, n_modes: int, n_particle
     p = device.platform
     return " | ".join((p.name.strip(), p.version.strip(), device.name.strip(), device.driver_version.strip(),
                        source_hash[:16], size_class(n_pixels, n_modes, n_particles)))
+
+
+@contextmanager
+def locked():
+    """Hold the cache's lock file: one process on a machine measures at a time, and the others
+    then read its choice, so that processes sharing the cache run the same variant (their
+    results then agree to the bit). Where locking is not available it only yields."""
+    path = cache_path()
+    try:
+        import fcntl
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fh = open(path.with_name(path.name + ".lock"), "a")
+    except (ImportError, OSError):
+        yield
+        return
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        yield
+    finally:
+        fh.close()  # releases the lock
 
 
 def read_cache() -> dict:
