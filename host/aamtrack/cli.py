@@ -440,6 +440,18 @@ def cmd_track(args) -> int:
     return 0
 
 
+def _output_folder(path, what: str) -> Path:
+    """``-o DIR``: made where missing; a file there, or a folder that cannot be made, is bad input."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: not a folder (-o names the {what} folder)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"{out}: cannot make the {what} folder ({e.strerror})") from None
+    return out
+
+
 def cmd_batch(args) -> int:
     import importlib.util
 
@@ -463,13 +475,7 @@ def cmd_batch(args) -> int:
         if args.init_dir is not None:
             log.warning("--init-dir: used with -m MODEL only; the manifest names each video's init")
         jobs = batch.read_manifest(args.inputs[0], args.tracker)
-    out = Path(args.output)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: not a folder (-o names the output folder)")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(f"{out}: cannot make the output folder ({e.strerror})") from None
+    out = _output_folder(args.output, "output")
     settings = batch.BatchSettings(options={t: _given_options(args, cls) for t, cls in TRACKER_OPTIONS.items()},
                                    paper=args.paper, max_iter=args.max_iter, backend=args.backend,
                                    device=args.device, overlay=args.overlay, variant=args.kernel_variant,
@@ -486,13 +492,7 @@ def cmd_batch(args) -> int:
 def cmd_annotate(args) -> int:
     from .annotate import Annotation, serve
 
-    out = Path(args.output)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: not a folder (-o names the annotation folder)")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(f"{out}: cannot make the annotation folder ({e.strerror})") from None
+    out = _output_folder(args.output, "annotation")
     ann = Annotation.create(out, args.video, args.frames, n_points=args.points, contour=args.contour, like=args.like,
                             template=args.template)
     say = (lambda text: None) if args.quiet else (lambda text: print(text, file=sys.stderr, flush=True))
