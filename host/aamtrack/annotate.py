@@ -191,8 +191,7 @@ class Annotation:
         spec = ContourSpec.parse(contour, int(n_points))
         folder.mkdir(parents=True, exist_ok=True)
         ann = cls(folder, video, int(n_points), spec, tmpl)
-        for i in pick_frames(video, n_frames):
-            ann._extract(i)
+        ann._extract(pick_frames(video, n_frames))  # one pass over the video for all of them
         ann.save_state()
         return ann
 
@@ -213,15 +212,19 @@ class Annotation:
             raise InputError(f"{folder / STATE_FILE}: not an annotation state this version reads ({e})") from None
         return ann
 
-    def _extract(self, index: int) -> str:
+    def _extract(self, indices) -> list[str]:
+        """Write frames ``indices`` of the video as ``frame_NNNNNN.png`` (read in one pass) and
+        add them, empty; returns their names."""
         from .render import write_image
 
-        frame = read_frames(self.video, [index])[index]
-        name = frame_name(index)
-        write_image(self.dir / f"{name}.png", np.clip(frame, 0, 255).astype(np.uint8))
-        self.frames[name] = {"index": int(index), "size": (int(frame.shape[1]), int(frame.shape[0])),
-                             "points": [None] * self.n_points}
-        return name
+        names = []
+        for index, frame in sorted(read_frames(self.video, indices).items()):
+            name = frame_name(index)
+            write_image(self.dir / f"{name}.png", np.clip(frame, 0, 255).astype(np.uint8))
+            self.frames[name] = {"index": int(index), "size": (int(frame.shape[1]), int(frame.shape[0])),
+                                 "points": [None] * self.n_points}
+            names.append(name)
+        return names
 
     def save_state(self) -> None:
         with self.lock:
@@ -316,7 +319,7 @@ class Annotation:
                 raise InputError(f"frame index {index!r} must be a whole number >= 0")
             name = frame_name(index)
             if name not in self.frames:
-                self._extract(index)
+                self._extract([index])
                 self.save_state()
             return self.frame(name)
 

@@ -416,7 +416,9 @@ class OpenCLBackend(Backend):
         return out
 
     def _finish(self, label, event, outputs):
-        if self.profile:
+        """Copy the outputs back; the kernel's event is recorded under ``label`` when profiling
+        (``label=None``: not recorded, as for the variant timings)."""
+        if self.profile and label is not None:
             self.events.append((label, event))
         for host, buf in outputs:
             self.cl.enqueue_copy(self.queue, host, buf)
@@ -472,11 +474,7 @@ class OpenCLBackend(Backend):
             w = handle.warp.data
             ev = knl(self.queue, (self.local_size, n), (self.local_size, 1), *head, w.pix_vert, w.pix_w, d.mean_tex,
                      d.basis, *tail)
-        if not record:
-            for host, buf in outs:
-                self.cl.enqueue_copy(self.queue, host, buf)
-            return ScoreResult(*(host for host, _ in outs))
-        return ScoreResult(*self._finish("score", ev, outs))
+        return ScoreResult(*self._finish("score" if record else None, ev, outs))
 
     def _tune(self, handle, frame: UploadedImage, shapes, c, sigma_s) -> None:
         """Decide the backend's variant: the cached choice for this device, driver, source and
