@@ -1,5 +1,9 @@
 /*
  * aam_sample.cl: textures of many shapes (training, fitting, the update step).
+ *
+ * Two kernels sample the same function: aam_sample (one work-group per shape, pixels in
+ * texture order: GPUs) and aam_sample_runs (built where AAM_RUNS is 1: one work-item per
+ * shape, pixels in triangle runs, as aam_score_runs: CPU devices).
  */
 #include "aam_common.h"
 
@@ -44,3 +48,49 @@ void aam_sample(__global const float *frame, const int w, const int h,
     if (lid == 0 && sid < n_shapes)
         n_outside[sid] = counts[0];
 }
+
+#if AAM_RUNS
+#include "aam_runs.h"
+
+/*
+ * \brief Sample the texture of every shape in triangle runs (CPU devices).
+ *
+ * Work-item i samples shape i. Global size: n_shapes rounded up to a multiple of any local
+ * size; work-items past it return at once. (Splitting a shape's triangles over several
+ * work-items, so that one shape fills every core, was measured slower on PoCL: waking its
+ * threads costs more than the 0.07 ms one shape of 5000 pixels takes.)
+ *
+ * :param frame:     [h][w] float, row-major, grey levels (global).
+ * :param shapes:    [n_shapes][N_POINTS][2] float, (x, y) image pixels (global).
+ * :param tri_vert:  [N_TRIS][3] int, the vertices of each run's triangle (global).
+ * :param tri_run:   [N_TRIS][2] int, (first pixel, pixel count) of each run (global).
+ * :param run_ab:    [2][N_RUN_PIXELS] float, barycentric coordinates 1 and 2 (global, 32-byte rows).
+ * :param textures:  [n_shapes][N_RUN_PIXELS] float, out: raw grey levels in run order, 0 in
+ *                   the padding (global, 32-byte rows).
+ * :param n_outside: [n_shapes] int, out: samples whose position was off the image (global).
+ */
+__kernel void aam_sample_runs(__global const float *frame, const int w, const int h,
+                              __global const float *shapes, const int n_shapes,
+                              __global const int *tri_vert, __global const int *tri_run,
+                              __global const float *run_ab, __global float *textures, __global int *n_outside)
+{
+    const int sid = get_global_id(0);
+    if (sid >= n_shapes)
+        return;
+    __global const float *shape = shapes + (size_t)sid * 2 * N_POINTS;
+    __global aam_floatv *out = (__global aam_floatv *)(textures + (size_t)sid * N_RUN_PIXELS);
+    __global const aam_floatv *ra = (__global const aam_floatv *)run_ab;
+    __global const aam_floatv *rb = ra + AAM_RUN_VECTORS;
+    const float wm = (float)(w - 1), hm = (float)(h - 1);
+    float ox, oy, ux, uy, vx, vy;
+    aam_intv minus_outside = 0;
+    for (int t = 0; t < N_TRIS; ++t) {
+        const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, &ox, &oy, &ux, &uy, &vx, &vy);
+        const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
+        for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC)
+            out[jv] = aam_run_samples(frame, w, h, ra, rb, jv, ox, oy, ux, uy, vx, vy, 0.0f, interior, true, left,
+                                      &minus_outside);
+    }
+    n_outside[sid] = -aam_hsumi(minus_outside);
+}
+#endif /* AAM_RUNS */

@@ -190,16 +190,19 @@ def test_score_on_good_fits_and_flat_textures(device, seed):
             check_close(f"robust E ({variant})", got.E, exp.E, ROBUST_E_RTOL)
 
 
+@pytest.mark.parametrize("variant", ["runs-pairs", "runs-4byte", "group"])
 @pytest.mark.parametrize("sliver", [False, True])
 @pytest.mark.parametrize("n_shapes", [1, 19, 65])
-def test_sample_matches_reference(device, n_shapes, sliver):
+def test_sample_matches_reference(device, n_shapes, sliver, variant):
+    """Both sample kernels (aam_sample_runs, with either load style, and aam_sample) against
+    the reference, shapes partly off the image, outputs NaN-prefilled."""
     rng = np.random.default_rng(n_shapes + 10 * sliver)
     ref_pts, tables = random_tables(rng, target_pixels=1237, sliver=sliver)
     w, h = 131, 77
     frame = frame_of(rng, w, h)
     shapes = random_shapes(rng, ref_pts, n_shapes, w, h, off_fraction=0.4).astype(np.float32)
-    be = OpenCLBackend(device=device)
-    be.prefill_outputs = True
+    be = backend_or_skip(device, variant)
+    assert be.sample_variant.name == variant
     ref = NumpyBackend()
     got = be.sample(be.prepare_warp(tables.warp), be.upload(frame), shapes)  # a warp handle is all sample needs
     exp = ref.sample(ref.prepare(tables), frame, shapes.astype(np.float64))  # a model handle serves too
@@ -224,6 +227,11 @@ def test_wholly_off_and_nan_shapes_stay_finite(device):
     assert np.all(np.isfinite(got.E)) and np.all(np.isfinite(got.rho))
     np.testing.assert_array_equal(got.n_outside[:3], tables.n_pixels)
     check_close("E", got.E, exp.E, E_RTOL)
+    got_s = be.sample(h, frame, shapes)
+    exp_s = ref.sample(rh, frame, shapes.astype(np.float64))
+    assert np.all(np.isfinite(got_s.textures))
+    np.testing.assert_array_equal(got_s.n_outside[:3], tables.n_pixels)
+    assert np.max(np.abs(got_s.textures - exp_s.textures)) < SAMPLE_ATOL
 
 
 def test_collection_without_an_opencl_platform_skips(tmp_path):
@@ -394,6 +402,11 @@ def test_triangle_runs_layout(seed):
     np.testing.assert_allclose(runs.run_mean[dest], tables.mean_texture[runs.order], rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(runs.run_basis[:, dest].T, tables.texture_basis[runs.order], rtol=1e-6, atol=1e-6)
     assert not np.any(runs.run_ab[:, pad]) and not np.any(runs.run_mean[pad]) and not np.any(runs.run_basis[:, pad])
+    np.testing.assert_array_equal(runs.run_pos[runs.order], dest)  # the sample kernel's way back to texture order
+    warp_runs = triangle_runs(tables.warp, 8)  # a warp alone: the same layout, no model texture
+    assert warp_runs.run_mean is None and warp_runs.run_basis is None
+    np.testing.assert_array_equal(warp_runs.run_ab, runs.run_ab)
+    np.testing.assert_array_equal(warp_runs.run_pos, runs.run_pos)
 
 
 @pytest.mark.parametrize("target_pixels", [61, 400, 1203])
@@ -417,6 +430,11 @@ def test_score_with_many_small_triangles(device, target_pixels, loads):
     check_close("E", got.E, exp.E, E_RTOL)
     check_close("rho", got.rho, exp.rho, RHO_RTOL)
     assert np.max(np.abs(got.n_outside - exp.n_outside)) <= OUTSIDE_ATOL
+    got_s = be.sample(h, frame, shapes)  # aam_sample_runs: the same short and padded runs
+    exp_s = ref.sample(rh, frame, shapes.astype(np.float64))
+    assert np.all(np.isfinite(got_s.textures))
+    assert np.max(np.abs(got_s.textures - exp_s.textures)) < SAMPLE_ATOL
+    assert np.max(np.abs(got_s.n_outside - exp_s.n_outside)) <= OUTSIDE_ATOL
 
 
 def test_triangle_runs_rejects_weights_that_do_not_sum_to_one():

@@ -8,14 +8,14 @@ from pathlib import Path
 
 import pytest
 
-from aamtrack.backends.opencl import KERNEL_FILES, kernel_dir
+from aamtrack.backends.opencl import KERNEL_FILES, KERNEL_HEADERS, kernel_dir
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_kernels_found_from_the_source_tree():
     d = kernel_dir()
-    for f in (*KERNEL_FILES, "aam_common.h"):
+    for f in (*KERNEL_FILES, *KERNEL_HEADERS):
         assert (d / f).is_file()
 
 
@@ -27,7 +27,7 @@ def test_wheel_ships_the_kernels_and_runs_them(tmp_path):
     assert p.returncode == 0, p.stderr
     wheel = next(out.glob("aamtrack-*.whl"))
     names = zipfile.ZipFile(wheel).namelist()
-    for f in (*KERNEL_FILES, "aam_common.h"):
+    for f in (*KERNEL_FILES, *KERNEL_HEADERS):
         assert f"aamtrack/kernels/{f}" in names
     site = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(site)

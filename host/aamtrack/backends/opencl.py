@@ -36,6 +36,7 @@ NO_PLATFORM_HELP = ('install an OpenCL platform: pip install "pyopencl[pocl]" gi
                     "or use the NumPy reference backend")
 
 KERNEL_FILES = ("aam_sample.cl", "aam_score.cl", "aam_edges.cl", "aam_ceiling.cl")
+KERNEL_HEADERS = ("aam_common.h", "aam_runs.h")
 
 #: Pixels per vector of ``aam_score_runs`` (fixed in the kernel: its lane macros spell out 8).
 RUNS_VECTOR = 8
@@ -201,29 +202,32 @@ def choose_variant(device, variant: str | None = None) -> KernelVariant:
 
 @dataclass(frozen=True)
 class TriangleRuns:
-    """The texture pixels grouped by triangle for ``aam_score_runs``, each group (run) padded
-    to a multiple of the vector width.
+    """The texture pixels grouped by triangle for the runs kernels (``aam_score_runs``,
+    ``aam_sample_runs``), each group (run) padded to a multiple of the vector width.
 
     tri_vert ``(T, 3) int32``: each run's triangle; tri_run ``(T, 2) int32``: (first pixel,
     pixel count); run_ab ``(2, M) float32``: barycentric coordinates 1 and 2 of each run pixel;
-    run_mean ``(M,)`` and run_basis ``(k, M)``: the model texture per run pixel (0 in padding);
-    order ``(m,)``: the texture pixel of each run pixel that is not padding, in run order.
+    run_mean ``(M,)`` and run_basis ``(k, M)``: the model texture per run pixel (0 in padding;
+    ``None`` for the runs of a warp alone); order ``(m,)``: the texture pixel of each run pixel
+    that is not padding, in run order; run_pos ``(m,) int64``: the run pixel of each texture
+    pixel (``textures = run_textures[:, run_pos]``).
     """
 
     tri_vert: np.ndarray
     tri_run: np.ndarray
     run_ab: np.ndarray
-    run_mean: np.ndarray
-    run_basis: np.ndarray
+    run_mean: np.ndarray | None
+    run_basis: np.ndarray | None
     order: np.ndarray
+    run_pos: np.ndarray
 
     @property
     def n_run_pixels(self) -> int:
-        return int(self.run_mean.shape[0])
+        return int(self.run_ab.shape[1])
 
 
-def triangle_runs(tables: ModelTables, vec: int = RUNS_VECTOR) -> TriangleRuns:
-    """Group a model's texture pixels by triangle (see :class:`TriangleRuns`)."""
+def triangle_runs(tables: ModelTables | WarpTables, vec: int = RUNS_VECTOR) -> TriangleRuns:
+    """Group a model's (or a warp's) texture pixels by triangle (see :class:`TriangleRuns`)."""
     vec = max(int(vec), 1)
     verts = np.asarray(tables.pixel_vertices, dtype=np.int64)
     wsum = np.asarray(tables.pixel_weights, dtype=np.float64).sum(axis=1)
@@ -238,22 +242,29 @@ def triangle_runs(tables: ModelTables, vec: int = RUNS_VECTOR) -> TriangleRuns:
     starts = np.concatenate([[0], np.cumsum(padded)[:-1]])
     M = int(padded.sum())
     dest = np.concatenate([starts[t] + np.arange(counts[t]) for t in range(len(tris))])
+    run_pos = np.empty(len(order), np.int64)
+    run_pos[order] = dest
     run_ab = np.zeros((2, M), np.float32)
     run_ab[:, dest] = np.asarray(tables.pixel_weights, dtype=np.float64)[order, 1:].T
-    run_mean = np.zeros(M, np.float32)
-    run_mean[dest] = tables.mean_texture[order]
-    run_basis = np.zeros((tables.n_modes, M), np.float32)
-    run_basis[:, dest] = np.asarray(tables.texture_basis)[order].T
+    run_mean = run_basis = None
+    if isinstance(tables, ModelTables):
+        run_mean = np.zeros(M, np.float32)
+        run_mean[dest] = tables.mean_texture[order]
+        run_basis = np.zeros((tables.n_modes, M), np.float32)
+        run_basis[:, dest] = np.asarray(tables.texture_basis)[order].T
     return TriangleRuns(tris.astype(np.int32), np.stack([starts, counts], axis=1).astype(np.int32), run_ab, run_mean,
-                        run_basis, order)
+                        run_basis, order, run_pos)
 
 
 @lru_cache(maxsize=1)
 def header_hash() -> str:
-    """The shared header's hash. It goes into every build's options: a changed header is a new
+    """The shared headers' hash. It goes into every build's options: a changed header is a new
     cache key for every cache (ours, pyopencl's and PoCL's), so no stale build is ever reused.
     Read once per process: the options are built on every edge search, once a frame."""
-    return hashlib.sha256((kernel_dir() / "aam_common.h").read_bytes()).hexdigest()[:16]
+    h = hashlib.sha256()
+    for f in sorted(kernel_dir().glob("*.h")):
+        h.update(f.name.encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()[:16]
 
 
 def build_options(tables: ModelTables | WarpTables | None, variant: KernelVariant | None, runs: TriangleRuns | None = None,
@@ -300,6 +311,9 @@ class OpenCLBackend(Backend):
             raise ValueError(f"local_size must be a power of two, got {local_size}")
         self.local_size = min(local_size, self.device.max_work_group_size)
         self.variant = choose_variant(self.device, variant)
+        #: the sample kernel: in triangle runs wherever the score's runs kernel can run (with
+        #: its loads), unless the group kernel was asked for
+        self.sample_variant = self.variant if variant is not None else choose_variant(self.device, None)
         #: time the variants at the first ``score`` and keep the fastest (:mod:`.tuning`); only
         #: where no variant was asked for and the device runs more than one
         self.autotune = ((tuning.autotune_default() if autotune is None else bool(autotune)) and variant is None
@@ -347,9 +361,19 @@ class OpenCLBackend(Backend):
 
     # -- handles -------------------------------------------------------------------------------
     def _prepare_warp(self, warp: WarpTables):
-        knl = self.kernel("aam_sample.cl", build_options(warp, None, local_size=self.local_size), "aam_sample")
-        return SimpleNamespace(kernel=knl, pix_vert=self._const(warp.pixel_vertices.T, np.int32),  # [3][m]
-                               pix_w=self._const(warp.pixel_weights.T, np.float32))  # [3][m]
+        handle = SimpleNamespace(runs=None, pix_vert=self._const(warp.pixel_vertices.T, np.int32),  # [3][m]
+                                 pix_w=self._const(warp.pixel_weights.T, np.float32))  # [3][m]
+        if self.sample_variant.kernel == "runs":
+            runs = triangle_runs(warp)
+            opts = build_options(warp, self.sample_variant, runs, self.local_size)
+            handle.runs = runs
+            handle.kernel = self.kernel("aam_sample.cl", opts, "aam_sample_runs")
+            handle.tri_vert = self._const(runs.tri_vert, np.int32)
+            handle.tri_run = self._const(runs.tri_run, np.int32)
+            handle.run_ab = self._const(runs.run_ab, np.float32)
+        else:
+            handle.kernel = self.kernel("aam_sample.cl", build_options(warp, None, local_size=self.local_size), "aam_sample")
+        return handle
 
     def _prepare_model(self, tables: ModelTables, warp: PreparedWarp):
         # the tables of each variant are made when it is first run; the variant is the
@@ -437,11 +461,23 @@ class OpenCLBackend(Backend):
     def _sample(self, warp: PreparedWarp, frame: UploadedImage, shapes) -> SampleResult:
         n, m = len(shapes), warp.tables.n_pixels
         sbuf = self._to_device("shapes", shapes, np.float32)
-        outs = self._outputs(("textures", (n, m), np.float32), ("n_outside", n, np.int32))
         d = warp.data
+        if d.runs is not None:
+            return self._sample_runs(d, frame, sbuf, n)
+        outs = self._outputs(("textures", (n, m), np.float32), ("n_outside", n, np.int32))
         ev = d.kernel(self.queue, (self.local_size, n), (self.local_size, 1), frame.data, np.int32(frame.width),
                       np.int32(frame.height), sbuf, np.int32(n), d.pix_vert, d.pix_w, outs[0][1], outs[1][1])
         return SampleResult(*self._finish("sample", ev, outs))
+
+    def _sample_runs(self, d, frame: UploadedImage, sbuf, n: int) -> SampleResult:
+        """``aam_sample_runs``, then the run order undone."""
+        runs = d.runs
+        outs = self._outputs(("textures", (n, runs.n_run_pixels), np.float32), ("n_outside", n, np.int32))
+        gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
+        ev = d.kernel(self.queue, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height), sbuf,
+                      np.int32(n), d.tri_vert, d.tri_run, d.run_ab, outs[0][1], outs[1][1])
+        tex, outside = self._finish("sample", ev, outs)
+        return SampleResult(tex[:, runs.run_pos], outside)
 
     def _score(self, model: PreparedModel, frame: UploadedImage, shapes, c, sigma_s, robust_scale=None) -> ScoreResult:
         handle = model.data
