@@ -207,6 +207,7 @@ def test_sample_matches_reference(device, n_shapes, sliver, variant):
     got = be.sample(be.prepare_warp(tables.warp), be.upload(frame), shapes)  # a warp handle is all sample needs
     exp = ref.sample(ref.prepare(tables), frame, shapes.astype(np.float64))  # a model handle serves too
     assert got.textures.dtype == np.float32 and exp.textures.dtype == np.float64
+    assert got.textures.flags.c_contiguous  # rows in memory order: the search reads them row by row
     assert np.all(np.isfinite(got.textures))
     err = np.abs(got.textures - exp.textures)
     i, j = np.unravel_index(np.argmax(err), err.shape)

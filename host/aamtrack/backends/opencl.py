@@ -477,7 +477,8 @@ class OpenCLBackend(Backend):
         ev = d.kernel(self.queue, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height), sbuf,
                       np.int32(n), d.tri_vert, d.tri_run, d.run_ab, outs[0][1], outs[1][1])
         tex, outside = self._finish("sample", ev, outs)
-        return SampleResult(tex[:, runs.run_pos], outside)
+        # np.take keeps rows contiguous (tex[:, run_pos] would be column-major: slow to use)
+        return SampleResult(np.take(tex, runs.run_pos, axis=1), outside)
 
     def _score(self, model: PreparedModel, frame: UploadedImage, shapes, c, sigma_s, robust_scale=None) -> ScoreResult:
         handle = model.data
