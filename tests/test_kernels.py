@@ -1,5 +1,9 @@
 """The OpenCL kernels against the NumPy reference on every OpenCL device found (PoCL in CI)."""
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -237,9 +241,6 @@ def test_wholly_off_and_nan_shapes_stay_finite(device):
 
 def test_collection_without_an_opencl_platform_skips(tmp_path):
     """A machine with pyopencl but no OpenCL platform: the device tests skip, nothing errors."""
-    import os
-    import subprocess
-    import sys
     env = dict(os.environ, OCL_ICD_VENDORS=str(tmp_path / "no-such-folder"), PYOPENCL_CTX="")  # the ICD loader finds nothing
     p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", __file__, "-k", "builds or selection or variant"],
                        capture_output=True, text=True, env=env, cwd=os.path.dirname(__file__))
@@ -599,3 +600,73 @@ def test_the_variant_is_chosen_by_measurement_and_cached(device, tmp_path, monke
     assert OpenCLBackend(device=device, autotune=False).variant.name == rule
     monkeypatch.setenv("AAMTRACK_AUTOTUNE", "0")
     assert not OpenCLBackend(device=device).autotune
+
+
+@pytest.mark.parametrize("variant", ["runs-4byte", "group"])
+def test_both_queues_compute_the_same(device, variant):
+    """Where PoCL's single-threaded device serves the small launches, every operation run on
+    either queue matches the reference (outputs NaN-prefilled): the routing is a speed choice."""
+    from aamtrack.backends.numpy_backend import edge_search
+    be = backend_or_skip(device, variant)
+    if be.small_queue is be.queue:
+        pytest.skip("no host-thread queue beside this device")
+    rng = np.random.default_rng(77)
+    ref_pts, tables = random_tables(rng, target_pixels=1500, n_modes=4)
+    w, h = 97, 83
+    frame = frame_of(rng, w, h)
+    shapes = random_shapes(rng, ref_pts, 23, w, h, off_fraction=0.3).astype(np.float32)
+    c = rng.normal(size=(len(shapes), tables.n_modes)).astype(np.float32)
+    edges = rng.uniform(size=(h, w)) < 0.05
+    pts = rng.uniform([-5, -5], [w + 5, h + 5], size=(9, 17, 2)).astype(np.float32)
+    ang = rng.uniform(0, 2 * np.pi, size=(9, 17))
+    nrm = np.stack([np.cos(ang), np.sin(ang)], axis=-1).astype(np.float32)
+    ref, rh = reference(tables)
+    exp_s = ref.sample(rh, frame, shapes.astype(np.float64))
+    exp_E = ref.score(rh, frame, shapes.astype(np.float64), c.astype(np.float64), 4.0)
+    exp_e = edge_search(edges, pts, nrm, 9)
+    for queue in (be.queue, be.small_queue):
+        be.queue_for = lambda samples, q=queue: q
+        hd, fh = be.prepare(tables), be.upload(frame)
+        got_s = be.sample(hd, fh, shapes)
+        assert np.max(np.abs(got_s.textures - exp_s.textures)) < SAMPLE_ATOL
+        assert np.max(np.abs(got_s.n_outside - exp_s.n_outside)) <= OUTSIDE_ATOL
+        check_close(f"E ({queue.device.name})", be.score(hd, fh, shapes, c, 4.0).E, exp_E.E, E_RTOL)
+        got_e = be.edge_search(be.upload_edges(edges), pts, nrm, 9)
+        np.testing.assert_array_equal(got_e.found, exp_e.found)
+        np.testing.assert_array_equal(got_e.dist, exp_e.dist)
+
+
+def test_small_launches_take_the_host_thread_queue(device):
+    be = OpenCLBackend(device=device)
+    if be.small_queue is be.queue:
+        pytest.skip("no host-thread queue beside this device")
+    from aamtrack.backends.opencl import SMALL_LAUNCH_SAMPLES
+    assert be.queue_for(SMALL_LAUNCH_SAMPLES) is be.small_queue
+    assert be.queue_for(SMALL_LAUNCH_SAMPLES + 1) is be.queue
+    assert be.small_queue.device.int_ptr == be.host_thread_device.int_ptr != be.device.int_ptr
+
+
+def test_host_thread_device_is_asked_for_only_where_it_is_safe(tmp_path):
+    """A fresh process asks PyPI's PoCL for the single-threaded device beside the threaded one
+    and hides it from the device list; it does not where the user set POCL_DEVICES (their
+    choice stands, every device listed) or AAMTRACK_HOST_QUEUE=0."""
+    pytest.importorskip("pocl_binary_distribution")
+    from pathlib import Path
+    vendors = Path("/etc/OpenCL/vendors")
+    if vendors.is_dir() and any(vendors.glob("*.icd")):
+        pytest.skip("a system OpenCL ICD is installed: the host-thread device is not asked for")
+    code = ("import os; from aamtrack.backends.opencl import list_devices, host_thread_companion;"
+            "devs = list_devices();"
+            "print(os.environ.get('POCL_DEVICES'), '|', [d.name.split('-')[0] for _, _, _, d in devs], '|',"
+            " host_thread_companion(devs[0][3]) is not None)")
+    base = {k: v for k, v in os.environ.items() if k not in ("POCL_DEVICES", "AAMTRACK_HOST_QUEUE", "AAMTRACK_POCL_DEVICES_SET")}
+
+    def run(**extra):
+        p = subprocess.run([sys.executable, "-c", code], env={**base, **extra}, capture_output=True, text=True, timeout=120)
+        assert p.returncode == 0, p.stderr
+        return [part.strip() for part in p.stdout.strip().split("|")]
+
+    assert run() == ["pthread basic", "['pthread']", "True"]
+    assert run(AAMTRACK_HOST_QUEUE="0") == ["None", "['pthread']", "False"]
+    user = run(POCL_DEVICES="pthread basic")  # asked for by the user: both listed, nothing routed
+    assert user[0] == "pthread basic" and "basic" in user[1] and "pthread" in user[1] and user[2] == "False"

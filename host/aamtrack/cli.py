@@ -543,7 +543,8 @@ def cmd_demo(args) -> int:
 def cmd_devices(args) -> int:
     import os
 
-    from .backends.opencl import RUNS_VECTOR, applicable_variants, choose_device, choose_variant, list_devices
+    from .backends.opencl import (HOST_QUEUE_ENV, RUNS_VECTOR, SMALL_LAUNCH_SAMPLES, applicable_variants, choose_device,
+                                  choose_variant, host_thread_companion, list_devices)
     from .backends.tuning import autotune_default, cache_path, cached_for
     from .errors import BackendUnavailable
 
@@ -568,6 +569,10 @@ def cmd_devices(args) -> int:
                   f"vectors, {loads}): {v.reason}")
         else:
             print(f"        kernel: aam_score_group, variant {v.name}: {v.reason}")
+        companion = host_thread_companion(d)
+        if companion is not None:
+            print(f"        small launches (up to {SMALL_LAUNCH_SAMPLES:,} samples) run in the calling thread, on PoCL's "
+                  f"single-threaded device {companion.name!r} ({HOST_QUEUE_ENV}=0 turns this off)")
         tuned = cached_for(d)
         if tuned:
             for size, entry in sorted(tuned.items()):

@@ -13,6 +13,7 @@ The kernel variant is one decision, :func:`choose_variant`.
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import logging
 import os
 import re
@@ -45,6 +46,12 @@ RUNS_VECTOR = 8
 #: one core, so a small one spreads 1000 particles evenly over the cores.
 RUNS_LOCAL_SIZE = 8
 
+#: Launches of at most this many bilinear samples (shapes x texture pixels; points x steps of an
+#: edge search) run on the host-thread device where there is one (:func:`host_thread_companion`):
+#: up to about here its one core beats the threaded driver's two, whose hand-over costs more
+#: than the work (bench/sample.py measures both).
+SMALL_LAUNCH_SAMPLES = 1_000_000
+
 #: Work-items per work-group of the edge search (one point each).
 EDGE_LOCAL_SIZE = 64
 
@@ -70,12 +77,63 @@ def kernel_sources_hash() -> str:
     return h.hexdigest()
 
 
+#: ``0`` turns the host-thread queue off (:func:`request_host_thread_device`).
+HOST_QUEUE_ENV = "AAMTRACK_HOST_QUEUE"
+#: What ``POCL_DEVICES`` is set to when the host-thread device is asked for: PoCL's threaded CPU
+#: driver, and its single-threaded one, which runs each command in the thread that waits for it.
+POCL_DEVICES_WITH_HOST_THREAD = "pthread basic"
+#: Set beside ``POCL_DEVICES`` when this module set it, so that child processes know the extra
+#: device is this module's (hidden from the device list) and not one the user asked for.
+_MARK_ENV = "AAMTRACK_POCL_DEVICES_SET"
+
+
+def request_host_thread_device() -> None:
+    """Before PoCL starts, ask PyPI's PoCL for its single-threaded CPU device ("basic") beside
+    the threaded one: small launches then run in the calling thread. On this project's 2-core
+    test machine a sample of 4 shapes took 0.085 ms there against 0.47 ms through the threaded
+    driver, whose hand-over to its worker threads and back costs more than the work.
+
+    Only where the one OpenCL platform is PyPI's ``pocl-binary-distribution`` (CPU drivers
+    only): not where the user set ``POCL_DEVICES``, ``OCL_ICD_VENDORS`` or
+    ``OPENCL_VENDOR_PATH``, nor where a system ICD is installed (``/etc/OpenCL/vendors``),
+    whose PoCL might also drive a GPU that ``POCL_DEVICES`` would hide. ``AAMTRACK_HOST_QUEUE=0``
+    turns it off. Has no effect once PoCL has started in this process.
+    """
+    if os.environ.get(HOST_QUEUE_ENV, "1").strip().lower() in ("0", "false", "no", "off"):
+        return
+    if any(k in os.environ for k in ("POCL_DEVICES", "OCL_ICD_VENDORS", "OPENCL_VENDOR_PATH")):
+        return
+    vendors = Path("/etc/OpenCL/vendors")
+    if vendors.is_dir() and any(vendors.glob("*.icd")):
+        return
+    if importlib.util.find_spec("pocl_binary_distribution") is None:
+        return
+    os.environ["POCL_DEVICES"] = os.environ[_MARK_ENV] = POCL_DEVICES_WITH_HOST_THREAD
+
+
+def _host_thread_device_is_ours() -> bool:
+    return os.environ.get(_MARK_ENV) == os.environ.get("POCL_DEVICES") == POCL_DEVICES_WITH_HOST_THREAD
+
+
+def _is_host_thread_device(device) -> bool:
+    return "Portable Computing Language" in device.platform.name and device.name.startswith("basic")
+
+
 def _cl():
+    request_host_thread_device()
     try:
         import pyopencl as cl
     except ImportError as e:
         raise BackendUnavailable(f"pyopencl is not installed ({e}); {NO_PLATFORM_HELP}") from None
     return cl
+
+
+def host_thread_companion(device):
+    """The single-threaded PoCL device this module added beside ``device`` (a PoCL threaded CPU
+    device), or ``None``: small launches go there (:meth:`OpenCLBackend.queue_for`)."""
+    if not _host_thread_device_is_ours() or not device.name.startswith("pthread"):
+        return None
+    return next((d for d in device.platform.get_devices() if _is_host_thread_device(d)), None)
 
 
 def list_devices():
@@ -91,6 +149,8 @@ def list_devices():
             devs = p.get_devices()
         except cl.Error:
             continue
+        if _host_thread_device_is_ours():  # the added host-thread device is not the user's to pick
+            devs = [d for d in devs if not _is_host_thread_device(d)]
         for di, d in enumerate(devs):
             out.append((pi, di, p, d))
     if not out:
@@ -300,9 +360,15 @@ class OpenCLBackend(Backend):
         self.cl = cl
         self.device = choose_device(device)
         props = cl.command_queue_properties.PROFILING_ENABLE if profile else 0
+        #: PoCL's single-threaded device beside a threaded one, for small launches (or None)
+        self.host_thread_device = host_thread_companion(self.device)
+        devices = [self.device] + ([self.host_thread_device] if self.host_thread_device is not None else [])
         try:
-            self.context = cl.Context([self.device])
-            self.queue = cl.CommandQueue(self.context, properties=props)
+            self.context = cl.Context(devices)
+            self.queue = cl.CommandQueue(self.context, self.device, properties=props)
+            #: where launches of at most SMALL_LAUNCH_SAMPLES samples run
+            self.small_queue = (cl.CommandQueue(self.context, self.host_thread_device, properties=props)
+                                if self.host_thread_device is not None else self.queue)
         except cl.Error as e:
             raise BackendUnavailable(f"cannot open OpenCL device {self.device.name}: {e}; {NO_PLATFORM_HELP}") from None
         self.profile = profile
@@ -349,7 +415,7 @@ class OpenCLBackend(Backend):
         prg = self._programs.get(key)
         if prg is None:
             try:
-                prg = cl.Program(self.context, src).build(options=list(options), devices=[self.device])
+                prg = cl.Program(self.context, src).build(options=list(options), devices=list(self.context.devices))
             except cl.RuntimeError as e:
                 raise BackendUnavailable(f"building {path} failed on {self.device.name} with options {' '.join(options)}:\n{e}") from None
             self._programs[key] = prg
@@ -420,13 +486,19 @@ class OpenCLBackend(Backend):
             self._bufs[name] = buf
         return buf
 
-    def _to_device(self, name: str, a, dtype):
+    def queue_for(self, samples: int):
+        """The queue of a launch of ``samples`` bilinear samples: the host-thread device's where
+        there is one and the launch is at most :data:`SMALL_LAUNCH_SAMPLES`, else the device's.
+        Every operation ends with a blocking copy back, so the two queues never overlap."""
+        return self.small_queue if samples <= SMALL_LAUNCH_SAMPLES else self.queue
+
+    def _to_device(self, name: str, a, dtype, queue):
         a = np.ascontiguousarray(a, dtype=dtype)
         buf = self._buffer(name, a.nbytes)
-        self.cl.enqueue_copy(self.queue, buf, a)
+        self.cl.enqueue_copy(queue, buf, a)
         return buf
 
-    def _outputs(self, *specs):
+    def _outputs(self, queue, *specs):
         """Host arrays and scratch buffers for outputs ``(name, shape, dtype)``, NaN/-1-prefilled
         when :attr:`prefill_outputs` is set."""
         out = []
@@ -435,17 +507,17 @@ class OpenCLBackend(Backend):
             buf = self._buffer(name, host.nbytes)
             if self.prefill_outputs:
                 pattern = np.int32(-1) if np.issubdtype(dtype, np.integer) else np.float32(np.nan)
-                self.cl.enqueue_fill_buffer(self.queue, buf, pattern, 0, host.nbytes)
+                self.cl.enqueue_fill_buffer(queue, buf, pattern, 0, host.nbytes)
             out.append((host, buf))
         return out
 
-    def _finish(self, label, event, outputs):
+    def _finish(self, label, event, outputs, queue):
         """Copy the outputs back; the kernel's event is recorded under ``label`` when profiling
         (``label=None``: not recorded, as for the variant timings)."""
         if self.profile and label is not None:
             self.events.append((label, event))
         for host, buf in outputs:
-            self.cl.enqueue_copy(self.queue, host, buf)
+            self.cl.enqueue_copy(queue, host, buf)
         return [host for host, _ in outputs]
 
     def profile_times(self) -> dict:
@@ -460,23 +532,24 @@ class OpenCLBackend(Backend):
     # -- operations ----------------------------------------------------------------------------------
     def _sample(self, warp: PreparedWarp, frame: UploadedImage, shapes) -> SampleResult:
         n, m = len(shapes), warp.tables.n_pixels
-        sbuf = self._to_device("shapes", shapes, np.float32)
+        q = self.queue_for(n * m)
+        sbuf = self._to_device("shapes", shapes, np.float32, q)
         d = warp.data
         if d.runs is not None:
-            return self._sample_runs(d, frame, sbuf, n)
-        outs = self._outputs(("textures", (n, m), np.float32), ("n_outside", n, np.int32))
-        ev = d.kernel(self.queue, (self.local_size, n), (self.local_size, 1), frame.data, np.int32(frame.width),
+            return self._sample_runs(d, frame, sbuf, n, q)
+        outs = self._outputs(q, ("textures", (n, m), np.float32), ("n_outside", n, np.int32))
+        ev = d.kernel(q, (self.local_size, n), (self.local_size, 1), frame.data, np.int32(frame.width),
                       np.int32(frame.height), sbuf, np.int32(n), d.pix_vert, d.pix_w, outs[0][1], outs[1][1])
-        return SampleResult(*self._finish("sample", ev, outs))
+        return SampleResult(*self._finish("sample", ev, outs, q))
 
-    def _sample_runs(self, d, frame: UploadedImage, sbuf, n: int) -> SampleResult:
-        """``aam_sample_runs``, then the run order undone."""
+    def _sample_runs(self, d, frame: UploadedImage, sbuf, n: int, q) -> SampleResult:
+        """``aam_sample_runs`` on queue ``q``, then the run order undone."""
         runs = d.runs
-        outs = self._outputs(("textures", (n, runs.n_run_pixels), np.float32), ("n_outside", n, np.int32))
+        outs = self._outputs(q, ("textures", (n, runs.n_run_pixels), np.float32), ("n_outside", n, np.int32))
         gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
-        ev = d.kernel(self.queue, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height), sbuf,
+        ev = d.kernel(q, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height), sbuf,
                       np.int32(n), d.tri_vert, d.tri_run, d.run_ab, outs[0][1], outs[1][1])
-        tex, outside = self._finish("sample", ev, outs)
+        tex, outside = self._finish("sample", ev, outs, q)
         # np.take keeps rows contiguous (tex[:, run_pos] would be column-major: slow to use)
         return SampleResult(np.take(tex, runs.run_pos, axis=1), outside)
 
@@ -491,9 +564,10 @@ class OpenCLBackend(Backend):
     def _run_score(self, handle, variant: KernelVariant, frame: UploadedImage, shapes, c, sigma_s, robust_scale,
                    record: bool = True) -> ScoreResult:
         n = len(shapes)
-        sbuf = self._to_device("shapes", shapes, np.float32)
-        cbuf = self._to_device("c", c, np.float32)
-        outs = self._outputs(("E", n, np.float32), ("rho", n, np.float32), ("n_outside", n, np.int32))
+        q = self.queue_for(n * handle.tables.n_pixels)
+        sbuf = self._to_device("shapes", shapes, np.float32, q)
+        cbuf = self._to_device("c", c, np.float32, q)
+        outs = self._outputs(q, ("E", n, np.float32), ("rho", n, np.float32), ("n_outside", n, np.int32))
         inv = np.float32(1.0 / (2.0 * sigma_s**2))
         inv_sp2 = np.float32(0.0 if robust_scale is None else 1.0 / robust_scale**2)
         head = (frame.data, np.int32(frame.width), np.int32(frame.height), sbuf, cbuf, np.int32(n))
@@ -505,13 +579,13 @@ class OpenCLBackend(Backend):
             knl = self.kernel("aam_score.cl", d.options + ["-DAAM_ROBUST=1"], "aam_score_runs" if runs else "aam_score_group")
         if runs:
             gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
-            ev = knl(self.queue, (gs,), (RUNS_LOCAL_SIZE,), *head, d.tri_vert, d.tri_run, d.run_ab, d.run_mean,
+            ev = knl(q, (gs,), (RUNS_LOCAL_SIZE,), *head, d.tri_vert, d.tri_run, d.run_ab, d.run_mean,
                      d.run_basis, *tail)
         else:
             w = handle.warp.data
-            ev = knl(self.queue, (self.local_size, n), (self.local_size, 1), *head, w.pix_vert, w.pix_w, d.mean_tex,
+            ev = knl(q, (self.local_size, n), (self.local_size, 1), *head, w.pix_vert, w.pix_w, d.mean_tex,
                      d.basis, *tail)
-        return ScoreResult(*self._finish("score" if record else None, ev, outs))
+        return ScoreResult(*self._finish("score" if record else None, ev, outs, q))
 
     def _tune(self, handle, frame: UploadedImage, shapes, c, sigma_s) -> None:
         """Decide the backend's variant: the cached choice for this device, driver, source and
@@ -543,12 +617,13 @@ class OpenCLBackend(Backend):
         knl = self.kernel("aam_edges.cl", build_options(None, None, local_size=EDGE_LOCAL_SIZE), "aam_edge_search")
         shape = points.shape[:-1]
         total = int(np.prod(shape))
-        pb = self._to_device("edge_points", points, np.float32)
-        nb = self._to_device("edge_normals", normals, np.float32)
-        ab = self._to_device("edge_accept", np.full(shape, 0xFF) if accept is None else accept, np.uint8)
-        outs = self._outputs(("edge_dist", shape, np.float32), ("edge_found", shape, np.int32))
+        q = self.queue_for(total * int(length))
+        pb = self._to_device("edge_points", points, np.float32, q)
+        nb = self._to_device("edge_normals", normals, np.float32, q)
+        ab = self._to_device("edge_accept", np.full(shape, 0xFF) if accept is None else accept, np.uint8, q)
+        outs = self._outputs(q, ("edge_dist", shape, np.float32), ("edge_found", shape, np.int32))
         gs = -(-total // EDGE_LOCAL_SIZE) * EDGE_LOCAL_SIZE
-        ev = knl(self.queue, (gs,), (EDGE_LOCAL_SIZE,), edges.data, np.int32(edges.width), np.int32(edges.height), pb, nb,
+        ev = knl(q, (gs,), (EDGE_LOCAL_SIZE,), edges.data, np.int32(edges.width), np.int32(edges.height), pb, nb,
                  ab, np.int32(total), np.int32(length), *(buf for _, buf in outs))
-        dist, found = self._finish("edge_search", ev, outs)
+        dist, found = self._finish("edge_search", ev, outs, q)
         return EdgeResult(dist, found.astype(bool))
