@@ -6,6 +6,7 @@ NumPy backends side by side, with the share of the time spent in ``score``; (3) 
 500). Not run by CI.
 
     python bench/tracking.py [--quick] [--seconds 20] [--profile]
+    python bench/tracking.py --skip-quality --trackers aam-pf --backends opencl --particles 10000,100000 --score-subset 8
 """
 
 from __future__ import annotations
@@ -108,13 +109,13 @@ def run_for(tracker, frames, init, writer, seconds):
     return n, time.perf_counter() - t0
 
 
-def speed(files, model, particles, seconds, backends=("opencl", "numpy"), kinds=("aam-pf", "ac", "ac-aam")):
+def speed(files, model, particles, seconds, backends=("opencl", "numpy"), kinds=("aam-pf", "ac", "ac-aam"), pf_options=None):
     rows, data = [], []
     for kind in kinds:
       for n in particles:
         for bname in backends:
             be = Timed(get_backend(bname))
-            tr = make_tracker(kind, model, be, n)
+            tr = make_tracker(kind, model, be, n, **((pf_options or {}) if kind == "aam-pf" else {}))
             src = FrameSource.open(files["video"])
             with tempfile.TemporaryDirectory() as d:
                 writer = TrackWriter(Path(d) / "t.csv", model.n_points)
@@ -123,8 +124,9 @@ def speed(files, model, particles, seconds, backends=("opencl", "numpy"), kinds=
                 frames, dt = run_for(tr, iter(src), init, writer, seconds)
                 writer.commit()
             fps = frames / dt
-            data.append({"tracker": kind, "particles": n, "backend": bname, "frames": frames, "fps": fps, "kernel_share": be.score_s / dt})
-            rows.append([kind, n, bname, frames, f"{fps:.2f}", f"{100 * be.score_s / dt:.0f}%"])
+            label = kind + "".join(f" {k}={v}" for k, v in (pf_options or {}).items() if kind == "aam-pf")
+            data.append({"tracker": label, "particles": n, "backend": bname, "frames": frames, "fps": fps, "kernel_share": be.score_s / dt})
+            rows.append([label, n, bname, frames, f"{fps:.2f}", f"{100 * be.score_s / dt:.0f}%"])
         f = {d["backend"]: d["fps"] for d in data if d["particles"] == n and d["tracker"] == kind}
         if "opencl" in f and "numpy" in f:
             rows.append([kind, n, "opencl / numpy", "", f"{f['opencl'] / f['numpy']:.1f}x", ""])
@@ -224,7 +226,16 @@ def main():
     ap.add_argument("--seconds", type=float, default=20.0, help="time budget per speed measurement")
     ap.add_argument("--skip-quality", action="store_true")
     ap.add_argument("--profile", action="store_true", help="only the per-frame profile of each tracker")
+    ap.add_argument("--particles", help="comma-separated particle counts of the speed table (default: 100,1000,10000; "
+                    "--quick: 100,1000)")
+    ap.add_argument("--trackers", default="aam-pf,ac,ac-aam", help="comma-separated trackers of the speed table")
+    ap.add_argument("--backends", default="opencl,numpy", help="comma-separated backends of the speed table")
+    ap.add_argument("--score-subset", type=int, default=1, help="aam-pf's hierarchical scoring: 1 in N pixels first")
+    ap.add_argument("--rescore", type=float, default=None, help="aam-pf's fraction scored again on every pixel")
     args = ap.parse_args()
+    pf_options = {"score_subset": args.score_subset} if args.score_subset > 1 else {}
+    if args.rescore is not None:
+        pf_options["rescore"] = args.rescore
     if args.profile:
         seq = synthetic.make_sequence()
         idx = seq.training_frames
@@ -250,7 +261,9 @@ def main():
         out["quality"] = d1 + d2
     with tempfile.TemporaryDirectory() as d:
         files = seq.write(d)
-        rows, data = speed(files, model, (100, 1000) if args.quick else (100, 1000, 10000), args.seconds)
+        counts = tuple(int(x) for x in args.particles.split(",")) if args.particles else (100, 1000) if args.quick else (100, 1000, 10000)
+        rows, data = speed(files, model, counts, args.seconds, tuple(args.backends.split(",")), tuple(args.trackers.split(",")),
+                           pf_options)
     print()
     print(f"whole tracker, frame decode to CSV row; texture {model.n_pixels} pixels, {model.n_modes} modes; "
           f"kernel time: score (aam-pf) or edge_search (ac, ac-aam)")

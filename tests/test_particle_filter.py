@@ -95,3 +95,48 @@ def test_partial_occlusion_weights_come_from_the_visible_part(model, sequence):
                 assert 1.0 / np.sum(w * w) > 0.8 * len(w)
             else:
                 np.testing.assert_allclose(w, 1.0 / len(w))
+
+
+@pytest.mark.parametrize("step", [2, 5, 8])
+def test_pixel_subset_is_stratified_by_triangle(model, step):
+    tables = model.backend_tables()
+    sub, keep = tables.subset(step)
+    assert np.all(np.diff(keep) > 0) and keep[0] >= 0 and keep[-1] < tables.n_pixels
+    np.testing.assert_array_equal(sub.pixel_vertices, tables.pixel_vertices[keep])
+    np.testing.assert_array_equal(sub.pixel_weights, tables.pixel_weights[keep])
+    np.testing.assert_array_equal(sub.mean_texture, tables.mean_texture[keep])
+    np.testing.assert_array_equal(sub.texture_basis, tables.texture_basis[keep])
+    tri_all, count_all = np.unique(tables.pixel_vertices, axis=0, return_counts=True)
+    tri_sub, count_sub = np.unique(sub.pixel_vertices, axis=0, return_counts=True)
+    np.testing.assert_array_equal(tri_all, tri_sub)  # every triangle keeps a pixel
+    np.testing.assert_array_equal(count_sub, np.maximum(1, (count_all + step - 1 - np.minimum(step // 2, count_all - 1)) // step))
+    assert tables.subset(1)[1].tolist() == list(range(tables.n_pixels))
+    with pytest.raises(ValueError, match="positive integer"):
+        tables.subset(0)
+
+
+@pytest.mark.parametrize("backend", ["opencl", "numpy"])
+def test_hierarchical_scoring_rescores_the_best_on_every_pixel(model, sequence, backend):
+    """The cloud scored on 1 pixel in 4: the best tenth by that score carries its score on every
+    pixel, the rest their subset score scaled to the whole texture; the default scores every
+    particle on every pixel."""
+    be = get_backend(backend)
+    full = AAMParticleFilter(model, be, PFOptions(n_particles=200, seed=1))
+    hier = AAMParticleFilter(model, be, PFOptions(n_particles=200, seed=1, score_subset=4, rescore=0.1))
+    assert full.subset is None and hier.subset[1] < model.n_pixels / 3
+    frame = be.upload(sequence.frames[3].astype(np.float32))
+    full.start(sequence.frames[0].astype(np.float32), sequence.landmarks[0])
+    P, C = full._predict(frame)
+    a = full._measure(frame, P, C, cloud=True)
+    b = hier._measure(frame, P, C, cloud=True)
+    handle, m_sub = hier.subset
+    sub = be.score(handle, frame, model.image_shape(P, model.clip_appearance(C)), model.clip_appearance(C), hier.opt.sigma_s)
+    best = np.argsort(np.asarray(sub.rho, np.float64), kind="stable")[:20]
+    rest = np.setdiff1d(np.arange(200), best)
+    np.testing.assert_allclose(b.E[best], a.E[best], rtol=1e-6)
+    np.testing.assert_allclose(b.rho[best], a.rho[best], rtol=1e-6)
+    np.testing.assert_allclose(b.E[rest], model.n_pixels / m_sub * np.asarray(sub.E, np.float64)[rest], rtol=1e-6)
+    # the subset's estimate of E is close to the whole texture's
+    assert np.median(np.abs(b.E[rest] / a.E[rest] - 1)) < 0.15
+    # the few states of a check are scored on every pixel
+    np.testing.assert_allclose(hier._measure(frame, P[:3], C[:3]).E, a.E[:3], rtol=1e-6)

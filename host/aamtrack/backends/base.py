@@ -114,6 +114,26 @@ class ModelTables:
     def pixel_weights(self) -> np.ndarray:
         return self.warp.pixel_weights
 
+    def subset(self, step: int) -> tuple["ModelTables", np.ndarray]:
+        """About one in ``step`` of the texture pixels, stratified by triangle (every ``step``-th
+        pixel of each triangle, in texture order, starting half a step in; a triangle with any
+        pixel keeps at least one): ``(tables, pixels)``, the tables of those pixels and their
+        indices ``(m_sub,) int64``. Scoring on it is the same function on fewer pixels; its
+        ``E`` times ``m / m_sub`` estimates the whole texture's."""
+        step = int(step)
+        if step < 1:
+            raise ValueError(f"step must be a positive integer, got {step}")
+        _, tri = np.unique(np.asarray(self.pixel_vertices), axis=0, return_inverse=True)
+        tri = tri.ravel()
+        order = np.argsort(tri, kind="stable")  # each triangle's pixels together, in texture order
+        counts = np.bincount(tri)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        rank = np.arange(len(order)) - np.repeat(starts, counts)  # each pixel's place in its triangle
+        offset = np.minimum(step // 2, np.repeat(counts, counts) - 1)
+        keep = np.sort(order[(rank - offset) % step == 0])
+        warp = WarpTables(self.pixel_vertices[keep], self.pixel_weights[keep], self.n_points)
+        return ModelTables(warp, self.mean_texture[keep], self.texture_basis[keep]), keep
+
 
 @dataclass(frozen=True, eq=False)
 class PreparedWarp:

@@ -59,7 +59,7 @@ from ..detection import (CheckOptions, Detector, FitCheck, accept_appearance_opt
                          verify_option)
 from ..fitting import DEFAULT_MAX_ITER, TRACKING_TOL, Fitter
 from ..model import AppearanceModel, apply_update
-from ..options import ITERATIONS, NON_NEGATIVE, ON_OFF, POSITIVE, check_fields, option, with_overrides
+from ..options import COUNT, FRACTION, ITERATIONS, NON_NEGATIVE, ON_OFF, POSITIVE, check_fields, option, with_overrides
 from .base import (FrameResult, Tracker, max_spread_option, occlusion_spread_option, particles_option, resampler_option,
                    rotation_noise_option, scale_noise_option, seed_option, translation_noise_option)
 
@@ -91,6 +91,11 @@ class PFOptions:
     sigma_s: float | None = option(None, "Lorentzian scale sigma_s of eq. 16", POSITIVE,
                                    default_text="from the training residuals")
     sigma: float = option(0.2, "weight temperature sigma of eq. 17", POSITIVE)
+    score_subset: int = option(1, "hierarchical scoring: score every particle on one in N texture pixels (stratified "
+                               "by triangle) first, then the best --rescore fraction on every pixel (1: every pixel "
+                               "for every particle, the paper's)", COUNT, metavar="N")
+    rescore: float = option(0.1, "with --score-subset, the fraction of the particles (the best by the subset's score) "
+                            "scored again on every pixel", FRACTION)
     occlusion_threshold: float | None = option(None, "rho above which a particle fits badly; occlusion when more "
                                                "than half do", POSITIVE, metavar="RHO", default_text="rho at E = 0.8 m")
     estimate: str = option("mean", "the estimate: the weighted mean or the best particle", choices=("mean", "best"))
@@ -201,6 +206,11 @@ class AAMParticleFilter(Tracker):
                              robust_scale=self.opt.robust_scale if self.opt.error == "robust" else None)
         self.backend = self.fitter.backend
         self.prepared = self.fitter.prepared
+        #: hierarchical scoring's pixel subset, prepared once (None: every pixel)
+        self.subset = None
+        if self.opt.score_subset > 1:
+            tables, pixels = model.backend_tables().subset(self.opt.score_subset)
+            self.subset = (self.backend.prepare(tables), len(pixels))
         self.rng = np.random.default_rng(self.opt.seed)
         self.index = -1
         #: the particles after resampling, ``(N, 4)`` and ``(N, k)``; set by :meth:`start`
@@ -257,17 +267,44 @@ class AAMParticleFilter(Tracker):
         return apply_update(self.P, self.C, np.hstack([dp, dc]))
 
     # -- measurement ------------------------------------------------------------------------------
-    def _measure(self, frame, P, C) -> Measurement:
+    def _measure(self, frame, P, C, cloud: bool = False) -> Measurement:
+        """The particles ``P``, ``C`` scored; ``cloud``: they are the whole cloud of a frame,
+        which hierarchical scoring (``score_subset``) serves; the few states of the recovery
+        updates and the checks are always scored on every pixel."""
         m = self.model
         C = m.clip_appearance(C)
         robust = self.opt.robust_scale if self.opt.error == "robust" else None
-        res = self.backend.score(self.prepared, frame, m.image_shape(P, C), C, self.opt.sigma_s, robust)
-        E = np.asarray(res.E, dtype=np.float64)
-        rho = np.asarray(res.rho, dtype=np.float64)
-        implausible = (res.n_outside > 0.5 * m.n_pixels) | ~np.isfinite(rho)
+        shapes = m.image_shape(P, C)
+        if self.subset is not None and cloud:
+            E, rho, n_outside = self._hierarchical_scores(frame, shapes, C, robust)
+        else:
+            res = self.backend.score(self.prepared, frame, shapes, C, self.opt.sigma_s, robust)
+            E, rho, n_outside = (np.asarray(res.E, dtype=np.float64), np.asarray(res.rho, dtype=np.float64),
+                                 np.asarray(res.n_outside, np.int32))
+        implausible = (n_outside > 0.5 * m.n_pixels) | ~np.isfinite(rho)
         logw = np.where(implausible, -np.inf, -rho / self.opt.sigma**2)
         bad = implausible | (rho > self.opt.occlusion_threshold)
-        return Measurement(np.asarray(P, dtype=np.float64), C, E, rho, logw, bad, np.asarray(res.n_outside, np.int32))
+        return Measurement(np.asarray(P, dtype=np.float64), C, E, rho, logw, bad, n_outside)
+
+    def _hierarchical_scores(self, frame, shapes, C, robust):
+        """``E``, ``rho`` (float64) and ``n_outside`` (int32) of every particle: on the pixel
+        subset, scaled to the whole texture (``E`` and the outside count by ``m / m_sub``; ``rho``
+        with ``sigma_s`` scaled by ``sqrt(m_sub / m)``, which is the same), then the best
+        ``rescore`` fraction by that on every pixel."""
+        m = self.model.n_pixels
+        handle, m_sub = self.subset
+        ratio = m / m_sub
+        sub = self.backend.score(handle, frame, shapes, C, self.opt.sigma_s / np.sqrt(ratio), robust)
+        E = ratio * np.asarray(sub.E, dtype=np.float64)
+        rho = np.asarray(sub.rho, dtype=np.float64)
+        n_outside = np.rint(ratio * np.asarray(sub.n_outside)).astype(np.int32)
+        k = max(1, int(np.ceil(self.opt.rescore * len(shapes))))
+        best = np.argsort(np.where(np.isfinite(rho), rho, np.inf), kind="stable")[:k]
+        full = self.backend.score(self.prepared, frame, shapes[best], C[best], self.opt.sigma_s, robust)
+        E[best] = full.E
+        rho[best] = full.rho
+        n_outside[best] = full.n_outside
+        return E, rho, n_outside
 
     def _recover(self, frame, meas: Measurement) -> Measurement:
         """While occluded: the best particles take one AAM update and replace the worst."""
@@ -455,13 +492,13 @@ class AAMParticleFilter(Tracker):
         self.index = 0
         fh = self.backend.as_frame(frame)
         self._restart(self.fitter.fit_from_shape(fh, init_shape))
-        return self._finish(fh, self._measure(fh, self.P, self.C))
+        return self._finish(fh, self._measure(fh, self.P, self.C, cloud=True))
 
     def step(self, frame) -> FrameResult:
         self.index += 1
         fh = self.backend.as_frame(frame)
         P, C = self._predict(fh)
-        res = self._finish(fh, self._measure(fh, P, C))
+        res = self._finish(fh, self._measure(fh, P, C, cloud=True))
         if redetection_due(self.lost_frames, self.opt.redetect_after, self.opt.redetect_every):
             res = self._redetect(fh, res)
         return res
