@@ -299,7 +299,9 @@ class AAMParticleFilter(Tracker):
         rho = np.asarray(sub.rho, dtype=np.float64)
         n_outside = np.rint(ratio * np.asarray(sub.n_outside)).astype(np.int32)
         k = max(1, int(np.ceil(self.opt.rescore * len(shapes))))
-        best = np.argsort(np.where(np.isfinite(rho), rho, np.inf), kind="stable")[:k]
+        key = np.where(np.isfinite(rho), rho, np.inf)
+        # the k best (a partition: a full sort of 10^5 particles costs more than their weights)
+        best = np.argpartition(key, k - 1)[:k] if k < len(key) else np.arange(len(key))
         full = self.backend.score(self.prepared, frame, shapes[best], C[best], self.opt.sigma_s, robust)
         E[best] = full.E
         rho[best] = full.rho
