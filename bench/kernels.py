@@ -1,6 +1,7 @@
 """Kernel benchmark: the fused score per frame against a float32 NumPy reimplementation of it
 (vectorised, chunked; not the project's float64 NumPy backend) and a per-particle ``cv2.remap``
-loop, side by side in one run, with the machine's bilinear gather ceiling. The baselines are
+loop, side by side in one run, with the machine's bilinear gather ceiling (the better of an OpenCL
+kernel and, where a C compiler is found, a C loop with gather intrinsics). The baselines are
 timed on at most 1000 particles and scaled linearly beyond (the "baselines" column says so).
 Prints tables and writes bench/results/kernels.json. Not run by CI.
 
@@ -66,6 +67,9 @@ def main():
         sizes = sizes + ((3000, 5000, 15), (30000, 5000, 15), (100000, 5000, 15))
     res = run(sizes=sizes, devices=args.device)
     print()
+    for spec, d in res["devices"].items():
+        print(f"{spec}: 'of ceiling' against {d['ceiling_source']}, {d['ceiling_samples_per_s'] / 1e9:.2f} G samples/s "
+              f"(OpenCL ceiling kernel {d['ceiling_opencl_samples_per_s'] / 1e9:.2f})")
     print(summarise(res))
     lin = linearity(res)
     if lin and args.linearity:

@@ -5,9 +5,11 @@ with (a) a float32 NumPy reimplementation of the score, vectorised and chunked o
 (what a NumPy user would write; the project's float64 NumPy backend is slower still), and (b) what an
 OpenCV user would write: a per-particle loop of ``cv2.remap`` with maps built from the
 barycentric table, plus NumPy for the rest. It also measures the machine's ceiling for the same
-work, bilinear samples per second from a cache-resident frame (``kernels/aam_ceiling.cl``, a
-gather-only kernel, the faster of two load styles), and the fraction of it that ``score``
-reaches. Not a test: nothing here asserts.
+work, bilinear samples per second from a cache-resident frame: the OpenCL kernel
+``kernels/aam_ceiling.cl`` (gather only, the faster of two load styles) and, on CPU devices where
+a C compiler is found, a C loop with the ISA's gather intrinsics (:mod:`aamtrack.native_ceiling`);
+the fraction of the better of the two that ``score`` reaches, and which it was. Not a test:
+nothing here asserts.
 
 Both baselines are timed on at most ``baseline_particles`` particles; at larger N their times
 are scaled linearly to N (the rows say so), since the per-particle cost of either is constant.
@@ -152,12 +154,27 @@ def run(sizes=((1000, 5000, 15), (10000, 5000, 15), (1000, 20000, 30), (100000, 
     devs = devices if devices is not None else [f"{pi}:{di}" for pi, di, _, _ in list_devices()]
     rows: list[Row] = []
     info = {}
+    from . import native_ceiling
+
+    native = native_ceiling.measure()
+    if native is None:
+        log("no C compiler built the C gather loop: the ceiling is the OpenCL kernel's alone")
+    else:
+        log(f"C gather loop ({native.isa}, {native.threads} threads, {native.compiler}): {native.samples_per_s / 1e9:.2f} G samples/s")
     for spec in devs:
         be0 = OpenCLBackend(device=spec)
+        cl_ceiling = gather_ceiling(be0)
+        is_cpu = "CPU" in be0.cl.device_type.to_string(be0.device.type)
+        # the C loop runs on this machine's CPU: it bounds CPU devices only
+        use_native = native is not None and is_cpu and native.samples_per_s > cl_ceiling
         info[spec] = {"device": be0.device.name, "platform": be0.device.platform.version,
-                      "ceiling_samples_per_s": gather_ceiling(be0)}
+                      "ceiling_samples_per_s": native.samples_per_s if use_native else cl_ceiling,
+                      "ceiling_opencl_samples_per_s": cl_ceiling,
+                      "ceiling_native_samples_per_s": native.samples_per_s if native is not None else None,
+                      "ceiling_source": f"the C loop ({native.isa})" if use_native else "the OpenCL ceiling kernel"}
         log(f"device {spec}: {be0.device.name} ({be0.device.platform.version}); gather ceiling "
-            f"{info[spec]['ceiling_samples_per_s'] / 1e9:.2f} G samples/s")
+            f"{info[spec]['ceiling_samples_per_s'] / 1e9:.2f} G samples/s, from {info[spec]['ceiling_source']} "
+            f"(OpenCL kernel {cl_ceiling / 1e9:.2f})")
     for N, m, k in sizes:
         ref_pts, tables = make_tables(m, k, rng)
         shapes, c = make_particles(ref_pts, N, w, h, tables.n_modes, rng)
