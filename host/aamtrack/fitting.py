@@ -124,9 +124,8 @@ class Fitter:
 
     def __init__(self, model: AppearanceModel, backend: Backend | None = None, max_iter: int = DEFAULT_MAX_ITER,
                  tol: float = DEFAULT_TOL, fine_tune_steps: int = 2, damping=DAMPING, pyramid: bool = True,
-                 robust_scale: float | None = None, reuse_jacobian: bool = False):
+                 robust_scale: float | None = None):
         self.model = model
-        self.reuse_jacobian = bool(reuse_jacobian)
         self.backend = backend or NumpyBackend()
         if robust_scale is not None and not (np.isfinite(robust_scale) and robust_scale > 0):
             raise ValueError(f"robust_scale must be a positive number or None, got {robust_scale}")
@@ -219,20 +218,18 @@ class Fitter:
             if rel < self.tol:
                 converged = True
                 break
-        J = None
-        for i in range(self.fine_tune_steps):
-            if J is None or not self.reuse_jacobian:
-                J = self._jacobian(frame, P, C)
-            step = self._lm_step(frame, P, C, res, J)
+        for _ in range(self.fine_tune_steps):
+            step = self._lm_step(frame, P, C, res)
             if step is None:
                 break
             P, C, res = step
             history.append(float(res.objective[0]))
         return FitResult(m.image_shape(P[0], C[0]), P[0], C[0], float(res.E[0]), it, converged, int(res.n_outside[0]), history)
 
-    def _jacobian(self, frame, P, C) -> np.ndarray:
-        """``dr / d(p, c)`` ``(m, 4 + k)`` of a single state ``P (1, 4)``, ``C (1, k)`` by central
-        differences (one backend call for all of them)."""
+    def _lm_step(self, frame, P, C, res: Residuals):
+        """One Levenberg-Marquardt step of a single state ``P (1, 4)``, ``C (1, k)``: the best of
+        four damping values ``mu``, or ``None`` where none lowers the objective (a robust
+        search: one reweighted step, the weights from the current residuals)."""
         m = self.model
         K = m.n_params
         h = self.jacobian_steps
@@ -243,14 +240,6 @@ class Fitter:
         S = standardise(self.backend.sample(self.prepared, frame, m.image_shape(Pd, Cd)).textures)
         J = ((S[:K] - S[K:]) / (2 * h[:, None])).T  # (m, K)
         J[:, 4:] -= m.texture_basis
-        return J
-
-    def _lm_step(self, frame, P, C, res: Residuals, J: np.ndarray):
-        """One Levenberg-Marquardt step of a single state ``P (1, 4)``, ``C (1, k)`` with the
-        Jacobian ``J (m, 4 + k)``: the best of four damping values ``mu``, or ``None`` where none
-        lowers the objective (a robust search: one reweighted step, the weights from the
-        current residuals)."""
-        m = self.model
         w = self.pixel_weights(res.r[0])
         WJ = J if w is None else w[:, None] * J
         JtJ = WJ.T @ J
