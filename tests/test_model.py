@@ -267,3 +267,20 @@ def test_robust_pixel_weights(model):
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="robust_scale"):
             Fitter(model, robust_scale=bad)
+
+
+def test_float32_standardise_matches_float64():
+    """The Jacobian's float32 standardisation: float32 rounding off the float64 one, flat
+    textures to zero, any leading shape."""
+    from aamtrack.texture import FLAT_TEXTURE_STD, standardise
+    rng = np.random.default_rng(4)
+    t = rng.uniform(0, 255, size=(3, 7, 1237)).astype(np.float32)
+    t[1, 2] = 17.0  # flat
+    t[2, 5] = 17.0 + rng.uniform(-FLAT_TEXTURE_STD, FLAT_TEXTURE_STD, 1237) * 0.5  # flat within the limit
+    t[0, 3] = 1e4 + rng.normal(0, 2, 1237)  # a large offset: the mean must not cancel in float32
+    a = standardise(t)
+    b = standardise(t, np.float32)
+    assert a.dtype == np.float64 and b.dtype == np.float32 and b.shape == t.shape
+    np.testing.assert_allclose(b, a, atol=2e-5)
+    assert not np.any(b[1, 2]) and not np.any(b[2, 5])
+    np.testing.assert_allclose(b.mean(axis=-1)[[0, 0, 2], [0, 3, 1]], 0, atol=1e-5)

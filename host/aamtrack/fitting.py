@@ -237,8 +237,9 @@ class Fitter:
         Pd, Cd = apply_update(np.repeat(P, 2 * K, axis=0), np.repeat(C, 2 * K, axis=0), deltas)
         # r = standardise(texture) - model_texture(c), and the model texture is linear in c, so
         # only the image's part is differenced; the model's part of J is its texture basis
-        S = standardise(self.backend.sample(self.prepared, frame, m.image_shape(Pd, Cd)).textures)
-        J = ((S[:K] - S[K:]) / (2 * h[:, None])).T  # (m, K)
+        # float32 standardisation: 2K textures in float64 cost more than the rest of the step
+        S = standardise(self.backend.sample(self.prepared, frame, m.image_shape(Pd, Cd)).textures, np.float32)
+        J = np.subtract(S[:K], S[K:], dtype=np.float64).T / (2 * h)  # (m, K)
         J[:, 4:] -= m.texture_basis
         w = self.pixel_weights(res.r[0])
         WJ = J if w is None else w[:, None] * J
