@@ -22,6 +22,11 @@ def machine() -> dict:
     return info
 
 
+def data_cache() -> Path:
+    """Where the benchmarks keep their downloads: ``$AAMTRACK_DATA``, else ``~/.cache/aamtrack-data``."""
+    return Path(os.environ.get("AAMTRACK_DATA", Path.home() / ".cache" / "aamtrack-data"))
+
+
 def table(headers, rows) -> str:
     widths = [max(len(str(h)), *(len(str(r[i])) for r in rows)) for i, h in enumerate(headers)]
     line = "| " + " | ".join(str(h).ljust(w) for h, w in zip(headers, widths)) + " |"

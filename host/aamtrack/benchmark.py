@@ -164,7 +164,7 @@ def run(sizes=((1000, 5000, 15), (10000, 5000, 15), (1000, 20000, 30), (100000, 
     for spec in devs:
         be0 = OpenCLBackend(device=spec)
         cl_ceiling = gather_ceiling(be0)
-        is_cpu = "CPU" in be0.cl.device_type.to_string(be0.device.type)
+        is_cpu = bool(be0.device.type & be0.cl.device_type.CPU)
         # the C loop runs on this machine's CPU: it bounds CPU devices only
         use_native = native is not None and is_cpu and native.samples_per_s > cl_ceiling
         info[spec] = {"device": be0.device.name, "platform": be0.device.platform.version,

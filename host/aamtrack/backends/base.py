@@ -79,6 +79,15 @@ class WarpTables:
         return int(self.pixel_vertices.shape[0])
 
 
+def group_by_triangle(pixel_vertices: np.ndarray):
+    """The texture pixels grouped by their triangle: ``(triangles (T, 3), order (m,), counts
+    (T,))``, the distinct vertex triples (sorted), the pixels ordered triangle by triangle (in
+    texture order within each) and the pixels per triangle."""
+    tris, tri_of = np.unique(np.asarray(pixel_vertices), axis=0, return_inverse=True)
+    tri_of = tri_of.ravel()
+    return tris, np.argsort(tri_of, kind="stable"), np.bincount(tri_of, minlength=len(tris))
+
+
 @dataclass(frozen=True)
 class ModelTables:
     """What ``score`` needs of a model: its warp and its texture model.
@@ -123,10 +132,7 @@ class ModelTables:
         step = int(step)
         if step < 1:
             raise ValueError(f"step must be a positive integer, got {step}")
-        _, tri = np.unique(np.asarray(self.pixel_vertices), axis=0, return_inverse=True)
-        tri = tri.ravel()
-        order = np.argsort(tri, kind="stable")  # each triangle's pixels together, in texture order
-        counts = np.bincount(tri)
+        _, order, counts = group_by_triangle(self.pixel_vertices)
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         rank = np.arange(len(order)) - np.repeat(starts, counts)  # each pixel's place in its triangle
         offset = np.minimum(step // 2, np.repeat(counts, counts) - 1)

@@ -28,7 +28,7 @@ import numpy as np
 from ..errors import BackendUnavailable
 from . import tuning
 from .base import (Backend, EdgeResult, ModelTables, PreparedModel, PreparedWarp, SampleResult, ScoreResult,
-                   UploadedImage, WarpTables)
+                   UploadedImage, WarpTables, group_by_triangle)
 
 log = logging.getLogger(__name__)
 
@@ -70,9 +70,14 @@ def kernel_dir() -> Path:
 @lru_cache(maxsize=1)
 def kernel_sources_hash() -> str:
     """SHA-256 of every kernel source and header (the variant tuning's cache key)."""
+    return _files_hash((".cl", ".h"))
+
+
+def _files_hash(suffixes) -> str:
+    """SHA-256 of the files of ``kernels/`` with these suffixes, names and contents, in name order."""
     h = hashlib.sha256()
     for f in sorted(kernel_dir().iterdir()):
-        if f.suffix in (".cl", ".h"):
+        if f.suffix in suffixes:
             h.update(f.name.encode() + b"\0" + f.read_bytes())
     return h.hexdigest()
 
@@ -294,10 +299,7 @@ def triangle_runs(tables: ModelTables | WarpTables, vec: int = RUNS_VECTOR) -> T
     if not np.allclose(wsum, 1.0, atol=1e-6):
         # the kernel computes positions as v0 + w1 (v1 - v0) + w2 (v2 - v0)
         raise ValueError(f"barycentric weights must sum to 1 (worst: {wsum[np.argmax(np.abs(wsum - 1))]:.6g})")
-    tris, tri_of = np.unique(verts, axis=0, return_inverse=True)
-    tri_of = tri_of.ravel()
-    order = np.argsort(tri_of, kind="stable")
-    counts = np.bincount(tri_of, minlength=len(tris))
+    tris, order, counts = group_by_triangle(verts)
     padded = -(-counts // vec) * vec
     starts = np.concatenate([[0], np.cumsum(padded)[:-1]])
     M = int(padded.sum())
@@ -321,10 +323,7 @@ def header_hash() -> str:
     """The shared headers' hash. It goes into every build's options: a changed header is a new
     cache key for every cache (ours, pyopencl's and PoCL's), so no stale build is ever reused.
     Read once per process: the options are built on every edge search, once a frame."""
-    h = hashlib.sha256()
-    for f in sorted(kernel_dir().glob("*.h")):
-        h.update(f.name.encode() + b"\0" + f.read_bytes())
-    return h.hexdigest()[:16]
+    return _files_hash((".h",))[:16]
 
 
 def build_options(tables: ModelTables | WarpTables | None, variant: KernelVariant | None, runs: TriangleRuns | None = None,
@@ -378,8 +377,9 @@ class OpenCLBackend(Backend):
         self.local_size = min(local_size, self.device.max_work_group_size)
         self.variant = choose_variant(self.device, variant)
         #: the sample kernel: in triangle runs wherever the score's runs kernel can run (with
-        #: its loads), unless the group kernel was asked for
-        self.sample_variant = self.variant if variant is not None else choose_variant(self.device, None)
+        #: its loads), unless the group kernel was asked for; fixed here, while ``variant`` may
+        #: still change when the first score is tuned
+        self.sample_variant = self.variant
         #: time the variants at the first ``score`` and keep the fastest (:mod:`.tuning`); only
         #: where no variant was asked for and the device runs more than one
         self.autotune = ((tuning.autotune_default() if autotune is None else bool(autotune)) and variant is None
