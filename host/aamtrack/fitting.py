@@ -139,6 +139,8 @@ class Fitter:
         self.fine_tune_steps = int(fine_tune_steps)
         self.damping = np.asarray(damping, dtype=np.float64)
         self.R = model.update_matrix()
+        #: the texture basis ``(k, m)`` in float32, the model's part of the Jacobian
+        self.texture_basis_t = np.ascontiguousarray(model.texture_basis.T, dtype=np.float32)
         sd = model.appearance_sd
         size = model.reference_size
         # Central-difference steps: 0.5% in scale/rotation terms, 0.5% of the size, 5% of a mode's sd.
@@ -239,12 +241,15 @@ class Fitter:
         # only the image's part is differenced; the model's part of J is its texture basis
         # float32 standardisation: 2K textures in float64 cost more than the rest of the step
         S = standardise(self.backend.sample(self.prepared, frame, m.image_shape(Pd, Cd)).textures, np.float32)
-        J = np.subtract(S[:K], S[K:], dtype=np.float64).T / (2 * h)  # (m, K)
-        J[:, 4:] -= m.texture_basis
+        # J^T (K, m) in float32: its products are 18 x 18 and 18 numbers, each a sum over m
+        # pixels (relative error about 1e-7), at 0.6 of the float64 time
+        Jt = S[:K] - S[K:]
+        Jt *= (1.0 / (2 * h)).astype(np.float32)[:, None]
+        Jt[4:] -= self.texture_basis_t
         w = self.pixel_weights(res.r[0])
-        WJ = J if w is None else w[:, None] * J
-        JtJ = WJ.T @ J
-        g = WJ.T @ res.r[0]
+        WJt = Jt if w is None else Jt * w.astype(np.float32)
+        JtJ = (WJt @ Jt.T).astype(np.float64)
+        g = (WJt @ res.r[0].astype(np.float32)).astype(np.float64)
         dia = np.diag(np.diag(JtJ) + 1e-12)
         steps = []
         for mu in (1e-3, 1e-2, 1e-1, 1.0):

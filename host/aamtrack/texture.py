@@ -22,14 +22,15 @@ def standardise(textures: np.ndarray, dtype=np.float64) -> np.ndarray:
 
     ``textures (..., m)`` any real dtype; returns ``(..., m)`` of ``dtype``: float64, or
     float32 for the many textures of a search's Jacobian, where a float64 copy of each costs
-    more than the rest of the step (its mean and variance still sum in float64; the values
-    differ from float64 by float32 rounding, about 1e-7).
+    more than the rest of the step. In float32 the mean is a pairwise sum and the variance
+    a sum with several SIMD accumulators (relative error about 4e-7 at m = 5000, against 2e-7
+    for sums in float64 and half the time); the values differ from float64 by about 1e-6.
     """
     if np.dtype(dtype) == np.float32:
         t = np.asarray(textures, dtype=np.float32)
         d = t - t[..., :1]  # shifted by a sample first (exact for nearby values): a large offset cancels here
-        d -= d.mean(axis=-1, keepdims=True, dtype=np.float64).astype(np.float32)
-        sd = np.sqrt(np.einsum("...j,...j->...", d, d, dtype=np.float64) / t.shape[-1])[..., None]
+        d -= d.mean(axis=-1, keepdims=True)
+        sd = np.sqrt(np.einsum("...j,...j->...", d, d).astype(np.float64) / t.shape[-1])[..., None]
         flat = sd <= FLAT_TEXTURE_STD
         d *= np.where(flat, 0.0, 1.0 / np.where(flat, 1.0, sd)).astype(np.float32)
         return d
