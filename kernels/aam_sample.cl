@@ -65,31 +65,41 @@ void aam_sample(__global const float *frame, const int w, const int h,
  * :param tri_vert:  [N_TRIS][3] int, the vertices of each run's triangle (global).
  * :param tri_run:   [N_TRIS][2] int, (first pixel, pixel count) of each run (global).
  * :param run_ab:    [2][N_RUN_PIXELS] float, barycentric coordinates 1 and 2 (global, 32-byte rows).
- * :param textures:  [n_shapes][N_RUN_PIXELS] float, out: raw grey levels in run order, 0 in
- *                   the padding (global, 32-byte rows).
+ * :param run_dst:   [N_RUN_PIXELS] int, the texture pixel of each run pixel (any value in the
+ *                   padding, which is not stored) (global, 32-byte rows).
+ * :param textures:  [n_shapes][N_PIXELS] float, out: raw grey levels in texture order
+ *                   (global). Each sample is stored where it belongs, so the host need not
+ *                   reorder: on a CPU the stores land in the shape's row, in cache.
  * :param n_outside: [n_shapes] int, out: samples whose position was off the image (global).
  */
 __kernel void aam_sample_runs(__global const float *frame, const int w, const int h,
                               __global const float *shapes, const int n_shapes,
                               __global const int *tri_vert, __global const int *tri_run,
-                              __global const float *run_ab, __global float *textures, __global int *n_outside)
+                              __global const float *run_ab, __global const int *run_dst,
+                              __global float *textures, __global int *n_outside)
 {
     const int sid = get_global_id(0);
     if (sid >= n_shapes)
         return;
     __global const float *shape = shapes + (size_t)sid * 2 * N_POINTS;
-    __global aam_floatv *out = (__global aam_floatv *)(textures + (size_t)sid * N_RUN_PIXELS);
+    __global float *out = textures + (size_t)sid * N_PIXELS;
     __global const aam_floatv *ra = (__global const aam_floatv *)run_ab;
     __global const aam_floatv *rb = ra + AAM_RUN_VECTORS;
+    __global const aam_intv *dst = (__global const aam_intv *)run_dst;
     const float wm = (float)(w - 1), hm = (float)(h - 1);
     float ox, oy, ux, uy, vx, vy;
     aam_intv minus_outside = 0;
     for (int t = 0; t < N_TRIS; ++t) {
         const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, &ox, &oy, &ux, &uy, &vx, &vy);
         const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
-        for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC)
-            out[jv] = aam_run_samples(frame, w, h, ra, rb, jv, ox, oy, ux, uy, vx, vy, 0.0f, interior, true, left,
-                                      &minus_outside);
+        for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC) {
+            const aam_floatv v = aam_run_samples(frame, w, h, ra, rb, jv, ox, oy, ux, uy, vx, vy, 0.0f, interior, true,
+                                                 left, &minus_outside);
+            const aam_intv d = dst[jv];
+#define AAM_STORE(i) if (i < left) out[d.s##i] = v.s##i;
+            AAM_EACH(AAM_STORE)
+#undef AAM_STORE
+        }
     }
     n_outside[sid] = -aam_hsumi(minus_outside);
 }

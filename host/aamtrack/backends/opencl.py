@@ -275,7 +275,8 @@ class TriangleRuns:
     run_mean ``(M,)`` and run_basis ``(k, M)``: the model texture per run pixel (0 in padding;
     ``None`` for the runs of a warp alone); order ``(m,)``: the texture pixel of each run pixel
     that is not padding, in run order; run_pos ``(m,) int64``: the run pixel of each texture
-    pixel (``textures = run_textures[:, run_pos]``).
+    pixel (``textures = run_textures[:, run_pos]``); run_dst ``(M,) int32``: the texture
+    pixel of each run pixel (-1 in the padding), where the sample kernel stores it.
     """
 
     tri_vert: np.ndarray
@@ -285,6 +286,7 @@ class TriangleRuns:
     run_basis: np.ndarray | None
     order: np.ndarray
     run_pos: np.ndarray
+    run_dst: np.ndarray
 
     @property
     def n_run_pixels(self) -> int:
@@ -306,6 +308,8 @@ def triangle_runs(tables: ModelTables | WarpTables, vec: int = RUNS_VECTOR) -> T
     dest = np.concatenate([starts[t] + np.arange(counts[t]) for t in range(len(tris))])
     run_pos = np.empty(len(order), np.int64)
     run_pos[order] = dest
+    run_dst = np.full(M, -1, np.int32)
+    run_dst[dest] = order
     run_ab = np.zeros((2, M), np.float32)
     run_ab[:, dest] = np.asarray(tables.pixel_weights, dtype=np.float64)[order, 1:].T
     run_mean = run_basis = None
@@ -315,7 +319,7 @@ def triangle_runs(tables: ModelTables | WarpTables, vec: int = RUNS_VECTOR) -> T
         run_basis = np.zeros((tables.n_modes, M), np.float32)
         run_basis[:, dest] = np.asarray(tables.texture_basis)[order].T
     return TriangleRuns(tris.astype(np.int32), np.stack([starts, counts], axis=1).astype(np.int32), run_ab, run_mean,
-                        run_basis, order, run_pos)
+                        run_basis, order, run_pos, run_dst)
 
 
 @lru_cache(maxsize=1)
@@ -437,6 +441,7 @@ class OpenCLBackend(Backend):
             handle.tri_vert = self._const(runs.tri_vert, np.int32)
             handle.tri_run = self._const(runs.tri_run, np.int32)
             handle.run_ab = self._const(runs.run_ab, np.float32)
+            handle.run_dst = self._const(runs.run_dst, np.int32)
         else:
             handle.kernel = self.kernel("aam_sample.cl", build_options(warp, None, local_size=self.local_size), "aam_sample")
         return handle
@@ -543,15 +548,12 @@ class OpenCLBackend(Backend):
         return SampleResult(*self._finish("sample", ev, outs, q))
 
     def _sample_runs(self, d, frame: UploadedImage, sbuf, n: int, q) -> SampleResult:
-        """``aam_sample_runs`` on queue ``q``, then the run order undone."""
-        runs = d.runs
-        outs = self._outputs(q, ("textures", (n, runs.n_run_pixels), np.float32), ("n_outside", n, np.int32))
+        """``aam_sample_runs`` on queue ``q`` (it stores the samples in texture order)."""
+        outs = self._outputs(q, ("textures", (n, d.runs.order.size), np.float32), ("n_outside", n, np.int32))
         gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
         ev = d.kernel(q, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height), sbuf,
-                      np.int32(n), d.tri_vert, d.tri_run, d.run_ab, outs[0][1], outs[1][1])
-        tex, outside = self._finish("sample", ev, outs, q)
-        # np.take keeps rows contiguous (tex[:, run_pos] would be column-major: slow to use)
-        return SampleResult(np.take(tex, runs.run_pos, axis=1), outside)
+                      np.int32(n), d.tri_vert, d.tri_run, d.run_ab, d.run_dst, outs[0][1], outs[1][1])
+        return SampleResult(*self._finish("sample", ev, outs, q))
 
     def _score(self, model: PreparedModel, frame: UploadedImage, shapes, c, sigma_s, robust_scale=None) -> ScoreResult:
         handle = model.data
