@@ -284,3 +284,41 @@ def test_float32_standardise_matches_float64():
     np.testing.assert_allclose(b, a, atol=2e-5)
     assert not np.any(b[1, 2]) and not np.any(b[2, 5])
     np.testing.assert_allclose(b.mean(axis=-1)[[0, 0, 2], [0, 3, 1]], 0, atol=1e-5)
+
+
+@pytest.mark.parametrize("scale, angle_deg", [(1.0, 0.0), (1.3, 25.0)])
+def test_gradient_jacobian_matches_central_differences(model, sequence, scale, angle_deg):
+    """The Levenberg-Marquardt steps' Jacobian from the image gradient (chain rule through the
+    warp, the pose composition and the standardisation) against central differences of the
+    residual, column by column, at a pose turned and scaled (the frame warped to match)."""
+    i = sequence.training_frames[0]
+    p = np.array(model.stats["training_poses"][0])
+    c = np.array(model.stats["training_appearance"][0])
+    frame = sequence.frames[i].astype(np.float32)
+    centre = sequence.landmarks[i].mean(axis=0)
+    sim = sh.pose_from_similarity(scale, np.deg2rad(angle_deg), 0.0, 0.0)
+    sim[2:] = centre - sh.apply_pose(sim, centre[None])[0]  # about the object's centre
+    a, b = 1 + sim[0], sim[1]
+    frame = cv2.warpAffine(frame, np.array([[a, -b, sim[2]], [b, a, sim[3]]]), frame.shape[::-1], flags=cv2.INTER_LINEAR)
+    P, C = sh.compose_poses(sim, p)[None], c[None]
+    grad = Fitter(model, jacobian="gradient").jacobian_t(frame, P, C).astype(np.float64)
+    diff = Fitter(model, jacobian="differences").jacobian_t(frame, P, C).astype(np.float64)
+    assert grad.shape == diff.shape == (model.n_params, model.n_pixels)
+    # the image part only (the model's part, minus the texture basis, is the same in both)
+    grad[4:] += model.texture_basis.T
+    diff[4:] += model.texture_basis.T
+    cos = np.sum(grad * diff, axis=1) / (np.linalg.norm(grad, axis=1) * np.linalg.norm(diff, axis=1))
+    ratio = np.linalg.norm(grad, axis=1) / np.linalg.norm(diff, axis=1)
+    assert np.all(cos > GRADIENT_JACOBIAN_COS), cos
+    assert np.all((ratio > 0.75) & (ratio < 1.33)), ratio
+
+
+def test_jacobian_choice_is_checked(model):
+    with pytest.raises(ValueError, match="jacobian"):
+        Fitter(model, jacobian="analytic")
+
+
+#: Cosine between a column of the gradient Jacobian and the central differences' (both
+#: approximate the derivative of a bilinearly interpolated image, which is not smooth at pixel
+#: boundaries: they differ by the smoothing of each).
+GRADIENT_JACOBIAN_COS = 0.9

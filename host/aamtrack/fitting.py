@@ -42,7 +42,7 @@ from .backends import Backend, NumpyBackend
 from .checks import as_shape
 from .model import AppearanceModel, apply_update
 from .texture import residuals as texture_residuals
-from .texture import robust_error, standardise
+from .texture import FLAT_TEXTURE_STD, robust_error, standardise
 
 #: Search iterations per fit, unless told otherwise (the trackers' and the command line's default).
 DEFAULT_MAX_ITER = 30
@@ -58,6 +58,11 @@ DEFAULT_TOL = 0.03
 TRACKING_TOL = 1e-4
 
 DAMPING = (1.0, 0.5, 0.25, 0.125)
+
+#: How the Levenberg-Marquardt steps get their Jacobian (:meth:`Fitter.jacobian_t`).
+JACOBIANS = ("gradient", "differences")
+#: The image gradient's central difference, pixels each side.
+GRADIENT_STEP = 0.5
 
 
 @dataclass
@@ -124,7 +129,10 @@ class Fitter:
 
     def __init__(self, model: AppearanceModel, backend: Backend | None = None, max_iter: int = DEFAULT_MAX_ITER,
                  tol: float = DEFAULT_TOL, fine_tune_steps: int = 2, damping=DAMPING, pyramid: bool = True,
-                 robust_scale: float | None = None):
+                 robust_scale: float | None = None, jacobian: str = "gradient"):
+        if jacobian not in JACOBIANS:
+            raise ValueError(f"jacobian must be one of {', '.join(JACOBIANS)}, got {jacobian!r}")
+        self.jacobian = jacobian
         self.model = model
         self.backend = backend or NumpyBackend()
         if robust_scale is not None and not (np.isfinite(robust_scale) and robust_scale > 0):
@@ -145,6 +153,15 @@ class Fitter:
         size = model.reference_size
         # Central-difference steps: 0.5% in scale/rotation terms, 0.5% of the size, 5% of a mode's sd.
         self.jacobian_steps = np.concatenate([[5e-3, 5e-3, 5e-3 * size, 5e-3 * size], 0.05 * sd])
+        # The gradient Jacobian's constants: each texture pixel's reference-frame position is
+        # linear in the shape part of c (its triangle's barycentric combination of eq. 2's
+        # points): ref = ref_mean + c @ ref_modes, (2, m) and (2, k, m), float32
+        pv, pw = model.texture_table.pixel_vertices, model.texture_table.pixel_weights
+        n = model.n_points
+        mean = np.asarray(model.mean_shape, dtype=np.float64).T  # (2, n)
+        modes = np.asarray(model.shape_basis, dtype=np.float64).reshape(2, n, -1)  # (2, n, k): [x..; y..]
+        self.ref_mean = np.einsum("ml,dml->dm", pw, mean[:, pv]).astype(np.float32)
+        self.ref_modes = np.ascontiguousarray(np.einsum("ml,dmlk->dkm", pw, modes[:, pv]), dtype=np.float32)
 
     def residuals(self, frame, P: np.ndarray, C: np.ndarray) -> Residuals:
         """Residuals of states ``P (K, 4)``, ``C (K, k)`` on a frame (one backend call)."""
@@ -233,19 +250,9 @@ class Fitter:
         four damping values ``mu``, or ``None`` where none lowers the objective (a robust
         search: one reweighted step, the weights from the current residuals)."""
         m = self.model
-        K = m.n_params
-        h = self.jacobian_steps
-        deltas = np.vstack([np.diag(h), -np.diag(h)])
-        Pd, Cd = apply_update(np.repeat(P, 2 * K, axis=0), np.repeat(C, 2 * K, axis=0), deltas)
-        # r = standardise(texture) - model_texture(c), and the model texture is linear in c, so
-        # only the image's part is differenced; the model's part of J is its texture basis
-        # float32 standardisation: 2K textures in float64 cost more than the rest of the step
-        S = standardise(self.backend.sample(self.prepared, frame, m.image_shape(Pd, Cd)).textures, np.float32)
+        Jt = self.jacobian_t(frame, P, C)
         # J^T (K, m) in float32: its products are 18 x 18 and 18 numbers, each a sum over m
         # pixels (relative error about 1e-7), at 0.6 of the float64 time
-        Jt = S[:K] - S[K:]
-        Jt *= (1.0 / (2 * h)).astype(np.float32)[:, None]
-        Jt[4:] -= self.texture_basis_t
         w = self.pixel_weights(res.r[0])
         WJt = Jt if w is None else Jt * w.astype(np.float32)
         JtJ = (WJt @ Jt.T).astype(np.float64)
@@ -266,6 +273,65 @@ class Fitter:
         if not cand.objective[j] < res.objective[0]:
             return None
         return Ps[j:j + 1], Cs[j:j + 1], cand.take(slice(j, j + 1))
+
+    def jacobian_t(self, frame, P: np.ndarray, C: np.ndarray) -> np.ndarray:
+        """``J^T (K, m)`` float32, ``K = 4 + k``: the derivative of the residual of the state
+        ``P (1, 4)``, ``C (1, k)`` with respect to an update of it (:func:`~aamtrack.model.apply_update`).
+
+        ``r = standardise(texture) - model_texture(c)`` and the model texture is linear in
+        ``c``: its part of ``J`` is minus the texture basis. The image's part:
+
+        - ``"differences"``: central differences, ``2K`` textures sampled at the state moved by
+          ``+-jacobian_steps``;
+        - ``"gradient"`` (the default): by the chain rule, from the image gradient at each texture
+          pixel (central differences over +-``GRADIENT_STEP`` pixels: four textures of the
+          shape shifted in x and y) and the pixel's position as a function of the update (the
+          pose composed first, ``d pos = A(p) d(ref)``; the shape part through ``ref_modes``),
+          then through the standardisation, ``d t' = (d t - mean(d t) - t' mean(t' d t)) / sd``.
+          Five textures instead of ``2K`` (Cootes and Taylor's gradient images;
+          Baker and Matthews 2004 for the warp's Jacobian).
+        """
+        m = self.model
+        K = m.n_params
+        if self.jacobian == "differences":
+            h = self.jacobian_steps
+            deltas = np.vstack([np.diag(h), -np.diag(h)])
+            Pd, Cd = apply_update(np.repeat(P, 2 * K, axis=0), np.repeat(C, 2 * K, axis=0), deltas)
+            # float32 standardisation: 2K textures in float64 cost more than the rest of the step
+            S = standardise(self.backend.sample(self.prepared, frame, m.image_shape(Pd, Cd)).textures, np.float32)
+            Jt = S[:K] - S[K:]
+            Jt *= (1.0 / (2 * h)).astype(np.float32)[:, None]
+            Jt[4:] -= self.texture_basis_t
+            return Jt
+        p, c = P[0], np.asarray(C[0], dtype=np.float32)
+        e = GRADIENT_STEP
+        shifts = np.array([[0, 0], [e, 0], [-e, 0], [0, e], [0, -e]], dtype=np.float64)[:, None, :]
+        tex = self.backend.sample(self.prepared, frame, m.image_shape(p, C[0])[None] + shifts).textures
+        tex = np.asarray(tex, dtype=np.float32)
+        Ix = (tex[1] - tex[2]) * np.float32(0.5 / e)
+        Iy = (tex[3] - tex[4]) * np.float32(0.5 / e)
+        # the gradient turned into the reference frame: g = A(p)^T grad I, A = [[s, -b], [b, s]]
+        s_, b_ = np.float32(1 + p[0]), np.float32(p[1])
+        gx, gy = s_ * Ix + b_ * Iy, s_ * Iy - b_ * Ix
+        rx, ry = self.ref_mean[0] + c @ self.ref_modes[0], self.ref_mean[1] + c @ self.ref_modes[1]
+        Jt = np.empty((K, m.n_pixels), np.float32)
+        Jt[0] = gx * rx + gy * ry  # d(scale term a): A(p) ref
+        Jt[1] = gy * rx - gx * ry  # d(rotation term b): A(p) (-ref_y, ref_x)
+        Jt[2], Jt[3] = gx, gy  # translation
+        np.multiply(self.ref_modes[0], gx, out=Jt[4:])
+        Jt[4:] += self.ref_modes[1] * gy
+        t0 = tex[0].astype(np.float64)
+        d0 = t0 - t0.mean()
+        sd = float(np.sqrt(np.mean(d0 * d0)))
+        if sd <= FLAT_TEXTURE_STD:
+            Jt[:] = 0.0  # a flat texture standardises to zeros, whatever moves it
+        else:
+            tp = (d0 / sd).astype(np.float32)
+            Jt -= Jt.mean(axis=1, keepdims=True)
+            Jt -= np.outer(Jt @ tp * np.float32(1.0 / m.n_pixels), tp)
+            Jt *= np.float32(1.0 / sd)
+        Jt[4:] -= self.texture_basis_t
+        return Jt
 
     def fit_from_shape(self, frame, points: np.ndarray, max_iter: int | None = None, pyramid: bool = True) -> FitResult:
         """Search from a starting shape ``(n, 2)`` (x, y image pixels), coarse to fine where the
