@@ -58,6 +58,8 @@ DEFAULT_TOL = 0.03
 TRACKING_TOL = 1e-4
 
 DAMPING = (1.0, 0.5, 0.25, 0.125)
+#: The Levenberg-Marquardt damping values ``mu`` each step tries (the best is kept).
+LM_DAMPING = np.array([1e-3, 1e-2, 1e-1, 1.0])
 
 #: How the Levenberg-Marquardt steps get their Jacobian (:meth:`Fitter.jacobian_t`).
 JACOBIANS = ("gradient", "differences")
@@ -258,15 +260,19 @@ class Fitter:
         JtJ = (WJt @ Jt.T).astype(np.float64)
         g = (WJt @ res.r[0].astype(np.float32)).astype(np.float64)
         dia = np.diag(np.diag(JtJ) + 1e-12)
-        steps = []
-        for mu in (1e-3, 1e-2, 1e-1, 1.0):
-            try:
-                steps.append(-np.linalg.solve(JtJ + mu * dia, g))
-            except np.linalg.LinAlgError:
-                continue
-        if not steps:
-            return None
-        Ps, Cs = apply_update(np.repeat(P, len(steps), axis=0), np.repeat(C, len(steps), axis=0), np.array(steps))
+        try:  # the four damping values in one batched solve
+            steps = -np.linalg.solve(JtJ + LM_DAMPING[:, None, None] * dia, np.broadcast_to(g, (len(LM_DAMPING), len(g)))[..., None])[..., 0]
+        except np.linalg.LinAlgError:  # a singular system: each on its own, the singular ones left out
+            steps = []
+            for mu in LM_DAMPING:
+                try:
+                    steps.append(-np.linalg.solve(JtJ + mu * dia, g))
+                except np.linalg.LinAlgError:
+                    continue
+            if not steps:
+                return None
+            steps = np.array(steps)
+        Ps, Cs = apply_update(np.repeat(P, len(steps), axis=0), np.repeat(C, len(steps), axis=0), steps)
         Cs = m.clip_appearance(Cs)
         cand = self.residuals(frame, Ps, Cs)
         j = int(np.argmin(cand.objective))

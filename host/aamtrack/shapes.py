@@ -38,27 +38,29 @@ def apply_pose(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
     """
     pose = np.asarray(pose, dtype=np.float64)
     points = np.asarray(points, dtype=np.float64)
-    a = pose[..., 0, None]
-    b = pose[..., 1, None]
-    x = points[..., 0]
-    y = points[..., 1]
-    xo = (1 + a) * x - b * y + pose[..., 2, None]
-    yo = b * x + (1 + a) * y + pose[..., 3, None]
-    return np.stack([xo, yo], axis=-1)
+    # one matrix product per pose: [x y] @ [[1 + a, b], [-b, 1 + a]] + [tx, ty] (a search maps
+    # a few shapes at a time, where the cost is the number of NumPy calls, not their size)
+    A = np.empty(pose.shape[:-1] + (2, 2))
+    A[..., 0, 0] = A[..., 1, 1] = 1 + pose[..., 0]
+    A[..., 0, 1] = pose[..., 1]
+    A[..., 1, 0] = -pose[..., 1]
+    out = points @ A
+    out += pose[..., None, 2:]
+    return out
 
 
 def compose_poses(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
     """Pose of ``T_outer o T_inner`` (apply ``inner`` first); both ``(..., 4)``, broadcasting."""
     outer = np.asarray(outer, dtype=np.float64)
     inner = np.asarray(inner, dtype=np.float64)
-    a1, b1, tx1, ty1 = np.moveaxis(outer, -1, 0)
-    a2, b2, tx2, ty2 = np.moveaxis(inner, -1, 0)
-    s1, s2 = 1 + a1, 1 + a2
-    a = s1 * s2 - b1 * b2 - 1
-    b = b1 * s2 + s1 * b2
-    tx = s1 * tx2 - b1 * ty2 + tx1
-    ty = b1 * tx2 + s1 * ty2 + ty1
-    return np.stack([a, b, tx, ty], axis=-1)
+    s1, b1 = 1 + outer[..., 0], outer[..., 1]
+    s2, b2 = 1 + inner[..., 0], inner[..., 1]
+    out = np.empty(np.broadcast_shapes(outer.shape, inner.shape))
+    out[..., 0] = s1 * s2 - b1 * b2 - 1
+    out[..., 1] = b1 * s2 + s1 * b2
+    out[..., 2] = s1 * inner[..., 2] - b1 * inner[..., 3] + outer[..., 2]
+    out[..., 3] = b1 * inner[..., 2] + s1 * inner[..., 3] + outer[..., 3]
+    return out
 
 
 def invert_pose(pose: np.ndarray) -> np.ndarray:
