@@ -60,3 +60,27 @@ def test_shape_from_a_partial_open_contour(sequence):
         got = model.shape_from_contour(model.contour_points(truth))
         assert sh.normalised_error(got, truth) < 5e-3
         assert sh.normalised_error(model.contour_points(got), model.contour_points(truth)) < 5e-3
+
+
+@pytest.mark.parametrize("size", [1, 2, 7, 1000, 1001])
+def test_edge_thresholds_median_is_numpys(size):
+    """The edge map's median (one partition) is np.median's value, ties and odd and even sizes."""
+    from aamtrack.edgemap import _median
+
+    rng = np.random.default_rng(size)
+    for a in (rng.random(size).astype(np.float32), rng.integers(0, 4, size).astype(np.float32)):
+        assert _median(a.reshape(1, -1)) == float(np.median(a))
+
+
+def test_oriented_edge_map_codes_only_the_edges(sequence):
+    """Each Canny edge pixel carries 1 + its gradient's direction bin; the others 0."""
+    import cv2
+
+    from aamtrack.edgemap import BLUR_SIGMA, direction_bins, edge_map, oriented_edge_map
+
+    frame = sequence.frames[3]
+    edges, codes = edge_map(frame), oriented_edge_map(frame)
+    img = cv2.GaussianBlur(frame.astype(np.float32), (0, 0), BLUR_SIGMA)
+    gx, gy = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)
+    assert edges.any()
+    np.testing.assert_array_equal(codes, np.where(edges != 0, direction_bins(gx, gy) + 1, 0))

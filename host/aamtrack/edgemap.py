@@ -20,35 +20,53 @@ HIGH_MIN, HIGH_MAX = 40.0, 600.0
 BLUR_SIGMA = 1.0
 
 
+def _gradients(frame: np.ndarray):
+    """The blurred frame and its Sobel gradients, float32 ``(rows, cols)`` each: one blur and
+    one pair of Sobels serve the thresholds, the Canny input and the direction codes."""
+    img = cv2.GaussianBlur(np.asarray(frame, dtype=np.float32), (0, 0), BLUR_SIGMA)
+    return img, cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)
+
+
+def _median(a: np.ndarray) -> float:
+    """``np.median`` of a float32 array, in a quarter of its time: one partition at the upper
+    middle element, the lower one the largest below it (``np.median`` partitions at both)."""
+    a = a.ravel()
+    k = a.size // 2
+    part = np.partition(a, k)
+    if a.size % 2:
+        return float(part[k])
+    return float(np.mean(np.array([part[:k].max(), part[k]], dtype=a.dtype)))
+
+
+def _thresholds(gx: np.ndarray, gy: np.ndarray) -> tuple[float, float]:
+    high = float(np.clip(HIGH_OVER_MEDIAN * _median(cv2.magnitude(gx, gy)), HIGH_MIN, HIGH_MAX))
+    return 0.5 * high, high
+
+
 def canny_thresholds(frame: np.ndarray) -> tuple[float, float]:
     """``(low, high)`` Canny thresholds (Sobel L2 magnitude units) for a grey frame."""
-    img = cv2.GaussianBlur(np.asarray(frame, dtype=np.float32), (0, 0), BLUR_SIGMA)
-    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)
-    med = float(np.median(np.hypot(gx, gy)))
-    high = float(np.clip(HIGH_OVER_MEDIAN * med, HIGH_MIN, HIGH_MAX))
-    return 0.5 * high, high
+    _, gx, gy = _gradients(frame)
+    return _thresholds(gx, gy)
+
+
+def _canny(frame, low, high):
+    """Canny edges of a grey frame and the blurred frame's gradients ``(edges, gx, gy)``."""
+    img, gx, gy = _gradients(frame)
+    if low is None or high is None:
+        lo, hi = _thresholds(gx, gy)
+        low = lo if low is None else low
+        high = hi if high is None else high
+    img8 = np.clip(img + 0.5, 0, 255).astype(np.uint8)
+    return cv2.Canny(img8, float(low), float(high), L2gradient=True), gx, gy
 
 
 def edge_map(frame: np.ndarray, low: float | None = None, high: float | None = None) -> np.ndarray:
     """Canny edges ``(rows, cols) uint8`` (255 on edges) of a grey frame (0..255 grey levels)."""
-    f = np.asarray(frame, dtype=np.float32)
-    if low is None or high is None:
-        lo, hi = canny_thresholds(f)
-        low = lo if low is None else low
-        high = hi if high is None else high
-    img = cv2.GaussianBlur(f, (0, 0), BLUR_SIGMA)
-    img8 = np.clip(img + 0.5, 0, 255).astype(np.uint8)
-    return cv2.Canny(img8, float(low), float(high), L2gradient=True)
+    return _canny(frame, low, high)[0]
 
 
 #: Direction bins of an oriented edge map (the edge search's masks have one bit per bin).
 N_DIRECTIONS = 8
-
-
-def _gradients(frame: np.ndarray):
-    img = cv2.GaussianBlur(np.asarray(frame, dtype=np.float32), (0, 0), BLUR_SIGMA)
-    return cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)
 
 
 def direction_bins(vx: np.ndarray, vy: np.ndarray) -> np.ndarray:
@@ -60,10 +78,11 @@ def direction_bins(vx: np.ndarray, vy: np.ndarray) -> np.ndarray:
 def oriented_edge_map(frame: np.ndarray, low: float | None = None, high: float | None = None) -> np.ndarray:
     """The Canny edges of :func:`edge_map`, each coded ``1 + direction_bins(gradient)``
     (``(rows, cols) uint8``, 0 off the edges)."""
-    edges = edge_map(frame, low, high)
-    gx, gy = _gradients(frame)
-    codes = (direction_bins(gx, gy) + 1).astype(np.uint8)
-    return np.where(edges != 0, codes, 0).astype(np.uint8)
+    edges, gx, gy = _canny(frame, low, high)
+    on = edges != 0  # the directions of the edge pixels only (a few percent of the frame)
+    out = np.zeros(edges.shape, np.uint8)
+    out[on] = direction_bins(gx[on], gy[on]) + 1
+    return out
 
 
 def direction_masks(normals: np.ndarray, polarity: np.ndarray, spread: int = 1) -> np.ndarray:
@@ -99,7 +118,7 @@ def contour_polarity(images, shapes, contour_indices, closed: bool) -> np.ndarra
         else:
             tangent = np.gradient(q, axis=0)
         nrm = unit_normals(tangent)
-        gx, gy = _gradients(img)
+        _, gx, gy = _gradients(img)
         h, w = gx.shape
         ix = np.clip(np.round(q[:, 0]).astype(int), 0, w - 1)
         iy = np.clip(np.round(q[:, 1]).astype(int), 0, h - 1)
