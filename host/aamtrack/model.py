@@ -109,6 +109,9 @@ class AppearanceModel:
         self.shape_basis = self.shape_modes @ phi_cs / self.shape_weight  # (2n, k)
         self.texture_basis = self.texture_modes @ phi_cg  # (m, k)
         self._backend_tables = None
+        # eq. 2 as one product: the mean shape vector and the basis transposed (k, 2n)
+        self._mean_vector = sh.to_vector(self.mean_shape).astype(np.float64)
+        self._shape_basis_t = np.ascontiguousarray(self.shape_basis.T)
 
     @property
     def levels(self) -> list["AppearanceModel"]:
@@ -165,8 +168,19 @@ class AppearanceModel:
         return sh.to_points(vec)
 
     def image_shape(self, p: np.ndarray, c: np.ndarray) -> np.ndarray:
-        """Image-frame shapes ``(..., n, 2)`` (x, y pixels) of poses ``p (..., 4)`` and ``c (..., k)``."""
-        return sh.apply_pose(p, self.reference_shape(c))
+        """Image-frame shapes ``(..., n, 2)`` (x, y pixels) of poses ``p (..., 4)`` and ``c (..., k)``
+        (leading dimensions broadcast): eq. 2 placed by the pose, in one pass on the shape
+        vectors' x and y halves (a search and the particle filter make shapes on every step)."""
+        p = np.asarray(p, dtype=np.float64)
+        vec = np.asarray(c, dtype=np.float64) @ self._shape_basis_t
+        vec += self._mean_vector
+        n = self.n_points
+        x, y = vec[..., :n], vec[..., n:]
+        s, b = 1 + p[..., 0, None], p[..., 1, None]
+        out = np.empty(np.broadcast_shapes(x.shape, s.shape) + (2,))
+        out[..., 0] = s * x - b * y + p[..., 2, None]
+        out[..., 1] = b * x + s * y + p[..., 3, None]
+        return out
 
     def model_texture(self, c: np.ndarray) -> np.ndarray:
         """Eq. 3: standardised model textures ``(..., m)`` of ``c (..., k)``."""
