@@ -77,14 +77,16 @@ def make_tracker(kind, model, backend, n, seed=0, **kw):
     return AAMParticleFilter(model, backend, PFOptions(n_particles=n, seed=seed, **kw))
 
 
-def quality(seq, model, label, seeds=(0, 1, 2)):
+def quality(seq, model, label, seeds=(0, 1, 2), pf_options=None):
+    """Tracking quality per tracker and seed; ``pf_options``: more of aam-pf's options."""
     rows, data = [], []
     configs = [("aam", {}), ("ac-aam", {}), ("aam-pf", {}), ("aam-pf", {"refine_iterations": 0}),
                ("aam-pf", {"refine_iterations": 0, "recovery_updates": 0, "occlusion_spread": 0.0})]
     for kind, kw in configs:
         for seed in (seeds if kind != "aam" else (0,)):
             be = get_backend("opencl")
-            tr = make_tracker(kind, model, be, 500 if kind == "ac-aam" else 1000, seed, **kw)
+            extra = dict(pf_options or {}) if kind == "aam-pf" else {}
+            tr = make_tracker(kind, model, be, 500 if kind == "ac-aam" else 1000, seed, **{**extra, **kw})
             t = time.perf_counter()
             res = list(tr.track(seq.frames.astype(np.float32), seq.landmarks[0]))
             dt = time.perf_counter() - t
@@ -255,8 +257,8 @@ def main():
         hard = synthetic.make_hard_sequence()
         hmodel = train([hard.frames[i] for i in idx], [hard.landmarks[i] for i in idx], contour=hard.contour)
         seeds = (0,) if args.quick else (0, 1, 2)
-        r1, d1 = quality(seq, model, "built-in", seeds)
-        r2, d2 = quality(hard, hmodel, "hard", seeds)
+        r1, d1 = quality(seq, model, "built-in", seeds, pf_options)
+        r2, d2 = quality(hard, hmodel, "hard", seeds, pf_options)
         print(table(["sequence", "tracker", "seed", "median err", "ok before", "ok outside", "ok after", "occ precision", "occ recall", "fps"], r1 + r2))
         out["quality"] = d1 + d2
     with tempfile.TemporaryDirectory() as d:

@@ -3,7 +3,7 @@ import pytest
 
 from aamtrack.backends import NumpyBackend, get_backend
 from aamtrack.evaluation import score_track
-from aamtrack.trackers import AAMParticleFilter, AAMTracker, PFOptions
+from aamtrack.trackers import AAMParticleFilter, AAMTracker, PFOptions, make_tracker
 
 
 def run(tracker, seq, n=None):
@@ -118,12 +118,14 @@ def test_pixel_subset_is_stratified_by_triangle(model, step):
 @pytest.mark.parametrize("backend", ["opencl", "numpy"])
 def test_hierarchical_scoring_rescores_the_best_on_every_pixel(model, sequence, backend):
     """The cloud scored on 1 pixel in 4: the best tenth by that score carries its score on every
-    pixel, the rest their subset score scaled to the whole texture; the default scores every
-    particle on every pixel."""
+    pixel, the rest their subset score scaled to the whole texture; ``score_subset=1`` (the
+    paper's) scores every particle on every pixel, and the default is 1 in 8."""
     be = get_backend(backend)
-    full = AAMParticleFilter(model, be, PFOptions(n_particles=200, seed=1))
+    full = AAMParticleFilter(model, be, PFOptions(n_particles=200, seed=1, score_subset=1))
     hier = AAMParticleFilter(model, be, PFOptions(n_particles=200, seed=1, score_subset=4, rescore=0.1))
     assert full.subset is None and hier.subset[1] < model.n_pixels / 3
+    assert PFOptions().score_subset == 8 and AAMParticleFilter(model, be, PFOptions(n_particles=10)).subset is not None
+    assert make_tracker("aam-pf", model, be, paper=True).subset is None
     frame = be.upload(sequence.frames[3].astype(np.float32))
     full.start(sequence.frames[0].astype(np.float32), sequence.landmarks[0])
     P, C = full._predict(frame)

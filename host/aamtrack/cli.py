@@ -221,7 +221,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, metavar="TRACK.csv")
     p.add_argument("--paper", action="store_true",
                    help="the tracker exactly as the paper wrote it: aam-pf without the fit check, re-detection, "
-                        "refinement, recovery updates, growing noise and partial-occlusion weights; ac-aam with the "
+                        "refinement, recovery updates, growing noise, partial-occlusion weights and hierarchical "
+                        "scoring; ac-aam with the "
                         "contour's own occlusion test (flags given beside it still apply)")
     p.add_argument("--overlay", default=None, metavar="OUT.mp4", help="also write the frames with the estimate drawn (.mp4 or .avi)")
     p.add_argument("--plot", default=None, metavar="OUT.png", help="also write a plot of the track (centroid per frame, occlusion shaded)")

@@ -18,13 +18,13 @@ AAM_SEARCHING = ("aam", "ac-aam", "aam-pf")
 
 
 #: The options that give each tracker exactly as Hoffmann, Herbst and Hunter (2007) wrote it:
-#: aam-pf without the fit check, re-detection, refinement, recovery updates, growing noise and
-#: partial-occlusion weights;
+#: aam-pf without the fit check, re-detection, refinement, recovery updates, growing noise,
+#: partial-occlusion weights and hierarchical scoring;
 #: ac-aam with the contour's own occlusion test and no restarts. ``aam`` and ``ac`` are the
 #: paper's already.
 PAPER_OPTIONS = {
     "aam-pf": {"verify": False, "redetect_after": 0, "refine_iterations": 0, "recovery_updates": 0,
-               "occlusion_spread": 0.0, "partial_weights": False},
+               "occlusion_spread": 0.0, "partial_weights": False, "score_subset": 1},
     "ac-aam": {"verify": False, "restarts": 0},
 }
 

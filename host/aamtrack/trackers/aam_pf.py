@@ -72,8 +72,12 @@ class PFOptions:
     ``E_ref`` the median error of small perturbations of the training images (so ``rho = log 2``
     there); the threshold is ``rho`` at ``E = 0.8 m``, a normalised correlation of about 0.6
     with the model texture. ``refine_iterations``: bench/tracking.py measured that refining
-    cuts the median error about 3x for about 20% of the frame rate. Each field's help says the
-    rest; values are checked when the options are made.
+    cuts the median error about 3x for about 20% of the frame rate. ``score_subset`` and
+    ``rescore``: 1 in 8 pixels, then the best fifth on every pixel, tracked bench/real.py's
+    sequences as every pixel did (every row and seed the same but face-distractor's, one false
+    alarm fewer on two seeds), the synthetic ones within seed noise and the demo the same; with
+    the best tenth the demo had one false alarm more. Each field's help says the rest; values
+    are checked when the options are made.
     """
 
     n_particles: int = particles_option(1000)
@@ -91,10 +95,10 @@ class PFOptions:
     sigma_s: float | None = option(None, "Lorentzian scale sigma_s of eq. 16", POSITIVE,
                                    default_text="from the training residuals")
     sigma: float = option(0.2, "weight temperature sigma of eq. 17", POSITIVE)
-    score_subset: int = option(1, "hierarchical scoring: score every particle on one in N texture pixels (stratified "
+    score_subset: int = option(8, "hierarchical scoring: score every particle on one in N texture pixels (stratified "
                                "by triangle) first, then the best --rescore fraction on every pixel (1: every pixel "
                                "for every particle, the paper's)", COUNT, metavar="N")
-    rescore: float = option(0.1, "with --score-subset, the fraction of the particles (the best by the subset's score) "
+    rescore: float = option(0.2, "with --score-subset, the fraction of the particles (the best by the subset's score) "
                             "scored again on every pixel", FRACTION)
     occlusion_threshold: float | None = option(None, "rho above which a particle fits badly; occlusion when more "
                                                "than half do", POSITIVE, metavar="RHO", default_text="rho at E = 0.8 m")
