@@ -628,7 +628,7 @@ def test_both_queues_compute_the_same(device, variant):
     exp_E = ref.score(rh, frame, shapes.astype(np.float64), c.astype(np.float64), 4.0)
     exp_e = edge_search(edges, pts, nrm, 9)
     for queue in (be.queue, be.small_queue):
-        be.queue_for = lambda samples, q=queue: q
+        be.queue_for = lambda samples, limit=None, q=queue: q
         hd, fh = be.prepare(tables), be.upload(frame)
         got_s = be.sample(hd, fh, shapes)
         assert np.max(np.abs(got_s.textures - exp_s.textures)) < SAMPLE_ATOL
@@ -643,9 +643,18 @@ def test_small_launches_take_the_host_thread_queue(device):
     be = OpenCLBackend(device=device)
     if be.small_queue is be.queue:
         pytest.skip("no host-thread queue beside this device")
-    from aamtrack.backends.opencl import SMALL_LAUNCH_SAMPLES
+    from aamtrack.backends.opencl import SMALL_LAUNCH_SAMPLES, SMALL_SCORE_SAMPLES
     assert be.queue_for(SMALL_LAUNCH_SAMPLES) is be.small_queue
     assert be.queue_for(SMALL_LAUNCH_SAMPLES + 1) is be.queue
+    assert be.queue_for(SMALL_SCORE_SAMPLES, SMALL_SCORE_SAMPLES) is be.small_queue
+    assert be.queue_for(SMALL_SCORE_SAMPLES + 1, SMALL_SCORE_SAMPLES) is be.queue
+    # the score's launches take the limit of their own
+    seen = []
+    be.queue_for = lambda samples, limit=SMALL_LAUNCH_SAMPLES: seen.append(limit) or be.queue
+    tables = random_tables(np.random.default_rng(1), n_points=9, target_pixels=300, n_modes=2)[1]
+    frame = np.zeros((40, 50), np.float32)
+    be.score(be.prepare(tables), be.upload(frame), np.zeros((2, 9, 2)), np.zeros((2, 2)), 1.0)
+    assert seen[-1] == SMALL_SCORE_SAMPLES
     assert be.small_queue.device.int_ptr == be.host_thread_device.int_ptr != be.device.int_ptr
 
 

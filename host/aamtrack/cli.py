@@ -544,8 +544,9 @@ def cmd_demo(args) -> int:
 def cmd_devices(args) -> int:
     import os
 
-    from .backends.opencl import (HOST_QUEUE_ENV, RUNS_VECTOR, SMALL_LAUNCH_SAMPLES, applicable_variants, choose_device,
-                                  choose_variant, host_thread_companion, list_devices)
+    from .backends.opencl import (HOST_QUEUE_ENV, RUNS_VECTOR, SMALL_LAUNCH_SAMPLES, SMALL_SCORE_SAMPLES,
+                                  applicable_variants, choose_device, choose_variant, host_thread_companion,
+                                  list_devices)
     from .backends.tuning import autotune_default, cache_path, cached_for
     from .errors import BackendUnavailable
 
@@ -572,7 +573,8 @@ def cmd_devices(args) -> int:
             print(f"        kernel: aam_score_group, variant {v.name}: {v.reason}")
         companion = host_thread_companion(d)
         if companion is not None:
-            print(f"        small launches (up to {SMALL_LAUNCH_SAMPLES:,} samples) run in the calling thread, on PoCL's "
+            print(f"        small launches (up to {SMALL_LAUNCH_SAMPLES:,} samples, {SMALL_SCORE_SAMPLES:,} for the "
+                  f"score) run in the calling thread, on PoCL's "
                   f"single-threaded device {companion.name!r} ({HOST_QUEUE_ENV}=0 turns this off)")
         tuned = cached_for(d)
         if tuned:

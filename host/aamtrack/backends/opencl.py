@@ -51,6 +51,11 @@ RUNS_LOCAL_SIZE = 8
 #: up to about here its one core beats the threaded driver's two, whose hand-over costs more
 #: than the work (bench/sample.py measures both).
 SMALL_LAUNCH_SAMPLES = 1_000_000
+#: The same for the fused score, whose samples cost more (a model texture and a Lorentzian
+#: each): from about here its two cores win. On this project's 2-vCPU AMD EPYC, best of three
+#: interleaved: 0.2M samples 0.50 ms in the calling thread against 0.57 ms threaded, 0.5M 1.12
+#: against 0.94 ms, 1M 2.11 against 1.47 ms.
+SMALL_SCORE_SAMPLES = 300_000
 
 #: Work-items per work-group of the edge search (one point each).
 EDGE_LOCAL_SIZE = 64
@@ -491,11 +496,12 @@ class OpenCLBackend(Backend):
             self._bufs[name] = buf
         return buf
 
-    def queue_for(self, samples: int):
+    def queue_for(self, samples: int, limit: int = SMALL_LAUNCH_SAMPLES):
         """The queue of a launch of ``samples`` bilinear samples: the host-thread device's where
-        there is one and the launch is at most :data:`SMALL_LAUNCH_SAMPLES`, else the device's.
-        Every operation ends with a blocking copy back, so the two queues never overlap."""
-        return self.small_queue if samples <= SMALL_LAUNCH_SAMPLES else self.queue
+        there is one and the launch is at most ``limit`` (:data:`SMALL_LAUNCH_SAMPLES`; the
+        score's :data:`SMALL_SCORE_SAMPLES`), else the device's. Every operation ends with a
+        blocking copy back, so the two queues never overlap."""
+        return self.small_queue if samples <= limit else self.queue
 
     def _to_device(self, name: str, a, dtype, queue):
         a = np.ascontiguousarray(a, dtype=dtype)
@@ -566,7 +572,7 @@ class OpenCLBackend(Backend):
     def _run_score(self, handle, variant: KernelVariant, frame: UploadedImage, shapes, c, sigma_s, robust_scale,
                    record: bool = True) -> ScoreResult:
         n = len(shapes)
-        q = self.queue_for(n * handle.tables.n_pixels)
+        q = self.queue_for(n * handle.tables.n_pixels, SMALL_SCORE_SAMPLES)
         sbuf = self._to_device("shapes", shapes, np.float32, q)
         cbuf = self._to_device("c", c, np.float32, q)
         outs = self._outputs(q, ("E", n, np.float32), ("rho", n, np.float32), ("n_outside", n, np.int32))
