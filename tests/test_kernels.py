@@ -404,13 +404,11 @@ def test_triangle_runs_layout(seed):
     np.testing.assert_allclose(runs.run_mean[dest], tables.mean_texture[runs.order], rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(runs.run_basis[:, dest].T, tables.texture_basis[runs.order], rtol=1e-6, atol=1e-6)
     assert not np.any(runs.run_ab[:, pad]) and not np.any(runs.run_mean[pad]) and not np.any(runs.run_basis[:, pad])
-    np.testing.assert_array_equal(runs.run_pos[runs.order], dest)  # run order back to texture order
     np.testing.assert_array_equal(runs.run_dst[dest], runs.order)  # where the sample kernel stores each run pixel
     assert np.all(runs.run_dst[pad] == -1)
     warp_runs = triangle_runs(tables.warp, 8)  # a warp alone: the same layout, no model texture
     assert warp_runs.run_mean is None and warp_runs.run_basis is None
     np.testing.assert_array_equal(warp_runs.run_ab, runs.run_ab)
-    np.testing.assert_array_equal(warp_runs.run_pos, runs.run_pos)
     np.testing.assert_array_equal(warp_runs.run_dst, runs.run_dst)
 
 

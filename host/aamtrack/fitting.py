@@ -261,7 +261,8 @@ class Fitter:
         g = (WJt @ res.r[0].astype(np.float32)).astype(np.float64)
         dia = np.diag(np.diag(JtJ) + 1e-12)
         try:  # the four damping values in one batched solve
-            steps = -np.linalg.solve(JtJ + LM_DAMPING[:, None, None] * dia, np.broadcast_to(g, (len(LM_DAMPING), len(g)))[..., None])[..., 0]
+            rhs = np.broadcast_to(g, (len(LM_DAMPING), len(g)))[..., None]
+            steps = -np.linalg.solve(JtJ + LM_DAMPING[:, None, None] * dia, rhs)[..., 0]
         except np.linalg.LinAlgError:  # a singular system: each on its own, the singular ones left out
             steps = []
             for mu in LM_DAMPING:
@@ -294,8 +295,8 @@ class Fitter:
           shape shifted in x and y) and the pixel's position as a function of the update (the
           pose composed first, ``d pos = A(p) d(ref)``; the shape part through ``ref_modes``),
           then through the standardisation, ``d t' = (d t - mean(d t) - t' mean(t' d t)) / sd``.
-          Five textures instead of ``2K`` (Cootes and Taylor's gradient images;
-          Baker and Matthews 2004 for the warp's Jacobian).
+          Five textures instead of ``2K``: the steepest-descent images ``grad I dW/dp`` of
+          Baker and Matthews, "Lucas-Kanade 20 Years On" (IJCV 2004), at the current state.
         """
         m = self.model
         K = m.n_params

@@ -279,9 +279,8 @@ class TriangleRuns:
     pixel count); run_ab ``(2, M) float32``: barycentric coordinates 1 and 2 of each run pixel;
     run_mean ``(M,)`` and run_basis ``(k, M)``: the model texture per run pixel (0 in padding;
     ``None`` for the runs of a warp alone); order ``(m,)``: the texture pixel of each run pixel
-    that is not padding, in run order; run_pos ``(m,) int64``: the run pixel of each texture
-    pixel (``textures = run_textures[:, run_pos]``); run_dst ``(M,) int32``: the texture
-    pixel of each run pixel (-1 in the padding), where the sample kernel stores it.
+    that is not padding, in run order; run_dst ``(M,) int32``: the texture pixel of each run
+    pixel (-1 in the padding), where the sample kernel stores it.
     """
 
     tri_vert: np.ndarray
@@ -290,7 +289,6 @@ class TriangleRuns:
     run_mean: np.ndarray | None
     run_basis: np.ndarray | None
     order: np.ndarray
-    run_pos: np.ndarray
     run_dst: np.ndarray
 
     @property
@@ -311,8 +309,6 @@ def triangle_runs(tables: ModelTables | WarpTables, vec: int = RUNS_VECTOR) -> T
     starts = np.concatenate([[0], np.cumsum(padded)[:-1]])
     M = int(padded.sum())
     dest = np.concatenate([starts[t] + np.arange(counts[t]) for t in range(len(tris))])
-    run_pos = np.empty(len(order), np.int64)
-    run_pos[order] = dest
     run_dst = np.full(M, -1, np.int32)
     run_dst[dest] = order
     run_ab = np.zeros((2, M), np.float32)
@@ -324,7 +320,7 @@ def triangle_runs(tables: ModelTables | WarpTables, vec: int = RUNS_VECTOR) -> T
         run_basis = np.zeros((tables.n_modes, M), np.float32)
         run_basis[:, dest] = np.asarray(tables.texture_basis)[order].T
     return TriangleRuns(tris.astype(np.int32), np.stack([starts, counts], axis=1).astype(np.int32), run_ab, run_mean,
-                        run_basis, order, run_pos, run_dst)
+                        run_basis, order, run_dst)
 
 
 @lru_cache(maxsize=1)
