@@ -34,11 +34,20 @@ from ..backends import Backend
 from ..detection import (CheckOptions, Detector, FitCheck, accept_appearance_option, accept_error_option,
                          redetect_after_option, redetect_every_option, redetection_due, tracking_detector,
                          verify_option)
-from ..fitting import DEFAULT_MAX_ITER, TRACKING_TOL, Fitter
+from ..fitting import DEFAULT_MAX_ITER, Fitter
 from ..model import AppearanceModel
 from ..options import ITERATIONS, option, with_overrides
 from .ac import ACOptions, ACTracker
 from .base import FrameResult, Tracker, max_spread_option, occlusion_spread_option
+
+
+#: Each frame's AAM search stops its regression phase at a relative step of 3% and finishes with
+#: four Levenberg-Marquardt steps (the gradient Jacobian's steps converge further than the
+#: regression's small ones): on bench/tracking.py's synthetic sequences, in turns with the
+#: trackers' 1e-4 and two steps, median error 0.0044 / 0.0037 (built-in / hard) against
+#: 0.0058 / 0.0057 at 1.3x the frame rate, every other column the same.
+SEARCH_TOL = 0.03
+SEARCH_LM_STEPS = 4
 
 
 @dataclass(frozen=True)
@@ -73,7 +82,8 @@ class ACAAMTracker(Tracker):
             options = ACAAMOptions(**{f.name: getattr(options, f.name) for f in dataclasses.fields(ACOptions)})
         self.opt = with_overrides(options, ACAAMOptions, overrides)
         self.model = model
-        self.fitter = Fitter(model, backend, max_iter=max_iter, tol=TRACKING_TOL, pyramid=False)  # trackers search the finest level
+        # trackers search the finest level
+        self.fitter = Fitter(model, backend, max_iter=max_iter, tol=SEARCH_TOL, fine_tune_steps=SEARCH_LM_STEPS, pyramid=False)
         self.backend = self.fitter.backend
         self.ac = ACTracker(model, self.backend, self.opt)
         self.check = FitCheck(model, CheckOptions(self.opt.accept_error, self.opt.accept_appearance))
