@@ -72,7 +72,10 @@ class PFOptions:
     ``E_ref`` the median error of small perturbations of the training images (so ``rho = log 2``
     there); the threshold is ``rho`` at ``E = 0.8 m``, a normalised correlation of about 0.6
     with the model texture. ``refine_iterations``: bench/tracking.py measured that refining
-    cuts the median error about 3x for about 20% of the frame rate. ``score_subset`` and
+    cuts the median error about 3x for about 20% of the frame rate; with the gradient Jacobian's
+    Levenberg-Marquardt steps one regression iteration before them tracks as three did
+    (bench/real.py every row and seed, the synthetic sequences and the demo the same) at
+    1.05-1.09x the frame rate. ``score_subset`` and
     ``rescore``: 1 in 8 pixels, then the best fifth on every pixel, tracked bench/real.py's
     sequences as every pixel did (every row and seed the same but face-distractor's, one false
     alarm fewer on two seeds), the synthetic ones within seed noise and the demo the same; with
@@ -103,7 +106,7 @@ class PFOptions:
     occlusion_threshold: float | None = option(None, "rho above which a particle fits badly; occlusion when more "
                                                "than half do", POSITIVE, metavar="RHO", default_text="rho at E = 0.8 m")
     estimate: str = option("mean", "the estimate: the weighted mean or the best particle", choices=("mean", "best"))
-    refine_iterations: int = option(3, "AAM search iterations refining the estimate when not occluded, each "
+    refine_iterations: int = option(1, "AAM search iterations refining the estimate when not occluded, each "
                                     "refinement ending with the search's 2 Levenberg-Marquardt steps (0: off)",
                                     ITERATIONS, flag="--refine", metavar="ITER")
     occlusion_spread: float = occlusion_spread_option(0.25)
