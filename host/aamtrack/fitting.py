@@ -54,7 +54,7 @@ DEFAULT_MAX_ITER = 30
 #: side: 100% / 100% / 96% at 5 / 10 / 20% starts against 100% / 100% / 98%, median error
 #: 0.0050-0.0051 both, 25% and 30% sweeps 94% and 79% both) at 0.63 of the time.
 DEFAULT_TOL = 0.03
-#: The trackers' tolerance: their frame-to-frame searches stay as they were measured.
+#: The aam and aam-pf trackers' tolerance (AC-AAM's search has its own: trackers.ac_aam.SEARCH_TOL).
 TRACKING_TOL = 1e-4
 
 DAMPING = (1.0, 0.5, 0.25, 0.125)
