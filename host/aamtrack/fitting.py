@@ -38,8 +38,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import pyramid as levels
+from . import shapes as sh
 from .backends import Backend, NumpyBackend
 from .checks import as_shape
+from .mesh import warp_positions
 from .model import AppearanceModel, apply_update
 from .texture import residuals as texture_residuals
 from .texture import FLAT_TEXTURE_STD, robust_error, standardise
@@ -65,6 +67,8 @@ LM_DAMPING = np.array([1e-3, 1e-2, 1e-1, 1.0])
 JACOBIANS = ("gradient", "differences")
 #: The image gradient's central difference, pixels each side.
 GRADIENT_STEP = 0.5
+#: The shape's shifts sampled for it, ``(5, 1, 2)`` (x, y): none, +-x, +-y.
+GRADIENT_SHIFTS = GRADIENT_STEP * np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]], dtype=np.float64)[:, None, :]
 
 
 @dataclass
@@ -158,12 +162,11 @@ class Fitter:
         # The gradient Jacobian's constants: each texture pixel's reference-frame position is
         # linear in the shape part of c (its triangle's barycentric combination of eq. 2's
         # points): ref = ref_mean + c @ ref_modes, (2, m) and (2, k, m), float32
-        pv, pw = model.texture_table.pixel_vertices, model.texture_table.pixel_weights
-        n = model.n_points
-        mean = np.asarray(model.mean_shape, dtype=np.float64).T  # (2, n)
-        modes = np.asarray(model.shape_basis, dtype=np.float64).reshape(2, n, -1)  # (2, n, k): [x..; y..]
-        self.ref_mean = np.einsum("ml,dml->dm", pw, mean[:, pv]).astype(np.float32)
-        self.ref_modes = np.ascontiguousarray(np.einsum("ml,dmlk->dkm", pw, modes[:, pv]), dtype=np.float32)
+        # (the warp is linear in the shape: warp the mean shape and each mode as shapes)
+        basis = np.concatenate([model.mean_shape[None], sh.to_points(model.shape_basis.T)]).astype(np.float64)
+        pos = warp_positions(basis, model.texture_table.pixel_vertices, model.texture_table.pixel_weights)  # (1 + k, m, 2)
+        self.ref_mean = np.ascontiguousarray(pos[0].T, dtype=np.float32)
+        self.ref_modes = np.ascontiguousarray(pos[1:].transpose(2, 0, 1), dtype=np.float32)
 
     def residuals(self, frame, P: np.ndarray, C: np.ndarray) -> Residuals:
         """Residuals of states ``P (K, 4)``, ``C (K, k)`` on a frame (one backend call)."""
@@ -311,12 +314,10 @@ class Fitter:
             Jt[4:] -= self.texture_basis_t
             return Jt
         p, c = P[0], np.asarray(C[0], dtype=np.float32)
-        e = GRADIENT_STEP
-        shifts = np.array([[0, 0], [e, 0], [-e, 0], [0, e], [0, -e]], dtype=np.float64)[:, None, :]
-        tex = self.backend.sample(self.prepared, frame, m.image_shape(p, C[0])[None] + shifts).textures
+        tex = self.backend.sample(self.prepared, frame, m.image_shape(p, C[0])[None] + GRADIENT_SHIFTS).textures
         tex = np.asarray(tex, dtype=np.float32)
-        Ix = (tex[1] - tex[2]) * np.float32(0.5 / e)
-        Iy = (tex[3] - tex[4]) * np.float32(0.5 / e)
+        Ix = (tex[1] - tex[2]) * np.float32(0.5 / GRADIENT_STEP)
+        Iy = (tex[3] - tex[4]) * np.float32(0.5 / GRADIENT_STEP)
         # the gradient turned into the reference frame: g = A(p)^T grad I, A = [[s, -b], [b, s]]
         s_, b_ = np.float32(1 + p[0]), np.float32(p[1])
         gx, gy = s_ * Ix + b_ * Iy, s_ * Iy - b_ * Ix

@@ -163,17 +163,20 @@ class AppearanceModel:
     # -- synthesis (eqs. 2, 3) --------------------------------------------------------------------
     def reference_shape(self, c: np.ndarray) -> np.ndarray:
         """Eq. 2: reference-frame shapes ``(..., n, 2)`` of appearance ``c (..., k)``."""
-        c = np.asarray(c, dtype=np.float64)
-        vec = sh.to_vector(self.mean_shape) + c @ self.shape_basis.T
-        return sh.to_points(vec)
+        return sh.to_points(self._shape_vectors(c))
+
+    def _shape_vectors(self, c: np.ndarray) -> np.ndarray:
+        """Eq. 2 as vectors ``(..., 2n)`` ``[x1..xn, y1..yn]`` of ``c (..., k)``."""
+        vec = np.asarray(c, dtype=np.float64) @ self._shape_basis_t
+        vec += self._mean_vector
+        return vec
 
     def image_shape(self, p: np.ndarray, c: np.ndarray) -> np.ndarray:
         """Image-frame shapes ``(..., n, 2)`` (x, y pixels) of poses ``p (..., 4)`` and ``c (..., k)``
         (leading dimensions broadcast): eq. 2 placed by the pose, in one pass on the shape
         vectors' x and y halves (a search and the particle filter make shapes on every step)."""
         p = np.asarray(p, dtype=np.float64)
-        vec = np.asarray(c, dtype=np.float64) @ self._shape_basis_t
-        vec += self._mean_vector
+        vec = self._shape_vectors(c)
         n = self.n_points
         x, y = vec[..., :n], vec[..., n:]
         s, b = 1 + p[..., 0, None], p[..., 1, None]
