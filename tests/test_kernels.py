@@ -83,6 +83,38 @@ def test_every_kernel_file_builds(device, fname, variant):
     be.program(fname, build_options(tables, be.variant, runs))
 
 
+def test_scalar_argument_types_are_read_from_the_sources(device):
+    """Every kernel's argument list, as read from its source for pyopencl's scalar packing, has
+    the kernel's argument count (CL_KERNEL_NUM_ARGS), pointers as None and scalars typed; a
+    signature the reader cannot type is an error, not a guess."""
+    import re
+
+    from aamtrack.backends.opencl import kernel_scalar_dtypes
+    be = backend_or_skip(device, None)
+    rng = np.random.default_rng(1)
+    _, tables = random_tables(rng)
+    seen = 0
+    for fname in KERNEL_FILES:
+        src = (kernel_dir() / fname).read_text()
+        for name in re.findall(r"__kernel\b[^;{]*?\bvoid\s+(\w+)\s*\(", src):
+            variant = choose_variant(be.device, "group" if name.endswith(("_group", "sample")) else None)
+            runs = triangle_runs(tables) if variant.kernel == "runs" else None
+            opts = build_options(tables, variant, runs) if fname in ("aam_sample.cl", "aam_score.cl") else [f"-I{kernel_dir()}"]
+            if name.endswith("_runs") and variant.kernel != "runs":
+                continue  # the runs kernels build only where their variant runs
+            knl = be.kernel(fname, opts, name)
+            dtypes = kernel_scalar_dtypes(src, name)
+            assert len(dtypes) == knl.num_args, name
+            assert dtypes[0] is None and any(t is not None for t in dtypes), name  # a buffer first, a count somewhere
+            seen += 1
+    assert seen >= 5
+    assert kernel_scalar_dtypes("__kernel void k(__global float *a, const int n, float s) {}", "k") == [None, np.int32, np.float32]
+    with pytest.raises(ValueError, match="neither a pointer"):
+        kernel_scalar_dtypes("__kernel void k(__global float *a, const double x) {}", "k")
+    with pytest.raises(ValueError, match="not found"):
+        kernel_scalar_dtypes("__kernel void k(__global float *a) {}", "other")
+
+
 def backend_or_skip(device, variant):
     """An OpenCL backend running ``variant`` (``runs-pairs``, ``runs-4byte``: the runs kernel
     with either load style), with NaN-prefilled outputs; skips where the device cannot run

@@ -60,6 +60,31 @@ SMALL_SCORE_SAMPLES = 300_000
 #: Work-items per work-group of the edge search (one point each).
 EDGE_LOCAL_SIZE = 64
 
+#: OpenCL C scalar types of kernel arguments and the NumPy types pyopencl packs them as.
+SCALAR_TYPES = {"int": np.int32, "uint": np.uint32, "float": np.float32}
+
+
+def kernel_scalar_dtypes(source: str, name: str) -> list:
+    """The argument types of kernel ``name`` in OpenCL C ``source``, as pyopencl's
+    ``Kernel.set_scalar_arg_dtypes`` takes them: ``None`` for a pointer (a buffer), else the
+    NumPy type of the scalar. Declared, pyopencl packs a call's scalars in one step (about 1 us
+    on a 2-vCPU machine) instead of inspecting each (about 11 us per scalar argument).
+    Read from the source so that the kernels' signatures stay their only statement."""
+    found = re.search(r"__kernel\b[^;{]*?\bvoid\s+" + re.escape(name) + r"\s*\(([^)]*)\)", source)
+    if found is None:
+        raise ValueError(f"kernel {name} not found in the source")
+    out = []
+    for param in found.group(1).split(","):
+        if "*" in param:
+            out.append(None)
+            continue
+        words = param.replace("const", " ").split()
+        if len(words) != 2 or words[0] not in SCALAR_TYPES:
+            raise ValueError(f"kernel {name}: argument {param.strip()!r} is neither a pointer nor one of "
+                             f"{', '.join(SCALAR_TYPES)}")
+        out.append(SCALAR_TYPES[words[0]])
+    return out
+
 
 @lru_cache(maxsize=1)
 def kernel_dir() -> Path:
@@ -403,11 +428,14 @@ class OpenCLBackend(Backend):
     # -- programs ------------------------------------------------------------------------------
     def kernel(self, filename: str, options: list[str], name: str):
         """Kernel ``name`` of :meth:`program` ``(filename, options)``, retrieved once and kept
-        (each retrieval would make a new kernel object)."""
+        (each retrieval would make a new kernel object), its scalar arguments declared
+        (:func:`kernel_scalar_dtypes`)."""
         key = (filename, tuple(options), name)
         knl = self._kernels.get(key)
         if knl is None:
-            knl = self._kernels[key] = self.cl.Kernel(self.program(filename, options), name)
+            knl = self.cl.Kernel(self.program(filename, options), name)
+            knl.set_scalar_arg_dtypes(kernel_scalar_dtypes((kernel_dir() / filename).read_text(), name))
+            self._kernels[key] = knl
         return knl
 
     def program(self, filename: str, options: list[str]):
