@@ -142,3 +142,15 @@ def test_hierarchical_scoring_rescores_the_best_on_every_pixel(model, sequence, 
     assert np.median(np.abs(b.E[rest] / a.E[rest] - 1)) < 0.15
     # the few states of a check are scored on every pixel
     np.testing.assert_allclose(hier._measure(frame, P[:3], C[:3]).E, a.E[:3], rtol=1e-6)
+    # the robust error (the partial-occlusion weights') the same way: the best tenth by the
+    # subset's robust error on every pixel, the rest scaled
+    Cc = model.clip_appearance(C)
+    shapes = model.image_shape(P, Cc)
+    robust = np.asarray(hier._hierarchical_scores(frame, shapes, Cc, 0.5)[0])
+    sub_r = np.asarray(be.score(handle, frame, shapes, Cc, 1.0, 0.5).E, np.float64)
+    full_r = np.asarray(be.score(hier.prepared, frame, shapes, Cc, 1.0, 0.5).E, np.float64)
+    best_r = np.argsort(sub_r, kind="stable")[:20]
+    rest_r = np.setdiff1d(np.arange(200), best_r)
+    np.testing.assert_allclose(robust[best_r], full_r[best_r], rtol=1e-6)
+    np.testing.assert_allclose(robust[rest_r], model.n_pixels / m_sub * sub_r[rest_r], rtol=1e-6)
+    assert not np.allclose(full_r, a.E)  # it is the robust error, not eq. 4's

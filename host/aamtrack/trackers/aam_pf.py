@@ -35,8 +35,9 @@ Beyond the paper (each can be turned off, and ``--paper`` turns them all off):
   the random walk did not reach);
 - partial-occlusion weights: when every particle fits badly by its total error, but the best of
   them still has under 70% of its pixels as outliers by the robust error (a partial occluder),
-  the particles are weighed by the robust error instead of uniformly, so that the
-  visible part of the object keeps the cloud on it; not after 3 frames in a row with nothing
+  the particles are weighed by the robust error instead of uniformly (scored hierarchically
+  like the total error, where ``score_subset`` is on), so that the visible part of the object
+  keeps the cloud on it; not after 3 frames in a row with nothing
   of it seen (a full occlusion) until the next good estimate.
 
 Noise is composed in the reference frame like the AAM update, with the translation given in
@@ -297,7 +298,8 @@ class AAMParticleFilter(Tracker):
         """``E``, ``rho`` (float64) and ``n_outside`` (int32) of every particle: on the pixel
         subset, scaled to the whole texture (``E`` and the outside count by ``m / m_sub``; ``rho``
         with ``sigma_s`` scaled by ``sqrt(m_sub / m)``, which is the same), then the best
-        ``rescore`` fraction by that on every pixel."""
+        ``rescore`` fraction by that on every pixel. ``robust``: the robust error's
+        ``sigma_p`` (its ``E`` then), or ``None`` for eq. 4's."""
         m = self.model.n_pixels
         handle, m_sub = self.subset
         ratio = m / m_sub
@@ -368,9 +370,11 @@ class AAMParticleFilter(Tracker):
         sp = float(np.sqrt(sp2))
         limit = self.PARTIAL_LIMIT * m.n_pixels * sp2
 
-        def robust(rows):
-            res = self.backend.score(self.prepared, frame, m.image_shape(meas.P[rows], meas.C[rows]), meas.C[rows],
-                                     self.opt.sigma_s, sp)
+        def robust(rows, cloud=False):
+            shapes = m.image_shape(meas.P[rows], meas.C[rows])
+            if cloud and self.subset is not None:  # hierarchical, as the cloud's total error
+                return self._hierarchical_scores(frame, shapes, meas.C[rows], sp)[0]
+            res = self.backend.score(self.prepared, frame, shapes, meas.C[rows], self.opt.sigma_s, sp)
             return np.asarray(res.E, dtype=np.float64)
 
         # the best few by the total error first: under a full occluder (the long case) none of
@@ -378,7 +382,7 @@ class AAMParticleFilter(Tracker):
         few = np.argsort(meas.rho)[:self.PARTIAL_PROBE]
         if not np.nanmin(robust(few)) < limit:
             return None
-        E = robust(slice(None))
+        E = robust(slice(None), cloud=True)
         if not np.nanmin(E) < limit:
             return None
         # 2 sigma_s^2 = E_ref carried over to the robust error: m g(sigma_p^2) = m sigma_p^2 / 2
