@@ -115,6 +115,24 @@ def test_scalar_argument_types_are_read_from_the_sources(device):
         kernel_scalar_dtypes("__kernel void k(__global float *a) {}", "other")
 
 
+def test_a_cpu_device_limits_the_host_blas_to_one_thread(device):
+    """On a CPU device the backend limits the host's BLAS to one thread (its spinning threads
+    would take the kernels' cores); ``blas_threads=None`` leaves it as it was."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    if not OpenCLBackend(device=device, blas_threads=None).device.type & cl.device_type.CPU:
+        pytest.skip("not a CPU device")
+    blas = lambda: [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]  # noqa: E731
+    if not blas():
+        pytest.skip("no BLAS that threadpoolctl controls")
+    threadpool_limits(limits=2, user_api="blas")
+    before = blas()
+    OpenCLBackend(device=device, blas_threads=None)
+    assert blas() == before
+    OpenCLBackend(device=device)
+    assert blas() == [1] * len(before)
+
+
 def backend_or_skip(device, variant):
     """An OpenCL backend running ``variant`` (``runs-pairs``, ``runs-4byte``: the runs kernel
     with either load style), with NaN-prefilled outputs; skips where the device cannot run

@@ -154,6 +154,19 @@ def _is_host_thread_device(device) -> bool:
     return "Portable Computing Language" in device.platform.name and device.name.startswith("basic")
 
 
+def limit_host_blas(threads: int) -> None:
+    """Limit the host's BLAS (NumPy's OpenBLAS, or MKL) to ``threads`` threads, for the rest of
+    the process (``threadpoolctl``). Beside a CPU device this is what keeps the device's own
+    threads at full speed: OpenBLAS's threads keep spinning for a while after each threaded
+    product (the host's image shapes of 10^4 particles, the search's ``J^T J``), on the cores
+    the kernels run on. Measured on a 2-vCPU machine, aam-pf at 10^4 particles: its score
+    kernels 18-20 ms each with two BLAS threads, 9.7-10 ms with one (and the same calls replayed
+    back to back, 9.7-10 ms either way)."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=int(threads), user_api="blas")
+
+
 def _cl():
     request_host_thread_device()
     try:
@@ -377,17 +390,21 @@ class OpenCLBackend(Backend):
 
     ``variant``: one of :data:`VARIANTS` or ``None`` (:func:`choose_variant`); a variant that
     cannot run on the device raises :class:`BackendUnavailable`. ``profile``: record kernel
-    events (:meth:`profile_times`). Results are float32.
+    events (:meth:`profile_times`). Results are float32. ``blas_threads``: on a CPU device, the
+    host's BLAS is limited to this many threads from here on in the process
+    (:func:`limit_host_blas`; ``None`` leaves it as it is).
     """
 
     name = "opencl"
     result_dtype = np.float32
 
     def __init__(self, device: str | None = None, profile: bool = False, local_size: int = 64,
-                 variant: str | None = None, autotune: bool | None = None):
+                 variant: str | None = None, autotune: bool | None = None, blas_threads: int | None = 1):
         cl = _cl()
         self.cl = cl
         self.device = choose_device(device)
+        if blas_threads is not None and self.device.type & cl.device_type.CPU:
+            limit_host_blas(blas_threads)
         props = cl.command_queue_properties.PROFILING_ENABLE if profile else 0
         #: PoCL's single-threaded device beside a threaded one, for small launches (or None)
         self.host_thread_device = host_thread_companion(self.device)
