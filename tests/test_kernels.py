@@ -585,18 +585,38 @@ def test_variant_table():
 
 
 def test_programs_are_cached_per_backend(device):
-    """Programs live on the backend (so with its context), built once per source and options."""
+    """Programs live on the backend (so with its context), built once per source, options and
+    device, at a kernel's first launch on a device: a prepared model whose kernels never run
+    builds nothing, and a launch on the other queue builds for that queue's device."""
     import gc
     import weakref
 
     from aamtrack.backends import opencl
     rng = np.random.default_rng(23)
-    _, tables = random_tables(rng)
-    be = OpenCLBackend(device=device)
-    be.prepare(tables)
+    ref_pts, tables = random_tables(rng)
+    be = OpenCLBackend(device=device, autotune=False)
+    handle = be.prepare(tables)
+    assert len(be._programs) == 0
+    frame = frame_of(rng, 90, 70)
+    shapes = random_shapes(rng, ref_pts, 3, 90, 70)
+    c = rng.normal(size=(3, tables.n_modes))
+
+    def run():
+        be.sample(handle, frame, shapes)
+        be.score(handle, frame, shapes, c, 1.0)
+
+    run()
     n = len(be._programs)
+    assert n == 2
     be.prepare(tables)
-    assert len(be._programs) == n > 0
+    run()
+    assert len(be._programs) == n
+    if be.small_queue is not be.queue:  # the same kernels launched on the threaded device
+        be.small_queue, saved = be.queue, be.small_queue
+        run()
+        assert len(be._programs) == 2 * n
+        be.small_queue = saved
+    del run, handle  # a handle holds its backend
     assert not any(isinstance(v, dict) and v for k, v in vars(opencl).items() if k.isupper() and k.startswith("_"))
     ctx = weakref.ref(be.context)
     del be

@@ -385,6 +385,39 @@ def build_options(tables: ModelTables | WarpTables | None, variant: KernelVarian
     return opts
 
 
+class DeviceKernel:
+    """Kernel ``name`` of a backend's program ``(filename, options)``, built for each device of
+    the backend's context at its first launch there, its scalar arguments declared
+    (:func:`kernel_scalar_dtypes`). A program costs about 30 ms a device to build even from
+    PoCL's cache (2-vCPU AMD EPYC), and most of them run on one of a backend's two devices
+    only (the host-thread device for small launches, the threaded one for large), some on
+    neither (a pixel subset's sample kernel). Called like a pyopencl kernel, queue first."""
+
+    def __init__(self, backend: "OpenCLBackend", filename: str, options: list[str], name: str):
+        self.backend = backend
+        self.filename = filename
+        self.options = list(options)
+        self.name = name
+        self.scalar_dtypes = kernel_scalar_dtypes((kernel_dir() / filename).read_text(), name)
+        self._by_device: dict = {}
+
+    def on(self, device):
+        """The pyopencl kernel built for ``device``."""
+        knl = self._by_device.get(device)
+        if knl is None:
+            knl = self.backend.cl.Kernel(self.backend.program(self.filename, self.options, [device]), self.name)
+            knl.set_scalar_arg_dtypes(self.scalar_dtypes)
+            self._by_device[device] = knl
+        return knl
+
+    @property
+    def num_args(self) -> int:
+        return self.on(self.backend.device).num_args
+
+    def __call__(self, queue, *args, **kwargs):
+        return self.on(queue.device)(queue, *args, **kwargs)
+
+
 class OpenCLBackend(Backend):
     """Backend running the kernels of ``kernels/`` on one OpenCL device (see the module docstring).
 
@@ -433,8 +466,8 @@ class OpenCLBackend(Backend):
                          and len(applicable_variants(self.device)) > 1)
         #: once decided: ``{"variant", "times_ms", "source": "measured" | "cache", "key"}``
         self.tuning: dict | None = None
-        self._programs: dict = {}  # (source hash, options) -> Program, for this backend's context only
-        self._kernels: dict = {}  # (file, options, name) -> Kernel
+        self._programs: dict = {}  # (source hash, options, devices) -> Program, for this backend's context only
+        self._kernels: dict = {}  # (file, options, name) -> DeviceKernel
         self._bufs: dict = {}
         #: Tests set this: outputs are pre-filled with NaN (ints with -1) so an unwritten one shows.
         self.prefill_outputs = False
@@ -443,31 +476,32 @@ class OpenCLBackend(Backend):
         return f"OpenCLBackend({self.device.name!r}, {self.device.platform.name!r}, variant={self.variant.name!r})"
 
     # -- programs ------------------------------------------------------------------------------
-    def kernel(self, filename: str, options: list[str], name: str):
-        """Kernel ``name`` of :meth:`program` ``(filename, options)``, retrieved once and kept
-        (each retrieval would make a new kernel object), its scalar arguments declared
-        (:func:`kernel_scalar_dtypes`)."""
+    def kernel(self, filename: str, options: list[str], name: str) -> "DeviceKernel":
+        """Kernel ``name`` of :meth:`program` ``(filename, options)``, made once and kept (each
+        retrieval would make a new kernel object); built for a device at its first launch there
+        (:class:`DeviceKernel`)."""
         key = (filename, tuple(options), name)
         knl = self._kernels.get(key)
         if knl is None:
-            knl = self.cl.Kernel(self.program(filename, options), name)
-            knl.set_scalar_arg_dtypes(kernel_scalar_dtypes((kernel_dir() / filename).read_text(), name))
-            self._kernels[key] = knl
+            knl = self._kernels[key] = DeviceKernel(self, filename, options, name)
         return knl
 
-    def program(self, filename: str, options: list[str]):
-        """Build one ``.cl`` file of ``kernels/`` (once per source and options on this backend's
-        context); errors name the file, the options and the device, with the compiler's log."""
+    def program(self, filename: str, options: list[str], devices=None):
+        """Build one ``.cl`` file of ``kernels/`` for ``devices`` (default: every device of the
+        context), once per source, options and devices on this backend's context; errors name
+        the file, the options and the device, with the compiler's log."""
         cl = self.cl
         path = kernel_dir() / filename
         src = path.read_text()
-        key = (hashlib.sha256(src.encode()).hexdigest(), tuple(options))
+        devices = list(self.context.devices) if devices is None else list(devices)
+        key = (hashlib.sha256(src.encode()).hexdigest(), tuple(options), tuple(devices))
         prg = self._programs.get(key)
         if prg is None:
             try:
-                prg = cl.Program(self.context, src).build(options=list(options), devices=list(self.context.devices))
+                prg = cl.Program(self.context, src).build(options=list(options), devices=devices)
             except cl.RuntimeError as e:
-                raise BackendUnavailable(f"building {path} failed on {self.device.name} with options {' '.join(options)}:\n{e}") from None
+                names = ", ".join(d.name for d in devices)
+                raise BackendUnavailable(f"building {path} failed on {names} with options {' '.join(options)}:\n{e}") from None
             self._programs[key] = prg
         return prg
 
