@@ -601,22 +601,21 @@ def test_programs_are_cached_per_backend(device):
     shapes = random_shapes(rng, ref_pts, 3, 90, 70)
     c = rng.normal(size=(3, tables.n_modes))
 
-    def run():
+    def run(be, handle):
         be.sample(handle, frame, shapes)
         be.score(handle, frame, shapes, c, 1.0)
 
-    run()
+    run(be, handle)
     n = len(be._programs)
     assert n == 2
-    be.prepare(tables)
-    run()
+    run(be, be.prepare(tables))
     assert len(be._programs) == n
     if be.small_queue is not be.queue:  # the same kernels launched on the threaded device
         be.small_queue, saved = be.queue, be.small_queue
-        run()
+        run(be, handle)
         assert len(be._programs) == 2 * n
         be.small_queue = saved
-    del run, handle  # a handle holds its backend
+    del handle  # a handle holds its backend
     assert not any(isinstance(v, dict) and v for k, v in vars(opencl).items() if k.isupper() and k.startswith("_"))
     ctx = weakref.ref(be.context)
     del be
