@@ -749,3 +749,47 @@ def test_host_thread_device_is_asked_for_only_where_it_is_safe(tmp_path):
     assert run(AAMTRACK_HOST_QUEUE="0") == ["None", "['pthread']", "False"]
     user = run(POCL_DEVICES="pthread basic")  # asked for by the user: both listed, nothing routed
     assert user[0] == "pthread basic" and "basic" in user[1] and "pthread" in user[1] and user[2] == "False"
+
+
+def test_pocl_threads_are_pinned_only_where_it_is_safe(monkeypatch):
+    """POCL_AFFINITY=1 is asked for where this process may run on every core and PoCL starts a
+    thread per core; not where the user set POCL_AFFINITY, AAMTRACK_PIN_THREADS=0, a CPU mask
+    (taskset) or fewer PoCL threads than cores (a batch worker); an inherited request that is not
+    safe in this process is taken back."""
+    from aamtrack.backends import opencl
+
+    for name in ("POCL_AFFINITY", "AAMTRACK_POCL_AFFINITY_SET", "AAMTRACK_PIN_THREADS", "POCL_MAX_PTHREAD_COUNT",
+                 "POCL_CPU_MAX_CU_NUM"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setattr(os, "cpu_count", lambda: 4)
+    mask = {0, 1, 2, 3}
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(mask), raising=False)
+
+    def pinned(**env):
+        for k in ("POCL_AFFINITY", "AAMTRACK_POCL_AFFINITY_SET", "AAMTRACK_PIN_THREADS", "POCL_MAX_PTHREAD_COUNT"):
+            monkeypatch.delenv(k, raising=False)
+        for k, v in env.items():
+            monkeypatch.setenv(k, v)
+        opencl.request_pinned_pocl_threads()
+        return os.environ.get("POCL_AFFINITY"), opencl.pocl_threads_pinned()
+
+    assert pinned() == ("1", True)
+    assert pinned(POCL_AFFINITY="0") == ("0", False)  # the user's choice stands
+    assert pinned(AAMTRACK_PIN_THREADS="0") == (None, False)
+    assert pinned(POCL_MAX_PTHREAD_COUNT="1") == (None, False)
+    assert pinned(POCL_MAX_PTHREAD_COUNT="4") == ("1", True)
+    # inherited from a parent that pinned, in a process with one PoCL thread: taken back
+    assert pinned(POCL_AFFINITY="1", AAMTRACK_POCL_AFFINITY_SET="1", POCL_MAX_PTHREAD_COUNT="1") == (None, False)
+    assert "AAMTRACK_POCL_AFFINITY_SET" not in os.environ
+    mask = {2, 3}  # taskset: cores 0 and 1 are not this process's
+    assert pinned() == (None, False)
+
+
+def test_a_batch_cluster_pins_no_worker_that_shares_the_cores():
+    """aamtrack batch's local workers with fewer PoCL threads than cores are told
+    POCL_AFFINITY=0 (whatever the client's environment says); one worker with every core is not."""
+    from aamtrack.batch import worker_environment
+
+    env = worker_environment(1, 4)
+    assert env["POCL_AFFINITY"] == "0" and env["POCL_MAX_PTHREAD_COUNT"] == "1" and env["OPENBLAS_NUM_THREADS"] == "1"
+    assert "POCL_AFFINITY" not in worker_environment(4, 4)

@@ -372,6 +372,18 @@ def run_job(job: Job, outdir, settings: BatchSettings, stop: str | None = None) 
 
 
 # -- the client side ------------------------------------------------------------------------------------
+def worker_environment(threads: int, n_cores: int) -> dict:
+    """The environment of a local worker process with ``threads`` of the ``n_cores`` cores: PoCL's
+    thread count, the same bound for the host's BLAS (the search's matrix products), and PoCL's
+    threads left unpinned where there are fewer than cores (pinned, every worker's thread i
+    would sit on core i: ``aamtrack.backends.opencl.request_pinned_pocl_threads``)."""
+    env = {name: str(threads) for name in ("POCL_MAX_PTHREAD_COUNT", "POCL_CPU_MAX_CU_NUM", "OMP_NUM_THREADS",
+                                           "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+    if threads < n_cores:
+        env["POCL_AFFINITY"] = "0"
+    return env
+
+
 def local_cluster(workers: int | None = None, **kwargs):
     """A :class:`distributed.LocalCluster` of worker processes, one Dask thread each, as many as
     there are cores unless ``workers`` says; each worker's PoCL gets ``cores // workers`` threads
@@ -382,9 +394,7 @@ def local_cluster(workers: int | None = None, **kwargs):
     c = cores()
     n = int(workers) if workers else c
     threads = max(1, c // n)
-    # the same bound for the host's BLAS (the search's matrix products) as for PoCL
-    env = {name: str(threads) for name in ("POCL_MAX_PTHREAD_COUNT", "POCL_CPU_MAX_CU_NUM", "OMP_NUM_THREADS",
-                                           "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+    env = worker_environment(threads, c)
     with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, env=env, preload=[__name__],
                                dashboard_address=kwargs.pop("dashboard_address", ":0"),

@@ -146,6 +146,59 @@ def request_host_thread_device() -> None:
     os.environ["POCL_DEVICES"] = os.environ[_MARK_ENV] = POCL_DEVICES_WITH_HOST_THREAD
 
 
+#: ``0`` leaves PoCL's worker threads unpinned (:func:`request_pinned_pocl_threads`).
+PIN_THREADS_ENV = "AAMTRACK_PIN_THREADS"
+#: Set beside ``POCL_AFFINITY`` when this module set it.
+_PIN_MARK_ENV = "AAMTRACK_POCL_AFFINITY_SET"
+
+
+def request_pinned_pocl_threads() -> None:
+    """Before PoCL starts, ask its threaded CPU driver to pin its worker thread i to core i
+    (``POCL_AFFINITY=1``). Unpinned, Linux often wakes both workers of a 2-core machine on the
+    one core after the host thread has been busy there, and a launch then runs on one core:
+    on a 2-vCPU AMD EPYC a score launch of 1000 particles x 623 pixels took 1.6-1.95 ms after
+    3-10 ms of host work and 1.0 ms after a sleep; pinned, 0.97-1.09 ms after either (inside
+    aam-pf at 1000 particles: 1.99 against 1.03 ms median).
+
+    Only where pinning cannot crowd the threads: not where the user set ``POCL_AFFINITY``; not
+    where this process may not run on every core (``taskset``, a cpuset: core i need not be
+    ours); and not where PoCL starts fewer threads than there are cores
+    (``POCL_MAX_PTHREAD_COUNT``, ``POCL_CPU_MAX_CU_NUM``), as ``aamtrack batch``'s workers do,
+    which would all pin theirs to the first cores. ``AAMTRACK_PIN_THREADS=0`` turns it off. Has
+    no effect once PoCL has started in this process."""
+    ours = pocl_threads_pinned()  # set here, or by the process this one was started from
+    if "POCL_AFFINITY" in os.environ and not ours:
+        return  # the user's
+    if _pinning_is_safe():
+        os.environ["POCL_AFFINITY"] = os.environ[_PIN_MARK_ENV] = "1"
+    elif ours:  # inherited, but not safe here (a batch worker with one thread of its own)
+        del os.environ["POCL_AFFINITY"], os.environ[_PIN_MARK_ENV]
+
+
+def _pinning_is_safe() -> bool:
+    if os.environ.get(PIN_THREADS_ENV, "1").strip().lower() in ("0", "false", "no", "off"):
+        return False
+    cores = os.cpu_count() or 1
+    try:
+        allowed = os.sched_getaffinity(0)
+    except (AttributeError, OSError):  # not Linux: PoCL pins only there
+        return False
+    if allowed != set(range(cores)):
+        return False
+    for name in ("POCL_MAX_PTHREAD_COUNT", "POCL_CPU_MAX_CU_NUM"):
+        try:
+            if int(os.environ.get(name, cores)) < cores:
+                return False
+        except ValueError:
+            return False
+    return True
+
+
+def pocl_threads_pinned() -> bool:
+    """Whether :func:`request_pinned_pocl_threads` pinned PoCL's worker threads."""
+    return os.environ.get(_PIN_MARK_ENV) == os.environ.get("POCL_AFFINITY") == "1"
+
+
 def _host_thread_device_is_ours() -> bool:
     return os.environ.get(_MARK_ENV) == os.environ.get("POCL_DEVICES") == POCL_DEVICES_WITH_HOST_THREAD
 
@@ -169,6 +222,7 @@ def limit_host_blas(threads: int) -> None:
 
 def _cl():
     request_host_thread_device()
+    request_pinned_pocl_threads()
     try:
         import pyopencl as cl
     except ImportError as e:
