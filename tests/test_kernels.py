@@ -722,6 +722,10 @@ def test_small_launches_take_the_host_thread_queue(device):
     frame = np.zeros((40, 50), np.float32)
     be.score(be.prepare(tables), be.upload(frame), np.zeros((2, 9, 2)), np.zeros((2, 2)), 1.0)
     assert seen[-1] == SMALL_SCORE_SAMPLES
+    # and the edge search's
+    from aamtrack.backends.opencl import SMALL_EDGE_SAMPLES
+    be.edge_search(be.upload_edges(np.zeros((40, 50), bool)), np.zeros((2, 3, 2)), np.ones((2, 3, 2)), 5)
+    assert seen[-1] == SMALL_EDGE_SAMPLES < SMALL_SCORE_SAMPLES
     assert be.small_queue.device.int_ptr == be.host_thread_device.int_ptr != be.device.int_ptr
 
 

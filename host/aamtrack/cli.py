@@ -544,9 +544,9 @@ def cmd_demo(args) -> int:
 def cmd_devices(args) -> int:
     import os
 
-    from .backends.opencl import (HOST_QUEUE_ENV, PIN_THREADS_ENV, RUNS_VECTOR, SMALL_LAUNCH_SAMPLES,
-                                  SMALL_SCORE_SAMPLES, applicable_variants, choose_device, choose_variant,
-                                  host_thread_companion, list_devices, pocl_threads_pinned)
+    from .backends.opencl import (HOST_QUEUE_ENV, PIN_THREADS_ENV, RUNS_VECTOR, SMALL_EDGE_SAMPLES,
+                                  SMALL_LAUNCH_SAMPLES, SMALL_SCORE_SAMPLES, applicable_variants, choose_device,
+                                  choose_variant, host_thread_companion, list_devices, pocl_threads_pinned)
     from .backends.tuning import autotune_default, cache_path, cached_for
     from .errors import BackendUnavailable
 
@@ -574,7 +574,7 @@ def cmd_devices(args) -> int:
         companion = host_thread_companion(d)
         if companion is not None:
             print(f"        small launches (up to {SMALL_LAUNCH_SAMPLES:,} samples, {SMALL_SCORE_SAMPLES:,} for the "
-                  f"score) run in the calling thread, on PoCL's "
+                  f"score, {SMALL_EDGE_SAMPLES:,} probes for the edge search) run in the calling thread, on PoCL's "
                   f"single-threaded device {companion.name!r} ({HOST_QUEUE_ENV}=0 turns this off)")
         if "Portable Computing Language" in p.name and d.type & cl.device_type.CPU and pocl_threads_pinned():
             print(f"        PoCL's worker threads are pinned, one to a core (POCL_AFFINITY=1; {PIN_THREADS_ENV}=0 "

@@ -57,6 +57,13 @@ SMALL_LAUNCH_SAMPLES = 1_000_000
 #: against 0.94 ms, 1M 2.11 against 1.47 ms.
 SMALL_SCORE_SAMPLES = 300_000
 
+#: The same for the edge search, in probes (points x steps): its work-items walk their normals
+#: one by one and stop at an edge, scalar code whose probes cost more than a sample's share of
+#: the hand-over. On a 2-vCPU AMD EPYC, PoCL's threads pinned, 28 points x 8 steps a particle:
+#: 50 particles 0.31 ms in the calling thread against 0.40 ms threaded, 100 0.55 against 0.51,
+#: 500 2.41 against 1.53.
+SMALL_EDGE_SAMPLES = 20_000
+
 #: Work-items per work-group of the edge search (one point each).
 EDGE_LOCAL_SIZE = 64
 
@@ -628,7 +635,8 @@ class OpenCLBackend(Backend):
     def queue_for(self, samples: int, limit: int = SMALL_LAUNCH_SAMPLES):
         """The queue of a launch of ``samples`` bilinear samples: the host-thread device's where
         there is one and the launch is at most ``limit`` (:data:`SMALL_LAUNCH_SAMPLES`; the
-        score's :data:`SMALL_SCORE_SAMPLES`), else the device's. Every operation ends with a
+        score's :data:`SMALL_SCORE_SAMPLES`, the edge search's :data:`SMALL_EDGE_SAMPLES`), else
+        the device's. Every operation ends with a
         blocking copy back, so the two queues never overlap."""
         return self.small_queue if samples <= limit else self.queue
 
@@ -754,7 +762,7 @@ class OpenCLBackend(Backend):
         knl = self.kernel("aam_edges.cl", build_options(None, None, local_size=EDGE_LOCAL_SIZE), "aam_edge_search")
         shape = points.shape[:-1]
         total = int(np.prod(shape))
-        q = self.queue_for(total * int(length))
+        q = self.queue_for(total * int(length), SMALL_EDGE_SAMPLES)
         pb = self._to_device("edge_points", points, np.float32, q)
         nb = self._to_device("edge_normals", normals, np.float32, q)
         ab = self._to_device("edge_accept", np.full(shape, 0xFF) if accept is None else accept, np.uint8, q)
