@@ -3,8 +3,8 @@
 Device selection follows pyopencl's conventions: ``device`` (the CLI's ``--device``) or, when it
 is not given, ``$PYOPENCL_CTX`` (``"0"``, ``"0:1"``: platform, then device), else the first
 device found; never an interactive prompt. Each backend owns one context; its programs are
-built once per (source, options) and cached on the backend, so they live and die with its
-context. Model constants are uploaded by :meth:`OpenCLBackend.prepare`, which returns a handle;
+built once per (source, options, device), for a device at a kernel's first launch there
+(:class:`DeviceKernel`), and cached on the backend, so they live and die with its context. Model constants are uploaded by :meth:`OpenCLBackend.prepare`, which returns a handle;
 nothing about a model is kept on the backend itself.
 
 The kernel variant is one decision, :func:`choose_variant`.
