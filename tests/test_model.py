@@ -234,6 +234,38 @@ def test_search_residuals_are_the_plain_expression_to_the_bit(dtype):
     assert r.dtype == E.dtype == np.float64
 
 
+def test_float32_search_residuals_are_close_to_float64(model, sequence):
+    """The float32 residuals (a float32 backend's search) are within 1e-5 of float64's, their
+    squared sums within a relative 1e-5, flat rows the model texture negated; a search keeps
+    the backend's precision (OpenCL: float32, the NumPy reference: float64)."""
+    from aamtrack.backends import NumpyBackend, get_backend
+    from aamtrack.errors import BackendUnavailable
+    from aamtrack.texture import residuals
+    rng = np.random.default_rng(5)
+    t = (rng.uniform(0, 255, size=(9, 4999)) + 1000.0).astype(np.float32)  # an offset that would cancel
+    t[2] = 7.0  # flat
+    g = rng.normal(size=t.shape)
+    r64, E64 = residuals(t, g)
+    r32, E32 = residuals(t, g.astype(np.float32), np.float32)
+    assert r32.dtype == np.float32 and E32.dtype == np.float64
+    assert np.max(np.abs(r32 - r64)) < 1e-5
+    np.testing.assert_allclose(E32, E64, rtol=1e-5)
+    np.testing.assert_array_equal(r32[2], -g[2].astype(np.float32))
+    assert Fitter(model, NumpyBackend()).single is False
+    try:
+        be = get_backend("opencl")
+    except BackendUnavailable:
+        pytest.skip("no OpenCL device")
+    ref, f = Fitter(model, NumpyBackend()), Fitter(model, be)
+    assert f.single is True
+    frame = sequence.frames[0].astype(np.float32)
+    p, c = ref.initial_state(frame, sequence.landmarks[0])
+    a, b = ref.residuals(frame, p[None], c[None]), f.residuals(be.upload(frame), p[None], c[None])
+    assert a.r.dtype == np.float64 and b.r.dtype == np.float32 and b.E.dtype == np.float64
+    assert np.max(np.abs(b.r - a.r)) < 1e-3  # float32 samples and float32 arithmetic
+    np.testing.assert_allclose(b.E, a.E, rtol=1e-3)
+
+
 def test_robust_search_minimises_the_robust_error(model, sequence):
     """With ``robust_scale`` the search lowers the per-pixel robust error at every accepted
     step, reports ``E`` of eq. 4 as its error, and converges on clean frames (less precisely

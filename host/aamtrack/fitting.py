@@ -94,7 +94,8 @@ class FitResult:
 
 @dataclass(frozen=True)
 class Residuals:
-    """Residuals of ``K`` states: ``r (K, m)`` float64, ``E (K,)`` float64 (eq. 4),
+    """Residuals of ``K`` states: ``r (K, m)`` in the backend's precision (float32 for OpenCL,
+    float64 for the NumPy reference), ``E (K,)`` float64 (eq. 4),
     ``n_outside (K,) int32``, and ``objective (K,)`` float64: what the search minimises (``E``,
     or the robust error of a robust search)."""
 
@@ -155,6 +156,11 @@ class Fitter:
         self.R = model.update_matrix()
         #: the texture basis ``(k, m)`` in float32, the model's part of the Jacobian
         self.texture_basis_t = np.ascontiguousarray(model.texture_basis.T, dtype=np.float32)
+        #: residuals in float32 (the backend's results are float32): eq. 3's mean texture and the
+        #: update matrix ``(m, 4 + k)`` in float32 for them
+        self.single = np.dtype(self.backend.result_dtype) == np.float32
+        self.mean_texture32 = np.asarray(model.mean_texture, dtype=np.float32)
+        self.R_t = np.ascontiguousarray(self.R.T, dtype=np.float32 if self.single else np.float64)
         sd = model.appearance_sd
         size = model.reference_size
         # Central-difference steps: 0.5% in scale/rotation terms, 0.5% of the size, 5% of a mode's sd.
@@ -169,10 +175,18 @@ class Fitter:
         self.ref_modes = np.ascontiguousarray(pos[1:].transpose(2, 0, 1), dtype=np.float32)
 
     def residuals(self, frame, P: np.ndarray, C: np.ndarray) -> Residuals:
-        """Residuals of states ``P (K, 4)``, ``C (K, k)`` on a frame (one backend call)."""
+        """Residuals of states ``P (K, 4)``, ``C (K, k)`` on a frame (one backend call), in the
+        backend's precision: a float32 backend's samples are standardised, eq. 3 subtracted and
+        ``E`` summed in float32 (a search's damped step 0.85 of the float64 time), the NumPy
+        reference's in float64."""
         shapes = self.model.image_shape(P, C)
         res = self.backend.sample(self.prepared, frame, shapes)
-        r, E = texture_residuals(res.textures, self.model.model_texture(C))
+        if self.single:
+            model_tex = np.asarray(C, dtype=np.float32) @ self.texture_basis_t
+            model_tex += self.mean_texture32
+            r, E = texture_residuals(res.textures, model_tex, np.float32)
+        else:
+            r, E = texture_residuals(res.textures, self.model.model_texture(C))
         objective = E if self.robust_scale is None else robust_error(r, self.robust_scale)
         return Residuals(r, E, res.n_outside, objective)
 
@@ -195,7 +209,7 @@ class Fitter:
         if res is None:
             res = self.residuals(frame, P, C)
         w = self.pixel_weights(res.r)
-        delta = (res.r if w is None else w * res.r) @ self.R.T  # (K, 4 + k)
+        delta = ((res.r if w is None else w * res.r) @ self.R_t).astype(np.float64)  # (K, 4 + k)
         steps = (self.damping[None, :, None] * delta[:, None, :]).reshape(K * D, -1)
         Pk, Ck = apply_update(np.repeat(P, D, axis=0), np.repeat(C, D, axis=0), steps)
         Ck = m.clip_appearance(Ck)

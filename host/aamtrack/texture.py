@@ -57,14 +57,21 @@ def robust_error(r: np.ndarray, sigma_p: float) -> np.ndarray:
     return np.sum(rr / (1.0 + rr / float(sigma_p) ** 2), axis=-1)
 
 
-def residuals(textures: np.ndarray, model_textures: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def residuals(textures: np.ndarray, model_textures: np.ndarray, dtype=np.float64) -> tuple[np.ndarray, np.ndarray]:
     """``r = standardise(textures) - model_textures`` and ``E = sum(r * r)`` per row, computed in
-    place with three temporaries instead of eight: the same operations in the same order, so
-    the same float64 bits as the plain expression (the search's hot path).
+    place with few temporaries (the search's hot path).
 
-    ``textures (K, m)`` raw grey levels, any real dtype; ``model_textures (K, m)`` float64 (it
-    is only read). Returns ``r (K, m)`` and ``E (K,)``, float64.
+    ``textures (K, m)`` raw grey levels, any real dtype; ``model_textures (K, m)`` (it is only
+    read). ``dtype`` float64: the same operations in the same order as the plain expression, so
+    the same float64 bits. float32 (a search on float32 samples): :func:`standardise`'s float32
+    path and a float32 sum of squares (values within about 1e-6 of float64's, ``E`` within a
+    relative 1e-6), at about half the time. Returns ``r (K, m)`` of ``dtype`` and ``E (K,)``
+    float64.
     """
+    if np.dtype(dtype) == np.float32:
+        t = standardise(textures, np.float32)
+        t -= model_textures
+        return t, np.einsum("ij,ij->i", t, t).astype(np.float64)
     t = np.array(textures, dtype=np.float64)
     t -= t.mean(axis=-1, keepdims=True)
     sd = np.sqrt(np.mean(t * t, axis=-1, keepdims=True))
