@@ -153,14 +153,13 @@ class Fitter:
         self.tol = float(tol)
         self.fine_tune_steps = int(fine_tune_steps)
         self.damping = np.asarray(damping, dtype=np.float64)
-        self.R = model.update_matrix()
         #: the texture basis ``(k, m)`` in float32, the model's part of the Jacobian
         self.texture_basis_t = np.ascontiguousarray(model.texture_basis.T, dtype=np.float32)
         #: residuals in float32 (the backend's results are float32): eq. 3's mean texture and the
         #: update matrix ``(m, 4 + k)`` in float32 for them
         self.single = np.dtype(self.backend.result_dtype) == np.float32
         self.mean_texture32 = np.asarray(model.mean_texture, dtype=np.float32)
-        self.R_t = np.ascontiguousarray(self.R.T, dtype=np.float32 if self.single else np.float64)
+        self.R_t = np.ascontiguousarray(model.update_matrix().T, dtype=np.float32 if self.single else np.float64)
         sd = model.appearance_sd
         size = model.reference_size
         # Central-difference steps: 0.5% in scale/rotation terms, 0.5% of the size, 5% of a mode's sd.
