@@ -5,6 +5,11 @@ NumPy backends side by side, with the share of the time spent in ``score``; (3) 
 ``--profile``, where a frame's time goes, per tracker (OpenCL, 1000 particles; ac and ac-aam
 500). Not run by CI.
 
+Frame rates are of warm passes: the sequence (115 frames) tracked again by new trackers on a
+backend whose programs the first pass built, for ``--seconds``. The first pass's own frame rate
+and its extra time (the start-up: program builds, first launches) are columns beside them, as
+a first run of the command line on a short video pays them (see :func:`cold_and_warm`).
+
     python bench/tracking.py [--quick] [--seconds 20] [--profile]
     python bench/tracking.py --skip-quality --trackers aam-pf --backends opencl --particles 10000,100000 --score-subset 8
 """
@@ -111,27 +116,73 @@ def run_for(tracker, frames, init, writer, seconds):
     return n, time.perf_counter() - t0
 
 
-def speed(files, model, particles, seconds, backends=("opencl", "numpy"), kinds=("aam-pf", "ac", "ac-aam"), pf_options=None):
+def one_pass(tracker, files, n_points, seconds, frames=None, on_writer=None):
+    """The sequence of ``files`` tracked once by ``tracker``, decoded from its video (or ``frames``
+    wrapped, e.g. timed) and written as CSV rows (``on_writer(writer)`` first, e.g. to time it);
+    ``(frames, s)``, cut at ``seconds``."""
+    from aamtrack.landmarks import read_pts
+
+    src = FrameSource.open(files["video"])
+    with tempfile.TemporaryDirectory() as d:
+        writer = TrackWriter(Path(d) / "t.csv", n_points)
+        if on_writer is not None:
+            on_writer(writer)
+        n, dt = run_for(tracker, frames(iter(src)) if frames else iter(src), read_pts(files["init"]), writer, seconds)
+        writer.commit()
+    return n, dt
+
+
+def cold_and_warm(make, files, n_points, n_frames, seconds, on_warm=None):
+    """The frame rate of a tracker once its programs are built, and what its first run costs more.
+
+    ``make()`` gives a new tracker on one backend kept for every pass. The first pass over the
+    sequence is cold: each OpenCL program is built at its first launch (about 30-40 ms each from
+    PoCL's cache on a 2-vCPU AMD EPYC, 6-8 per tracker; the robust and re-detection programs
+    only when the sequence first needs them). Then new trackers track the whole sequence again
+    on the same backend (every pass the same frames, seeds and decisions) until ``seconds`` of
+    them (at least one; a pass is cut at ``seconds``). ``on_warm()`` is called before the warm
+    passes (to reset counters). Returns ``{"fps", "frames", "seconds", "cold_fps",
+    "startup_ms"}``: the warm passes' frames per second, their frames and seconds, the cold
+    pass's frames per second and its extra time over the same frames at the warm rate (ms).
+    Where the cold pass itself ran out of ``seconds`` (a slow backend), no pass is warm and
+    ``fps`` is the cold pass's (``startup_ms`` None)."""
+    cold_n, cold_s = one_pass(make(), files, n_points, seconds)
+    out = {"cold_fps": cold_n / cold_s, "cold_frames": cold_n}
+    if cold_n < n_frames:
+        return {**out, "fps": cold_n / cold_s, "frames": cold_n, "seconds": cold_s, "startup_ms": None}
+    if on_warm is not None:
+        on_warm()
+    warm_n, warm_s = 0, 0.0
+    while warm_s < seconds or warm_n == 0:
+        n, dt = one_pass(make(), files, n_points, seconds)
+        warm_n, warm_s = warm_n + n, warm_s + dt
+    fps = warm_n / warm_s
+    return {**out, "fps": fps, "frames": warm_n, "seconds": warm_s, "startup_ms": 1e3 * (cold_s - cold_n / fps)}
+
+
+def speed(files, model, particles, seconds, backends=("opencl", "numpy"), kinds=("aam-pf", "ac", "ac-aam"), pf_options=None,
+          n_frames=None):
+    """Whole-tracker frame rates (:func:`cold_and_warm`) per tracker, particle count and backend,
+    with the share of the warm time in the kernel (``score``; ``edge_search`` for ac, ac-aam)."""
     rows, data = [], []
     for kind in kinds:
       for n in particles:
         for bname in backends:
             be = Timed(get_backend(bname))
-            tr = make_tracker(kind, model, be, n, **((pf_options or {}) if kind == "aam-pf" else {}))
-            src = FrameSource.open(files["video"])
-            with tempfile.TemporaryDirectory() as d:
-                writer = TrackWriter(Path(d) / "t.csv", model.n_points)
-                from aamtrack.landmarks import read_pts
-                init = read_pts(files["init"])
-                frames, dt = run_for(tr, iter(src), init, writer, seconds)
-                writer.commit()
-            fps = frames / dt
+            extra = (pf_options or {}) if kind == "aam-pf" else {}
+
+            def reset(be=be):
+                be.score_s = 0.0
+            r = cold_and_warm(lambda: make_tracker(kind, model, be, n, **extra), files, model.n_points, n_frames,
+                              seconds, reset)
             label = kind + "".join(f" {k}={v}" for k, v in (pf_options or {}).items() if kind == "aam-pf")
-            data.append({"tracker": label, "particles": n, "backend": bname, "frames": frames, "fps": fps, "kernel_share": be.score_s / dt})
-            rows.append([label, n, bname, frames, f"{fps:.2f}", f"{100 * be.score_s / dt:.0f}%"])
+            share = be.score_s / r["seconds"]  # the warm passes' (the cold pass's where it is the only one)
+            startup = "" if r["startup_ms"] is None else f"{r['startup_ms']:.0f}"
+            data.append({"tracker": label, "particles": n, "backend": bname, **r, "kernel_share": share})
+            rows.append([label, n, bname, r["frames"], f"{r['fps']:.2f}", f"{r['cold_fps']:.2f}", startup, f"{100 * share:.0f}%"])
         f = {d["backend"]: d["fps"] for d in data if d["particles"] == n and d["tracker"] == kind}
         if "opencl" in f and "numpy" in f:
-            rows.append([kind, n, "opencl / numpy", "", f"{f['opencl'] / f['numpy']:.1f}x", ""])
+            rows.append([kind, n, "opencl / numpy", "", f"{f['opencl'] / f['numpy']:.1f}x", "", "", ""])
     return rows, data
 
 
@@ -173,52 +224,59 @@ class Profile:
             yield item
 
 
-def profile(files, model, seconds):
+def profile(files, model, seconds, n_frames):
     """One table per tracker: ms per frame and share for decode, prediction (the AAM update of
     eq. 14), noise, score, weights and resampling, the estimate, the refinement, output and
-    the rest; OpenCL, 1000 particles (ac and ac-aam: 500)."""
+    the rest; OpenCL, 1000 particles (ac and ac-aam: 500). Of warm passes (as
+    :func:`cold_and_warm`: a first pass builds the programs, unprofiled; its extra time is the
+    start-up row)."""
     import aamtrack.trackers.ac as ac_module
     from aamtrack import particles
-    from aamtrack.landmarks import read_pts
 
     rows, data = [], []
     for kind, n in (("aam-pf", 1000), ("ac", 500), ("ac-aam", 500)):
         prof = Profile()
         be = get_backend("opencl")
-        tr = make_tracker(kind, model, be, n)
-        pf_tr = tr if kind == "aam-pf" else None
-        ac_tr = tr if kind == "ac" else getattr(tr, "ac", None)
+        cold_n, cold_s = one_pass(make_tracker(kind, model, be, n), files, model.n_points, seconds)
         for obj, method, label in ((be, "score", "score"), (be, "edge_search", "edge search"), (be, "upload", "upload"),
                                    (be, "upload_edges", "upload")):
             prof.wrap(obj, method, label)
-        if pf_tr is not None:
-            prof.wrap(pf_tr, "_predict", "prediction (eq. 14)")
-            prof.wrap(pf_tr, "_noise", "noise")
-            prof.wrap(pf_tr, "_recover", "recovery updates")
-            prof.wrap(pf_tr, "_weights", "weights and resampling")
-            prof.wrap(pf_tr, "_estimate", "estimate")
-            prof.wrap(pf_tr, "_estimate_fits", "estimate")
-            prof.wrap(pf_tr.fitter, "fit", "refinement / AAM search")
-        if ac_tr is not None:
-            prof.wrap(ac_module, "edge_map", "edge map")
-            prof.wrap(ac_tr, "_result", "estimate")
-        if kind == "ac-aam":
-            prof.wrap(tr.fitter, "fit_from_shape", "refinement / AAM search")
+        prof.wrap(ac_module, "edge_map", "edge map")
         prof.wrap(particles, "resample", "weights and resampling")  # the trackers call it through the module
-        src = FrameSource.open(files["video"])
-        init = read_pts(files["init"])
-        with tempfile.TemporaryDirectory() as d:
-            writer = TrackWriter(Path(d) / "t.csv", model.n_points)
-            prof.wrap(writer, "write", "output")
-            frames, total = run_for(tr, prof.timed_iter(iter(src), "decode"), init, writer, seconds)
-            writer.commit()
+        frames = total = 0
+        while total < seconds or frames == 0:
+            tr = make_tracker(kind, model, be, n)
+            pf_tr = tr if kind == "aam-pf" else None
+            ac_tr = tr if kind == "ac" else getattr(tr, "ac", None)
+            if pf_tr is not None:
+                prof.wrap(pf_tr, "_predict", "prediction (eq. 14)")
+                prof.wrap(pf_tr, "_noise", "noise")
+                prof.wrap(pf_tr, "_recover", "recovery updates")
+                prof.wrap(pf_tr, "_weights", "weights and resampling")
+                prof.wrap(pf_tr, "_estimate", "estimate")
+                prof.wrap(pf_tr, "_estimate_fits", "estimate")
+                prof.wrap(pf_tr.fitter, "fit", "refinement / AAM search")
+            if ac_tr is not None:
+                prof.wrap(ac_tr, "_result", "estimate")
+            if kind == "ac-aam":
+                prof.wrap(tr.fitter, "fit_from_shape", "refinement / AAM search")
+
+            def timed_frames(it):
+                return prof.timed_iter(it, "decode")
+            fr, dt = one_pass(tr, files, model.n_points, seconds, frames=timed_frames,
+                              on_writer=lambda w: prof.wrap(w, "write", "output"))
+            frames, total = frames + fr, total + dt
+            if fr < n_frames:
+                break
         rest = total - sum(prof.seconds.values())
         items = sorted(prof.seconds.items(), key=lambda kv: -kv[1]) + [("everything else", rest)]
         for label, sec in items:
             rows.append([kind, label, f"{1e3 * sec / frames:.2f}", f"{100 * sec / total:.0f}%"])
         rows.append([kind, "whole frame", f"{1e3 * total / frames:.2f}", f"{frames / total:.1f} fps"])
+        startup = 1e3 * (cold_s - cold_n * total / frames)
+        rows.append([kind, "start-up (the first pass's extra time)", f"{startup:.0f} ms", ""])
         data.append({"tracker": kind, "particles": n, "frames": frames, "ms_per_frame": {k: 1e3 * v / frames for k, v in items},
-                     "fps": frames / total})
+                     "fps": frames / total, "startup_ms": startup})
     return rows, data
 
 
@@ -243,9 +301,9 @@ def main():
         idx = seq.training_frames
         model = train([seq.frames[i] for i in idx], [seq.landmarks[i] for i in idx], contour=seq.contour)
         with tempfile.TemporaryDirectory() as d:
-            rows, data = profile(seq.write(d), model, args.seconds)
+            rows, data = profile(seq.write(d), model, args.seconds, len(seq.frames))
         print(f"where a frame's time goes (OpenCL; texture {model.n_pixels} pixels, {model.n_modes} modes; "
-              f"exclusive times, nested calls counted once)")
+              f"exclusive times, nested calls counted once; warm passes, the first pass's extra time as start-up)")
         print(table(["tracker", "part", "ms per frame", "share"], rows))
         print("written:", write_json("tracking_profile", {"profile": data}))
         return
@@ -265,11 +323,12 @@ def main():
         files = seq.write(d)
         counts = tuple(int(x) for x in args.particles.split(",")) if args.particles else (100, 1000) if args.quick else (100, 1000, 10000)
         rows, data = speed(files, model, counts, args.seconds, tuple(args.backends.split(",")), tuple(args.trackers.split(",")),
-                           pf_options)
+                           pf_options, len(seq.frames))
     print()
-    print(f"whole tracker, frame decode to CSV row; texture {model.n_pixels} pixels, {model.n_modes} modes; "
-          f"kernel time: score (aam-pf) or edge_search (ac, ac-aam)")
-    print(table(["tracker", "particles", "backend", "frames", "fps", "time in kernel"], rows))
+    print(f"whole tracker, frame decode to CSV row; texture {model.n_pixels} pixels, {model.n_modes} modes; fps of "
+          f"warm passes of the {len(seq.frames)}-frame sequence (the first pass's fps and extra time beside); kernel time: "
+          f"score (aam-pf) or edge_search (ac, ac-aam), of the warm passes")
+    print(table(["tracker", "particles", "backend", "frames", "fps", "first pass, fps", "start-up, ms", "time in kernel"], rows))
     out["speed"] = data
     print("written:", write_json("tracking", out))
 
