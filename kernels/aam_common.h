@@ -3,8 +3,11 @@
  *
  * Provides the one out-of-image rule (aam_bilinear), the piecewise-affine warp of a texture
  * pixel (aam_warp), the unaligned pixel-pair type (aam_pair), the score's final combination
- * (aam_finish_E_est) and the compile-time sizes with their defaults. Every name starts with
- * aam_ or AAM_. float32 only.
+ * (aam_finish_E_est) and the compile-time constants with their defaults. The table sizes
+ * (landmarks, texture pixels, triangles) are kernel arguments, so that one program serves every
+ * table of a model (its pixel subset and pyramid levels too); the appearance modes N_MODES
+ * stay a constant (a particle's parameters are a private array and the mode loops unroll).
+ * Every name starts with aam_ or AAM_. float32 only.
  *
  * The out-of-image rule (mirrored exactly by aamtrack.backends.numpy_backend.bilinear): a sample
  * position (x, y) is clamped to [0, W-1] x [0, H-1] (replicate border) and sampled bilinearly
@@ -13,20 +16,11 @@
 #ifndef AAM_COMMON_H
 #define AAM_COMMON_H
 
-#ifndef N_POINTS
-#define N_POINTS 14        /* landmarks per shape */
-#endif
-#ifndef N_PIXELS
-#define N_PIXELS 5000      /* texture pixels m */
-#endif
 #ifndef N_MODES
 #define N_MODES 5          /* appearance parameters k */
 #endif
 #ifndef LOCAL_SIZE
 #define LOCAL_SIZE 64      /* work-items per work-group in the work-group-per-particle kernels */
-#endif
-#ifndef AAM_ROBUST
-#define AAM_ROBUST 0       /* 1: the per-pixel robust error (exact standardisation first: two passes) */
 #endif
 #ifndef AAM_RUNS
 #define AAM_RUNS 1         /* build aam_score_runs (CPU devices: 8-wide vectors, 32-byte aligned tables) */
@@ -59,12 +53,13 @@ inline float aam_bilinear(__global const float *frame, const int w, const int h,
     return fy * (b - t) + t;
 }
 
-/* Image position of texture pixel j of a shape: sum_k w_k * shape[v_k], shape as (x, y) pairs. */
+/* Image position of texture pixel j of a shape: sum_k w_k * shape[v_k], shape as (x, y) pairs;
+ * pix_vert and pix_w are [3][m]. */
 inline float2 aam_warp(__global const float *shape, __global const int *pix_vert,
-                       __global const float *pix_w, const int j)
+                       __global const float *pix_w, const int j, const int m)
 {
-    const int v0 = 2 * pix_vert[j], v1 = 2 * pix_vert[N_PIXELS + j], v2 = 2 * pix_vert[2 * N_PIXELS + j];
-    const float w0 = pix_w[j], w1 = pix_w[N_PIXELS + j], w2 = pix_w[2 * N_PIXELS + j];
+    const int v0 = 2 * pix_vert[j], v1 = 2 * pix_vert[m + j], v2 = 2 * pix_vert[2 * m + j];
+    const float w0 = pix_w[j], w1 = pix_w[m + j], w2 = pix_w[2 * m + j];
     return (float2)(w0 * shape[v0] + w1 * shape[v1] + w2 * shape[v2],
                     w0 * shape[v0 + 1] + w1 * shape[v1 + 1] + w2 * shape[v2 + 1]);
 }
@@ -79,7 +74,7 @@ typedef float aam_real;
 #endif
 
 /*
- * E from the sums over the residuals q_j = sd_est gm_j - (g_j - mean_est), with
+ * E from the sums over the residuals q_j = sd_est gm_j - (g_j - mean_est) of n_pixels pixels, with
  * mean = mean_est + delta and sd the texture's exact moments (gn = (g - mean) / sd):
  *   delta = (sd_est S_m - S_q) / m
  *   sd^2  = (sd_est^2 S_mm - 2 sd_est S_qm + S_qq) / m - delta^2
@@ -89,9 +84,9 @@ typedef float aam_real;
  * terms instead of cancelling ones (S_mm - 2 S_mgn + m, each about m). Flat texture: E = S_mm.
  */
 inline float aam_finish_E_est(const float s_q, const float s_qq, const float s_m, const float s_mm,
-                              const float s_qm, const float sd_est)
+                              const float s_qm, const float sd_est, const int n_pixels)
 {
-    const aam_real m = (aam_real)N_PIXELS, se = (aam_real)sd_est;
+    const aam_real m = (aam_real)n_pixels, se = (aam_real)sd_est;
     const aam_real delta = (se * s_m - s_q) / m;
     const aam_real var_raw = (se * se * s_mm - 2 * se * s_qm + s_qq) / m - delta * delta;
     const aam_real sd = sqrt(var_raw > 0 ? var_raw : 0);

@@ -20,13 +20,6 @@
 
 /* Pixels per vector: fixed, since the lane macros below spell out 8 lanes. */
 #define AAM_VEC 8
-#ifndef N_TRIS
-#define N_TRIS 1             /* triangles with at least one texture pixel */
-#endif
-#ifndef N_RUN_PIXELS
-#define N_RUN_PIXELS AAM_VEC /* texture pixels in triangle runs, each run padded to AAM_VEC */
-#endif
-#define AAM_RUN_VECTORS (N_RUN_PIXELS / AAM_VEC)
 
 typedef float8 aam_floatv;
 typedef int8 aam_intv;

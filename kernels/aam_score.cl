@@ -2,19 +2,20 @@
  * aam_score.cl: the fused per-particle score (Hoffmann, Herbst, Hunter 2007, eqs. 3, 4, 16).
  *
  * For every particle: warp every texture pixel through its shape, sample bilinearly, normalise
- * photometrically (zero mean, unit variance over the N_PIXELS pixels), synthesise its model
+ * photometrically (zero mean, unit variance over the n_pixels pixels), synthesise its model
  * texture g_model = g_bar + basis c (eq. 3) and return
  *     E   = sum_j (g_model_j - g_norm_j)^2                     (eq. 4)
  *     rho = log(1 + E / (2 sigma_s^2))                         (eq. 16)
  * and the number of samples whose position was off the image. The N x m texture matrix never
  * goes to memory; only five sums per particle are kept.
  *
- * Built with AAM_ROBUST=1, the error is instead the per-pixel robust one (Gross, Matthews and
+ * The kernels ending in _robust compute instead the per-pixel robust error (Gross, Matthews and
  * Baker, "Active Appearance Models with Occlusion", 2006), with the Geman-McClure function
  *     E   = sum_j r_j^2 / (1 + r_j^2 / sigma_p^2),   r_j = g_norm_j - g_model_j
  * (about r^2 where a pixel fits, at most sigma_p^2 where it does not: an occluded pixel counts
  * as one outlier, not as its squared difference), rho as above. Its pixels need the exact
- * mean and sd first, so that build samples every pixel twice.
+ * mean and sd first, so that path samples every pixel twice. Both errors are kernels of one
+ * program, and the table sizes are arguments: one build serves a model's every table and error.
  *
  * Two variants compute the same function: aam_score_runs (one work-item per particle looping
  * over the pixels triangle by triangle in AAM_VEC-wide vectors, built where AAM_RUNS is 1: the
@@ -31,14 +32,14 @@
 inline void aam_accumulate_pixel(__global const float *frame, const int w, const int h,
                                  __global const float *shape, __global const int *pix_vert,
                                  __global const float *pix_w, __global const float *mean_tex,
-                                 __global const float *basis, const float *cc, const int j,
+                                 __global const float *basis, const float *cc, const int j, const int m,
                                  const float mean_est, const float sd_est, float *acc, int *outside)
 {
-    const float2 pos = aam_warp(shape, pix_vert, pix_w, j);
+    const float2 pos = aam_warp(shape, pix_vert, pix_w, j, m);
     const float hv = aam_bilinear(frame, w, h, pos.x, pos.y, outside) - mean_est;
     float gm = mean_tex[j];
     for (int k = 0; k < N_MODES; ++k)
-        gm = cc[k] * basis[k * N_PIXELS + j] + gm;
+        gm = cc[k] * basis[k * m + j] + gm;
     const float q = sd_est * gm - hv;
     acc[0] += q;
     acc[1] = q * q + acc[1];
@@ -56,19 +57,20 @@ inline void aam_accumulate_pixel(__global const float *frame, const int w, const
 __attribute__((always_inline))
 inline void aam_run_vector(__global const float *frame, const int w, const int h,
                            __global const aam_floatv *run_a, __global const aam_floatv *run_b,
-                           __global const aam_floatv *run_mean, __global const aam_floatv *run_basis,
-                           const float *cc, const int jv, const float ox, const float oy,
+                           __global const aam_floatv *run_model, const float *cc, const int jv, const float ox, const float oy,
                            const float ux, const float uy, const float vx, const float vy,
                            const float mean_est, const float sd_est, const bool interior,
                            const bool masked, const int valid, aam_sums *s)
 {
     const aam_floatv hv = aam_run_samples(frame, w, h, run_a, run_b, jv, ox, oy, ux, uy, vx, vy, mean_est,
                                           interior, masked, valid, &s->minus_outside);
-    aam_floatv gm = run_mean[jv];
+    /* the vector's model: g_bar then the N_MODES basis vectors, side by side */
+    __global const aam_floatv *mb = run_model + jv * (N_MODES + 1);
+    aam_floatv gm = mb[0];
     /* unrolled: otherwise the loop's own bookkeeping outweighs its one FMA */
 #pragma unroll
     for (int k = 0; k < N_MODES; ++k)
-        gm = cc[k] * run_basis[k * AAM_RUN_VECTORS + jv] + gm;
+        gm = cc[k] * mb[k + 1] + gm;
     const aam_floatv q = sd_est * gm - hv;
     s->q += q;
     s->qq = q * q + s->qq;
@@ -77,35 +79,32 @@ inline void aam_run_vector(__global const float *frame, const int w, const int h
     s->qm = q * gm + s->qm;
 }
 
-#if AAM_ROBUST
 /* One vector of a run for the robust error: its samples minus the exact mean, scaled by 1/sd,
  * minus the model texture (0 in the padding, where the samples are 0 too), then Geman-McClure. */
 __attribute__((always_inline))
 inline aam_floatv aam_run_robust(__global const float *frame, const int w, const int h,
                                  __global const aam_floatv *run_a, __global const aam_floatv *run_b,
-                                 __global const aam_floatv *run_mean, __global const aam_floatv *run_basis,
-                                 const float *cc, const int jv, const float ox, const float oy,
+                                 __global const aam_floatv *run_model, const float *cc, const int jv, const float ox, const float oy,
                                  const float ux, const float uy, const float vx, const float vy,
                                  const float mean, const float inv_sd, const float inv_sp2, const bool interior,
                                  const bool masked, const int valid, aam_intv *minus_outside)
 {
     const aam_floatv hv = aam_run_samples(frame, w, h, run_a, run_b, jv, ox, oy, ux, uy, vx, vy, mean,
                                           interior, masked, valid, minus_outside);
-    aam_floatv gm = run_mean[jv];
+    __global const aam_floatv *mb = run_model + jv * (N_MODES + 1);
+    aam_floatv gm = mb[0];
 #pragma unroll
     for (int k = 0; k < N_MODES; ++k)
-        gm = cc[k] * run_basis[k * AAM_RUN_VECTORS + jv] + gm;
+        gm = cc[k] * mb[k + 1] + gm;
     const aam_floatv r = hv * inv_sd - gm;
     const aam_floatv rr = r * r;
     return rr / (rr * inv_sp2 + 1.0f);
 }
-#endif
 
 
 #ifndef AAM_EST_RUNS
 #define AAM_EST_RUNS 16  /* runs whose middle vector estimates a particle's mean and sd */
 #endif
-#define AAM_EST_STRIDE ((N_TRIS + AAM_EST_RUNS - 1) / AAM_EST_RUNS)
 
 
 /*
@@ -121,79 +120,84 @@ inline aam_floatv aam_run_robust(__global const float *frame, const int w, const
  * Global size: n rounded up to a multiple of the local size; any local size. Work-items with
  * pid >= n return at once.
  *
+ * Sizes: n particles of n_points landmarks; n_pixels texture pixels in n_tris runs of
+ * run_vectors * AAM_VEC run pixels in all (each run padded to a multiple of AAM_VEC).
  * Buffers (all global):
  *   frame     [h][w] float, row-major, grey levels
- *   shapes    [n][N_POINTS][2] float, (x, y) image pixels
+ *   shapes    [n][n_points][2] float, (x, y) image pixels
  *   c         [n][N_MODES] float, appearance parameters
- *   tri_vert  [N_TRIS][3] int, the vertices of each run's triangle
- *   tri_run   [N_TRIS][2] int, (first pixel, pixel count) of each run; first is a multiple of AAM_VEC
- *   run_ab    [2][N_RUN_PIXELS] float, (alpha, beta): barycentric coordinates 1 and 2 (0 in padding)
- *   run_mean  [N_RUN_PIXELS] float, g_bar per run pixel (standardised texture space; 0 in padding)
- *   run_basis [N_MODES][N_RUN_PIXELS] float, Phi_g Phi_c,g per run pixel (0 in padding)
+ *   tri_vert  [n_tris][3] int, the vertices of each run's triangle
+ *   tri_run   [n_tris][2] int, (first pixel, pixel count) of each run; first is a multiple of AAM_VEC
+ *   run_ab    [2][run_vectors * AAM_VEC] float, (alpha, beta): barycentric coordinates 1 and 2 (0 in padding)
+ *   run_model [run_vectors][N_MODES + 1][AAM_VEC] float, per vector of run pixels g_bar (standardised
+ *             texture space) then the N_MODES columns of Phi_g Phi_c,g (0 in padding): one stream,
+ *             its offsets constants, where separate rows would be N_MODES + 1 streams
+ *             run_vectors apart
  *   E, rho    [n] float, out;  n_outside [n] int, out
- * run_ab, run_mean and run_basis are read as float8: their rows must be 32-byte aligned.
- * inv_two_s2 = 1 / (2 sigma_s^2); inv_sp2 = 1 / sigma_p^2 (read only where AAM_ROBUST).
+ * run_ab and run_model are read as float8: they must be 32-byte aligned.
+ * inv_two_s2 = 1 / (2 sigma_s^2); inv_sp2 = 1 / sigma_p^2 (read only by aam_score_runs_robust).
+ * Particle pid's work, robust: the robust error (a constant where it is inlined).
  */
-__kernel void aam_score_runs(__global const float *frame, const int w, const int h,
-                             __global const float *shapes, __global const float *c, const int n,
-                             __global const int *tri_vert, __global const int *tri_run,
-                             __global const float *run_ab, __global const float *run_mean,
-                             __global const float *run_basis, const float inv_two_s2, const float inv_sp2,
-                             __global float *E_out, __global float *rho_out, __global int *n_outside)
+__attribute__((always_inline))
+inline void aam_score_runs_one(__global const float *frame, const int w, const int h,
+                               __global const float *shapes, __global const float *c, const int n,
+                               const int n_points, const int n_pixels, const int n_tris, const int run_vectors,
+                               __global const int *tri_vert, __global const int *tri_run,
+                               __global const float *run_ab, __global const float *run_model,
+                               const float inv_two_s2, const float inv_sp2,
+                               __global float *E_out, __global float *rho_out, __global int *n_outside,
+                               const int pid, const bool robust)
 {
-    const int pid = get_global_id(0);
-    if (pid >= n)
-        return;
-    __global const float *shape = shapes + (size_t)pid * 2 * N_POINTS;
+    __global const float *shape = shapes + (size_t)pid * 2 * n_points;
     float cc[N_MODES];
     for (int k = 0; k < N_MODES; ++k)
         cc[k] = c[(size_t)pid * N_MODES + k];
     const float wm = (float)(w - 1), hm = (float)(h - 1);
     __global const aam_floatv *ra = (__global const aam_floatv *)run_ab;
-    __global const aam_floatv *rb = ra + AAM_RUN_VECTORS;
-    __global const aam_floatv *rm = (__global const aam_floatv *)run_mean;
-    __global const aam_floatv *rB = (__global const aam_floatv *)run_basis;
+    __global const aam_floatv *rb = ra + run_vectors;
+    __global const aam_floatv *rmod = (__global const aam_floatv *)run_model;
     float ox, oy, ux, uy, vx, vy;
-#if AAM_ROBUST
-    /* Pass 1: the exact mean and sd over every pixel (samples shifted by one of them against
-     * cancellation; each run sums on its own, then into the totals). */
-    int ignored = 0;
-    const float shift = aam_bilinear(frame, w, h, shape[2 * tri_vert[0]], shape[2 * tri_vert[0] + 1], &ignored);
-    float S1 = 0.0f, S2 = 0.0f;
-    aam_intv no_count = 0;
-    for (int t = 0; t < N_TRIS; ++t) {
-        const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, &ox, &oy, &ux, &uy, &vx, &vy);
-        const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
-        aam_floatv e1 = 0.0f, e2 = 0.0f;
-        for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC) {
-            const aam_floatv hv = aam_run_samples(frame, w, h, ra, rb, jv, ox, oy, ux, uy, vx, vy, shift, interior,
-                                                  true, left, &no_count);
-            e1 += hv;
-            e2 = hv * hv + e2;
+    if (robust) {
+        /* Pass 1: the exact mean and sd over every pixel (samples shifted by one of them against
+         * cancellation; each run sums on its own, then into the totals). */
+        int ignored = 0;
+        const float shift = aam_bilinear(frame, w, h, shape[2 * tri_vert[0]], shape[2 * tri_vert[0] + 1], &ignored);
+        float S1 = 0.0f, S2 = 0.0f;
+        aam_intv no_count = 0;
+        for (int t = 0; t < n_tris; ++t) {
+            const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, &ox, &oy, &ux, &uy, &vx, &vy);
+            const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
+            aam_floatv e1 = 0.0f, e2 = 0.0f;
+            for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC) {
+                const aam_floatv hv = aam_run_samples(frame, w, h, ra, rb, jv, ox, oy, ux, uy, vx, vy, shift, interior,
+                                                      true, left, &no_count);
+                e1 += hv;
+                e2 = hv * hv + e2;
+            }
+            S1 += aam_hsum(e1);
+            S2 += aam_hsum(e2);
         }
-        S1 += aam_hsum(e1);
-        S2 += aam_hsum(e2);
+        const float m1 = S1 / (float)n_pixels;
+        const float var = S2 / (float)n_pixels - m1 * m1;
+        const float sd = var > 0.0f ? sqrt(var) : 0.0f;
+        const float mean = shift + m1, inv_sd = sd > AAM_FLAT_STD ? 1.0f / sd : 0.0f;  /* flat: g_norm = 0 */
+        /* Pass 2: the robust error of every pixel. */
+        float E = 0.0f;
+        aam_intv minus_outside = 0;
+        for (int t = 0; t < n_tris; ++t) {
+            const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, &ox, &oy, &ux, &uy, &vx, &vy);
+            const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
+            aam_floatv acc = 0.0f;
+            for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC)
+                acc += aam_run_robust(frame, w, h, ra, rb, rmod, cc, jv, ox, oy, ux, uy, vx, vy, mean,
+                                      inv_sd, inv_sp2, interior, true, left, &minus_outside);
+            E += aam_hsum(acc);
+        }
+        E_out[pid] = E;
+        rho_out[pid] = log1p(E * inv_two_s2);
+        n_outside[pid] = -aam_hsumi(minus_outside);
+        return;
     }
-    const float m1 = S1 / (float)N_PIXELS;
-    const float var = S2 / (float)N_PIXELS - m1 * m1;
-    const float sd = var > 0.0f ? sqrt(var) : 0.0f;
-    const float mean = shift + m1, inv_sd = sd > AAM_FLAT_STD ? 1.0f / sd : 0.0f;  /* flat: g_norm = 0 */
-    /* Pass 2: the robust error of every pixel. */
-    float E = 0.0f;
-    aam_intv minus_outside = 0;
-    for (int t = 0; t < N_TRIS; ++t) {
-        const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, &ox, &oy, &ux, &uy, &vx, &vy);
-        const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
-        aam_floatv acc = 0.0f;
-        for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC)
-            acc += aam_run_robust(frame, w, h, ra, rb, rm, rB, cc, jv, ox, oy, ux, uy, vx, vy, mean, inv_sd, inv_sp2,
-                                  interior, true, left, &minus_outside);
-        E += aam_hsum(acc);
-    }
-    E_out[pid] = E;
-    rho_out[pid] = log1p(E * inv_two_s2);
-    n_outside[pid] = -aam_hsumi(minus_outside);
-#else
     /* Pass 1: the texture's mean and sd estimated from one vector of up to AAM_EST_RUNS runs
      * (samples shifted by one of them against cancellation). */
     int ignored = 0;
@@ -201,7 +205,8 @@ __kernel void aam_score_runs(__global const float *frame, const int w, const int
     aam_floatv e1 = 0.0f, e2 = 0.0f;
     aam_intv no_count = 0;
     int n_est = 0;
-    for (int t = 0; t < N_TRIS; t += AAM_EST_STRIDE) {
+    const int est_stride = (n_tris + AAM_EST_RUNS - 1) / AAM_EST_RUNS;
+    for (int t = 0; t < n_tris; t += est_stride) {
         const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, &ox, &oy, &ux, &uy, &vx, &vy);
         /* the run's middle vector: nearer the triangle's centre than its first */
         const int count = tri_run[2 * t + 1], mid = (count - 1) / AAM_VEC / 2, valid = count - mid * AAM_VEC;
@@ -219,7 +224,7 @@ __kernel void aam_score_runs(__global const float *frame, const int w, const int
     aam_sums s;
     s.q = s.qq = s.m = s.mm = s.qm = 0.0f;
     s.minus_outside = 0;
-    for (int t = 0; t < N_TRIS; ++t) {
+    for (int t = 0; t < n_tris; ++t) {
         const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, &ox, &oy, &ux, &uy, &vx, &vy);
         const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
         const int full_end = first + count / AAM_VEC, rest = count % AAM_VEC;
@@ -228,12 +233,15 @@ __kernel void aam_score_runs(__global const float *frame, const int w, const int
         r.minus_outside = 0;
         if (interior) {
             for (int jv = first; jv < full_end; ++jv)
-                aam_run_vector(frame, w, h, ra, rb, rm, rB, cc, jv, ox, oy, ux, uy, vx, vy, mean_est, sd_est, true, false, AAM_VEC, &r);
+                aam_run_vector(frame, w, h, ra, rb, rmod, cc, jv, ox, oy, ux, uy, vx, vy, mean_est, sd_est,
+                               true, false, AAM_VEC, &r);
             if (rest)
-                aam_run_vector(frame, w, h, ra, rb, rm, rB, cc, full_end, ox, oy, ux, uy, vx, vy, mean_est, sd_est, true, true, rest, &r);
+                aam_run_vector(frame, w, h, ra, rb, rmod, cc, full_end, ox, oy, ux, uy, vx, vy, mean_est,
+                               sd_est, true, true, rest, &r);
         } else {
             for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC)
-                aam_run_vector(frame, w, h, ra, rb, rm, rB, cc, jv, ox, oy, ux, uy, vx, vy, mean_est, sd_est, false, true, left, &r);
+                aam_run_vector(frame, w, h, ra, rb, rmod, cc, jv, ox, oy, ux, uy, vx, vy, mean_est, sd_est,
+                               false, true, left, &r);
         }
         s.q += r.q;
         s.qq += r.qq;
@@ -242,18 +250,47 @@ __kernel void aam_score_runs(__global const float *frame, const int w, const int
         s.qm += r.qm;
         s.minus_outside += r.minus_outside;
     }
-    const float E = aam_finish_E_est(aam_hsum(s.q), aam_hsum(s.qq), aam_hsum(s.m), aam_hsum(s.mm), aam_hsum(s.qm), sd_est);
+    const float E = aam_finish_E_est(aam_hsum(s.q), aam_hsum(s.qq), aam_hsum(s.m), aam_hsum(s.mm), aam_hsum(s.qm), sd_est,
+                                     n_pixels);
     E_out[pid] = E;
     rho_out[pid] = log1p(E * inv_two_s2);
     n_outside[pid] = -aam_hsumi(s.minus_outside);
-#endif
+}
+
+/* The two entry points of the runs score: eq. 4's error and the robust one. Two kernels of one
+ * program rather than a run-time branch in one (that measured 5-8% slower for eq. 4's error),
+ * and rather than two builds. */
+__kernel void aam_score_runs(__global const float *frame, const int w, const int h,
+                             __global const float *shapes, __global const float *c, const int n,
+                             const int n_points, const int n_pixels, const int n_tris, const int run_vectors,
+                             __global const int *tri_vert, __global const int *tri_run,
+                             __global const float *run_ab, __global const float *run_model,
+                             const float inv_two_s2, const float inv_sp2,
+                             __global float *E_out, __global float *rho_out, __global int *n_outside)
+{
+    const int pid = get_global_id(0);
+    if (pid < n)
+        aam_score_runs_one(frame, w, h, shapes, c, n, n_points, n_pixels, n_tris, run_vectors, tri_vert, tri_run, run_ab,
+                           run_model, inv_two_s2, inv_sp2, E_out, rho_out, n_outside, pid, false);
+}
+
+__kernel void aam_score_runs_robust(__global const float *frame, const int w, const int h,
+                                    __global const float *shapes, __global const float *c, const int n,
+                                    const int n_points, const int n_pixels, const int n_tris, const int run_vectors,
+                                    __global const int *tri_vert, __global const int *tri_run,
+                                    __global const float *run_ab, __global const float *run_model,
+                                    const float inv_two_s2, const float inv_sp2,
+                                    __global float *E_out, __global float *rho_out, __global int *n_outside)
+{
+    const int pid = get_global_id(0);
+    if (pid < n)
+        aam_score_runs_one(frame, w, h, shapes, c, n, n_points, n_pixels, n_tris, run_vectors, tri_vert, tri_run, run_ab,
+                           run_model, inv_two_s2, inv_sp2, E_out, rho_out, n_outside, pid, true);
 }
 /* The lane macros are this block's own. */
 #undef AAM_LANES
 #undef AAM_EACH
 #undef AAM_LANE_IDS
-#undef AAM_RUN_VECTORS
-#undef AAM_EST_STRIDE
 #undef AAM_VEC
 #endif /* AAM_RUNS */
 
@@ -264,11 +301,14 @@ __kernel void aam_score_runs(__global const float *frame, const int w, const int
  * work-items estimate the texture's mean and sd from one pixel each, then stride over the
  * pixels and combine their sums pairwise in local memory.
  *
- * Buffers (all global): frame, shapes, c, E, rho, n_outside as aam_score_runs, and
- *   pix_vert [3][N_PIXELS] int, vertex k of each pixel's triangle
- *   pix_w    [3][N_PIXELS] float, barycentric coordinate k of each pixel
- *   mean_tex [N_PIXELS] float, g_bar (standardised texture space)
- *   basis    [N_MODES][N_PIXELS] float, Phi_g Phi_c,g transposed
+ * Sizes and the buffers frame, shapes, c, E, rho, n_outside as aam_score_runs (all global),
+ * and
+ *   pix_vert [3][n_pixels] int, vertex k of each pixel's triangle
+ *   pix_w    [3][n_pixels] float, barycentric coordinate k of each pixel
+ *   mean_tex [n_pixels] float, g_bar (standardised texture space)
+ *   basis    [N_MODES][n_pixels] float, Phi_g Phi_c,g transposed
+ * (aam_score_group_robust: the robust error; the same path for every work-item, so the
+ * barriers of either are reached by all.)
  */
 /* a and b summed over the work-group into sums[0][0] and sums[1][0] (a tree in local memory);
  * every work-item of the group must call it. */
@@ -286,79 +326,82 @@ inline void aam_group_sum2(__local float (*sums)[LOCAL_SIZE], const int lid, con
     }
 }
 
-__kernel __attribute__((reqd_work_group_size(LOCAL_SIZE, 1, 1)))
-void aam_score_group(__global const float *frame, const int w, const int h,
-                     __global const float *shapes, __global const float *c, const int n,
-                     __global const int *pix_vert, __global const float *pix_w,
-                     __global const float *mean_tex, __global const float *basis,
-                     const float inv_two_s2, const float inv_sp2,
-                     __global float *E_out, __global float *rho_out, __global int *n_outside)
+/* A work-group's particle; sums and counts: the kernel's local memory; robust: the robust
+ * error (a constant where it is inlined). */
+__attribute__((always_inline))
+inline void aam_score_group_one(__global const float *frame, const int w, const int h,
+                                __global const float *shapes, __global const float *c, const int n,
+                                const int n_points, const int n_pixels,
+                                __global const int *pix_vert, __global const float *pix_w,
+                                __global const float *mean_tex, __global const float *basis,
+                                const float inv_two_s2, const float inv_sp2,
+                                __global float *E_out, __global float *rho_out, __global int *n_outside,
+                                __local float (*sums)[LOCAL_SIZE], __local int *counts, const bool robust)
 {
     const int lid = get_local_id(0);
     const int pid = get_group_id(1);
-    __local float sums[5][LOCAL_SIZE];
-    __local int counts[LOCAL_SIZE];
-    __global const float *shape = shapes + (size_t)(pid < n ? pid : 0) * 2 * N_POINTS;
-#if AAM_ROBUST
-    /* Pass 1: the exact mean and sd, the work-items striding over every pixel (samples shifted
-     * by pixel 0's, which every work-item reads alike). */
-    float a1 = 0.0f, a2 = 0.0f;
-    int ignored = 0;
-    const float2 p0 = aam_warp(shape, pix_vert, pix_w, 0);
-    const float shift = aam_bilinear(frame, w, h, p0.x, p0.y, &ignored);
-    if (pid < n) {
-        for (int j = lid; j < N_PIXELS; j += LOCAL_SIZE) {
-            const float2 pos = aam_warp(shape, pix_vert, pix_w, j);
-            const float hv = aam_bilinear(frame, w, h, pos.x, pos.y, &ignored) - shift;
-            a1 += hv;
-            a2 = hv * hv + a2;
+    __global const float *shape = shapes + (size_t)(pid < n ? pid : 0) * 2 * n_points;
+    if (robust) {
+        /* Pass 1: the exact mean and sd, the work-items striding over every pixel (samples shifted
+         * by pixel 0's, which every work-item reads alike). */
+        float a1 = 0.0f, a2 = 0.0f;
+        int ignored = 0;
+        const float2 p0 = aam_warp(shape, pix_vert, pix_w, 0, n_pixels);
+        const float shift = aam_bilinear(frame, w, h, p0.x, p0.y, &ignored);
+        if (pid < n) {
+            for (int j = lid; j < n_pixels; j += LOCAL_SIZE) {
+                const float2 pos = aam_warp(shape, pix_vert, pix_w, j, n_pixels);
+                const float hv = aam_bilinear(frame, w, h, pos.x, pos.y, &ignored) - shift;
+                a1 += hv;
+                a2 = hv * hv + a2;
+            }
         }
-    }
-    aam_group_sum2(sums, lid, a1, a2);
-    const float m1 = sums[0][0] / (float)N_PIXELS;
-    const float var = sums[1][0] / (float)N_PIXELS - m1 * m1;
-    const float sd = var > 0.0f ? sqrt(var) : 0.0f;
-    const float mean = shift + m1, inv_sd = sd > AAM_FLAT_STD ? 1.0f / sd : 0.0f;
-    barrier(CLK_LOCAL_MEM_FENCE);
-    /* Pass 2: the robust error of every pixel. */
-    float acc = 0.0f;
-    int outside = 0;
-    if (pid < n) {
-        float cc[N_MODES];
-        for (int k = 0; k < N_MODES; ++k)
-            cc[k] = c[(size_t)pid * N_MODES + k];
-        for (int j = lid; j < N_PIXELS; j += LOCAL_SIZE) {
-            const float2 pos = aam_warp(shape, pix_vert, pix_w, j);
-            const float hv = aam_bilinear(frame, w, h, pos.x, pos.y, &outside) - mean;
-            float gm = mean_tex[j];
-            for (int k = 0; k < N_MODES; ++k)
-                gm = cc[k] * basis[k * N_PIXELS + j] + gm;
-            const float r = hv * inv_sd - gm, rr = r * r;
-            acc += rr / (rr * inv_sp2 + 1.0f);
-        }
-    }
-    sums[0][lid] = acc;
-    counts[lid] = outside;
-    barrier(CLK_LOCAL_MEM_FENCE);
-    for (int s = LOCAL_SIZE / 2; s > 0; s >>= 1) {
-        if (lid < s) {
-            sums[0][lid] += sums[0][lid + s];
-            counts[lid] += counts[lid + s];
-        }
+        aam_group_sum2(sums, lid, a1, a2);
+        const float m1 = sums[0][0] / (float)n_pixels;
+        const float var = sums[1][0] / (float)n_pixels - m1 * m1;
+        const float sd = var > 0.0f ? sqrt(var) : 0.0f;
+        const float mean = shift + m1, inv_sd = sd > AAM_FLAT_STD ? 1.0f / sd : 0.0f;
         barrier(CLK_LOCAL_MEM_FENCE);
+        /* Pass 2: the robust error of every pixel. */
+        float acc = 0.0f;
+        int outside = 0;
+        if (pid < n) {
+            float cc[N_MODES];
+            for (int k = 0; k < N_MODES; ++k)
+                cc[k] = c[(size_t)pid * N_MODES + k];
+            for (int j = lid; j < n_pixels; j += LOCAL_SIZE) {
+                const float2 pos = aam_warp(shape, pix_vert, pix_w, j, n_pixels);
+                const float hv = aam_bilinear(frame, w, h, pos.x, pos.y, &outside) - mean;
+                float gm = mean_tex[j];
+                for (int k = 0; k < N_MODES; ++k)
+                    gm = cc[k] * basis[k * n_pixels + j] + gm;
+                const float r = hv * inv_sd - gm, rr = r * r;
+                acc += rr / (rr * inv_sp2 + 1.0f);
+            }
+        }
+        sums[0][lid] = acc;
+        counts[lid] = outside;
+        barrier(CLK_LOCAL_MEM_FENCE);
+        for (int s = LOCAL_SIZE / 2; s > 0; s >>= 1) {
+            if (lid < s) {
+                sums[0][lid] += sums[0][lid + s];
+                counts[lid] += counts[lid + s];
+            }
+            barrier(CLK_LOCAL_MEM_FENCE);
+        }
+        if (lid == 0 && pid < n) {
+            E_out[pid] = sums[0][0];
+            rho_out[pid] = log1p(sums[0][0] * inv_two_s2);
+            n_outside[pid] = counts[0];
+        }
+        return;
     }
-    if (lid == 0 && pid < n) {
-        E_out[pid] = sums[0][0];
-        rho_out[pid] = log1p(sums[0][0] * inv_two_s2);
-        n_outside[pid] = counts[0];
-    }
-#else
     /* Pass 1: the texture's mean and sd estimated from one pixel per work-item, spread over the
      * texture (the estimate only needs to be close, not exact). */
     float g_est = 0.0f;
     if (pid < n) {
         int ignored = 0;
-        const float2 pe = aam_warp(shape, pix_vert, pix_w, (int)(((long)lid * N_PIXELS) / LOCAL_SIZE));
+        const float2 pe = aam_warp(shape, pix_vert, pix_w, (int)(((long)lid * n_pixels) / LOCAL_SIZE), n_pixels);
         g_est = aam_bilinear(frame, w, h, pe.x, pe.y, &ignored);
     }
     aam_group_sum2(sums, lid, g_est, g_est * g_est);
@@ -373,8 +416,9 @@ void aam_score_group(__global const float *frame, const int w, const int h,
         float cc[N_MODES];
         for (int k = 0; k < N_MODES; ++k)
             cc[k] = c[(size_t)pid * N_MODES + k];
-        for (int j = lid; j < N_PIXELS; j += LOCAL_SIZE)
-            aam_accumulate_pixel(frame, w, h, shape, pix_vert, pix_w, mean_tex, basis, cc, j, mean_est, sd_est, acc, &outside);
+        for (int j = lid; j < n_pixels; j += LOCAL_SIZE)
+            aam_accumulate_pixel(frame, w, h, shape, pix_vert, pix_w, mean_tex, basis, cc, j, n_pixels, mean_est, sd_est,
+                                 acc, &outside);
     }
     for (int q = 0; q < 5; ++q)
         sums[q][lid] = acc[q];
@@ -389,10 +433,40 @@ void aam_score_group(__global const float *frame, const int w, const int h,
         barrier(CLK_LOCAL_MEM_FENCE);
     }
     if (lid == 0 && pid < n) {
-        const float E = aam_finish_E_est(sums[0][0], sums[1][0], sums[2][0], sums[3][0], sums[4][0], sd_est);
+        const float E = aam_finish_E_est(sums[0][0], sums[1][0], sums[2][0], sums[3][0], sums[4][0], sd_est, n_pixels);
         E_out[pid] = E;
         rho_out[pid] = log1p(E * inv_two_s2);
         n_outside[pid] = counts[0];
     }
-#endif
+}
+
+/* The group score's two entry points, as aam_score_runs and aam_score_runs_robust. */
+__kernel __attribute__((reqd_work_group_size(LOCAL_SIZE, 1, 1)))
+void aam_score_group(__global const float *frame, const int w, const int h,
+                     __global const float *shapes, __global const float *c, const int n,
+                     const int n_points, const int n_pixels,
+                     __global const int *pix_vert, __global const float *pix_w,
+                     __global const float *mean_tex, __global const float *basis,
+                     const float inv_two_s2, const float inv_sp2,
+                     __global float *E_out, __global float *rho_out, __global int *n_outside)
+{
+    __local float sums[5][LOCAL_SIZE];
+    __local int counts[LOCAL_SIZE];
+    aam_score_group_one(frame, w, h, shapes, c, n, n_points, n_pixels, pix_vert, pix_w, mean_tex, basis, inv_two_s2,
+                        inv_sp2, E_out, rho_out, n_outside, sums, counts, false);
+}
+
+__kernel __attribute__((reqd_work_group_size(LOCAL_SIZE, 1, 1)))
+void aam_score_group_robust(__global const float *frame, const int w, const int h,
+                            __global const float *shapes, __global const float *c, const int n,
+                            const int n_points, const int n_pixels,
+                            __global const int *pix_vert, __global const float *pix_w,
+                            __global const float *mean_tex, __global const float *basis,
+                            const float inv_two_s2, const float inv_sp2,
+                            __global float *E_out, __global float *rho_out, __global int *n_outside)
+{
+    __local float sums[5][LOCAL_SIZE];
+    __local int counts[LOCAL_SIZE];
+    aam_score_group_one(frame, w, h, shapes, c, n, n_points, n_pixels, pix_vert, pix_w, mean_tex, basis, inv_two_s2,
+                        inv_sp2, E_out, rho_out, n_outside, sums, counts, true);
 }

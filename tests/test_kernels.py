@@ -78,9 +78,8 @@ def test_every_kernel_file_builds(device, fname, variant):
     be = backend_or_skip(device, variant)
     rng = np.random.default_rng(0)
     _, tables = random_tables(rng)
-    runs = triangle_runs(tables) if be.variant.kernel == "runs" else None
     be.program(fname, [f"-I{kernel_dir()}"])
-    be.program(fname, build_options(tables, be.variant, runs))
+    be.program(fname, build_options(tables, be.variant))
 
 
 def test_scalar_argument_types_are_read_from_the_sources(device):
@@ -97,17 +96,16 @@ def test_scalar_argument_types_are_read_from_the_sources(device):
     for fname in KERNEL_FILES:
         src = (kernel_dir() / fname).read_text()
         for name in re.findall(r"__kernel\b[^;{]*?\bvoid\s+(\w+)\s*\(", src):
-            variant = choose_variant(be.device, "group" if name.endswith(("_group", "sample")) else None)
-            runs = triangle_runs(tables) if variant.kernel == "runs" else None
-            opts = build_options(tables, variant, runs) if fname in ("aam_sample.cl", "aam_score.cl") else [f"-I{kernel_dir()}"]
-            if name.endswith("_runs") and variant.kernel != "runs":
+            variant = choose_variant(be.device, "group" if "_group" in name or name.endswith("sample") else None)
+            opts = build_options(tables, variant) if fname in ("aam_sample.cl", "aam_score.cl") else [f"-I{kernel_dir()}"]
+            if "_runs" in name and variant.kernel != "runs":
                 continue  # the runs kernels build only where their variant runs
             knl = be.kernel(fname, opts, name)
             dtypes = kernel_scalar_dtypes(src, name)
             assert len(dtypes) == knl.num_args, name
             assert dtypes[0] is None and any(t is not None for t in dtypes), name  # a buffer first, a count somewhere
             seen += 1
-    assert seen >= 5
+    assert seen >= 7
     assert kernel_scalar_dtypes("__kernel void k(__global float *a, const int n, float s) {}", "k") == [None, np.int32, np.float32]
     with pytest.raises(ValueError, match="neither a pointer"):
         kernel_scalar_dtypes("__kernel void k(__global float *a, const double x) {}", "k")
@@ -188,7 +186,7 @@ def test_score_matches_reference(device, variant, n_particles):
 @pytest.mark.parametrize("variant", ["runs-pairs", "runs-4byte", "group"])
 @pytest.mark.parametrize("n_particles", [1, 9, 65, 300])
 def test_robust_score_matches_reference(device, variant, n_particles):
-    """The per-pixel robust error (AAM_ROBUST) against the reference, on random tables, frames,
+    """The per-pixel robust error (the _robust kernels) against the reference, on random tables, frames,
     shapes partly off the image and scales from tight to loose."""
     rng = np.random.default_rng(2000 + n_particles)
     tables, frame, shapes, c = random_score_case(rng, n_particles)
@@ -454,6 +452,11 @@ def test_triangle_runs_layout(seed):
     np.testing.assert_allclose(runs.run_mean[dest], tables.mean_texture[runs.order], rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(runs.run_basis[:, dest].T, tables.texture_basis[runs.order], rtol=1e-6, atol=1e-6)
     assert not np.any(runs.run_ab[:, pad]) and not np.any(runs.run_mean[pad]) and not np.any(runs.run_basis[:, pad])
+    model = runs.run_model(8)  # the score kernel's table: per vector, the mean then each basis column
+    assert model.shape == (runs.n_run_pixels // 8, tables.n_modes + 1, 8) and model.flags.c_contiguous
+    np.testing.assert_array_equal(model[:, 0].ravel(), runs.run_mean)
+    for k in range(tables.n_modes):
+        np.testing.assert_array_equal(model[:, k + 1].ravel(), runs.run_basis[k])
     np.testing.assert_array_equal(runs.run_dst[dest], runs.order)  # where the sample kernel stores each run pixel
     assert np.all(runs.run_dst[pad] == -1)
     warp_runs = triangle_runs(tables.warp, 8)  # a warp alone: the same layout, no model texture
@@ -621,6 +624,34 @@ def test_programs_are_cached_per_backend(device):
     del be
     gc.collect()
     assert ctx() is None, "a dropped backend's context must not be kept alive"
+
+
+def test_one_program_serves_every_table_and_error_of_a_model(device):
+    """The table sizes are kernel arguments and the robust error a kernel of the same program:
+    scoring a model, its pixel subset and tables of other landmark and pixel counts but as many
+    modes, with either error, on one queue, builds one score program; and each table's scores
+    are its own (as the reference computes them)."""
+    rng = np.random.default_rng(29)
+    ref_pts, tables = random_tables(rng)
+    other_pts, other = random_tables(rng, n_points=11, target_pixels=613)
+    be = OpenCLBackend(device=device, autotune=False)
+    be.small_queue = be.queue  # every launch on one device
+    be.prefill_outputs = True
+    ref = NumpyBackend()
+    w, h = 90, 70
+    frame = frame_of(rng, w, h)
+    sub_tables, _ = tables.subset(4)
+    for t, pts in ((tables, ref_pts), (sub_tables, ref_pts), (other, other_pts)):
+        shapes = random_shapes(rng, pts, 9, w, h).astype(np.float32)
+        c = (0.3 * rng.normal(size=(9, t.n_modes))).astype(np.float32)
+        handle, rh = be.prepare(t), ref.prepare(t)
+        for robust in (None, 0.5):
+            got = be.score(handle, frame, shapes, c, 1.0, robust)
+            want = ref.score(rh, frame, shapes.astype(np.float64), c.astype(np.float64), 1.0, robust)
+            check_close("E", got.E, want.E, E_RTOL if robust is None else ROBUST_E_RTOL)
+            assert np.max(np.abs(got.n_outside - want.n_outside)) <= OUTSIDE_ATOL
+    score_programs = [key for key in be._programs if any(o.startswith("-DN_MODES=") for o in key[1])]
+    assert len(score_programs) == 1, score_programs
 
 
 def test_the_variant_is_chosen_by_measurement_and_cached(device, tmp_path, monkeypatch):

@@ -21,7 +21,7 @@ SAMPLE_ATOL = 2e-2
 #: (~1e-5 pixels) of the image border can fall on either side of it.
 OUTSIDE_ATOL = 2
 
-#: Relative error of the robust error (AAM_ROBUST) against float64. Each pixel's residual is
+#: Relative error of the robust error (the _robust score kernels) against float64. Each pixel's residual is
 #: the difference of two O(1) float32 numbers (the standardised sample and the model texture),
 #: about 1e-7 absolute each, with no cancellation-free rewrite as the total error has; a good
 #: fit's residuals of about 0.02 then carry about 1e-5 relative error each, and the sum's

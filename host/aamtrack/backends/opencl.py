@@ -4,8 +4,11 @@ Device selection follows pyopencl's conventions: ``device`` (the CLI's ``--devic
 is not given, ``$PYOPENCL_CTX`` (``"0"``, ``"0:1"``: platform, then device), else the first
 device found; never an interactive prompt. Each backend owns one context; its programs are
 built once per (source, options, device), for a device at a kernel's first launch there
-(:class:`DeviceKernel`), and cached on the backend, so they live and die with its context. Model constants are uploaded by :meth:`OpenCLBackend.prepare`, which returns a handle;
-nothing about a model is kept on the backend itself.
+(:class:`DeviceKernel`), and cached on the backend, so they live and die with its context. The
+options carry a model's appearance modes and the variant, not its table sizes (kernel
+arguments), so one program per device serves a model's every table and both errors
+(:func:`build_options`). Model constants are uploaded by :meth:`OpenCLBackend.prepare`, which
+returns a handle; nothing about a model is kept on the backend itself.
 
 The kernel variant is one decision, :func:`choose_variant`.
 """
@@ -394,6 +397,13 @@ class TriangleRuns:
     def n_run_pixels(self) -> int:
         return int(self.run_ab.shape[1])
 
+    def run_model(self, vec: int = RUNS_VECTOR) -> np.ndarray:
+        """``aam_score_runs``'s model table ``(M / vec, k + 1, vec) float32``: per vector of run
+        pixels, the mean texture then the k basis columns, side by side (one stream in the
+        kernel's loop where separate rows are k + 1)."""
+        rows = np.concatenate([self.run_mean[None], self.run_basis], axis=0)  # (k + 1, M)
+        return np.ascontiguousarray(rows.reshape(len(rows), -1, vec).transpose(1, 0, 2), dtype=np.float32)
+
 
 def triangle_runs(tables: ModelTables | WarpTables, vec: int = RUNS_VECTOR) -> TriangleRuns:
     """Group a model's (or a warp's) texture pixels by triangle (see :class:`TriangleRuns`)."""
@@ -422,6 +432,12 @@ def triangle_runs(tables: ModelTables | WarpTables, vec: int = RUNS_VECTOR) -> T
                         run_basis, order, run_dst)
 
 
+def runs_sizes(runs: TriangleRuns) -> tuple:
+    """The runs kernels' size arguments: ``(n_tris, run_vectors)``, the triangles with a run and
+    the run pixels over :data:`RUNS_VECTOR`, as ``int32``."""
+    return np.int32(len(runs.tri_vert)), np.int32(runs.n_run_pixels // RUNS_VECTOR)
+
+
 @lru_cache(maxsize=1)
 def header_hash() -> str:
     """The shared headers' hash. It goes into every build's options: a changed header is a new
@@ -430,19 +446,20 @@ def header_hash() -> str:
     return _files_hash((".h",))[:16]
 
 
-def build_options(tables: ModelTables | WarpTables | None, variant: KernelVariant | None, runs: TriangleRuns | None = None,
+def build_options(tables: ModelTables | WarpTables | None, variant: KernelVariant | None, *,
                   local_size: int = 64) -> list[str]:
-    """The ``-D`` list of a build: the model's sizes (none for the edge and ceiling kernels),
-    the work-group size and the kernel variant. With the sources it is the program cache key."""
+    """The ``-D`` list of a build: a model's appearance modes (none for a warp, the edge and
+    ceiling kernels), the work-group size and the kernel variant. With the sources it is the
+    program cache key. The table sizes (landmarks, pixels, triangles) and the robust error are
+    kernel arguments: one program per device serves a model's every table (its pixel subset,
+    its pyramid levels of as many modes) and both errors, where each was a build of its own
+    (30-60 ms each even from PoCL's cache, most of it PoCL preprocessing its OpenCL C header
+    to hash the source; 2-vCPU AMD EPYC, PoCL 3.0)."""
     opts = [f"-DLOCAL_SIZE={local_size}", f"-DAAM_HEADER_HASH=0x{header_hash()}", f"-I{kernel_dir()}"]
-    if tables is not None:
-        opts += [f"-DN_POINTS={tables.n_points}", f"-DN_PIXELS={tables.n_pixels}"]
     if isinstance(tables, ModelTables):
         opts.append(f"-DN_MODES={tables.n_modes}")
     if variant is not None:
         opts += [f"-DAAM_RUNS={int(variant.kernel == 'runs')}", f"-DAAM_PAIR_LOADS={int(bool(variant.pair_loads))}"]
-    if runs is not None:
-        opts += [f"-DN_TRIS={len(runs.tri_vert)}", f"-DN_RUN_PIXELS={runs.n_run_pixels}"]
     return opts
 
 
@@ -576,15 +593,17 @@ class OpenCLBackend(Backend):
                                  pix_w=self._const(warp.pixel_weights.T, np.float32))  # [3][m]
         if self.sample_variant.kernel == "runs":
             runs = triangle_runs(warp)
-            opts = build_options(warp, self.sample_variant, runs, self.local_size)
+            opts = build_options(warp, self.sample_variant, local_size=self.local_size)
             handle.runs = runs
             handle.kernel = self.kernel("aam_sample.cl", opts, "aam_sample_runs")
             handle.tri_vert = self._const(runs.tri_vert, np.int32)
             handle.tri_run = self._const(runs.tri_run, np.int32)
             handle.run_ab = self._const(runs.run_ab, np.float32)
             handle.run_dst = self._const(runs.run_dst, np.int32)
+            handle.run_sizes = runs_sizes(runs)
         else:
             handle.kernel = self.kernel("aam_sample.cl", build_options(warp, None, local_size=self.local_size), "aam_sample")
+        handle.sizes = (np.int32(warp.n_points), np.int32(warp.n_pixels))
         return handle
 
     def _prepare_model(self, tables: ModelTables, warp: PreparedWarp):
@@ -604,14 +623,16 @@ class OpenCLBackend(Backend):
             return data
         tables = handle.tables
         runs = triangle_runs(tables) if variant.kernel == "runs" else None
-        opts = build_options(tables, variant, runs, self.local_size)
+        opts = build_options(tables, variant, local_size=self.local_size)
+        name = "aam_score_runs" if runs is not None else "aam_score_group"
+        kernels = dict(options=opts, kernel=self.kernel("aam_score.cl", opts, name),
+                       robust_kernel=self.kernel("aam_score.cl", opts, name + "_robust"))
         if runs is not None:
-            data = SimpleNamespace(options=opts, kernel=self.kernel("aam_score.cl", opts, "aam_score_runs"),
+            data = SimpleNamespace(**kernels, run_sizes=runs_sizes(runs),
                                    tri_vert=self._const(runs.tri_vert, np.int32), tri_run=self._const(runs.tri_run, np.int32),
-                                   run_ab=self._const(runs.run_ab, np.float32), run_mean=self._const(runs.run_mean, np.float32),
-                                   run_basis=self._const(runs.run_basis, np.float32))
+                                   run_ab=self._const(runs.run_ab, np.float32), run_model=self._const(runs.run_model(), np.float32))
         else:
-            data = SimpleNamespace(options=opts, kernel=self.kernel("aam_score.cl", opts, "aam_score_group"),
+            data = SimpleNamespace(**kernels,
                                    mean_tex=self._const(tables.mean_texture, np.float32),
                                    basis=self._const(tables.texture_basis.T, np.float32))  # [k][m]
         handle.by_variant[key] = data
@@ -687,7 +708,7 @@ class OpenCLBackend(Backend):
             return self._sample_runs(d, frame, sbuf, n, q)
         outs = self._outputs(q, ("textures", (n, m), np.float32), ("n_outside", n, np.int32))
         ev = d.kernel(q, (self.local_size, n), (self.local_size, 1), frame.data, np.int32(frame.width),
-                      np.int32(frame.height), sbuf, np.int32(n), d.pix_vert, d.pix_w, outs[0][1], outs[1][1])
+                      np.int32(frame.height), sbuf, np.int32(n), *d.sizes, d.pix_vert, d.pix_w, outs[0][1], outs[1][1])
         return SampleResult(*self._finish("sample", ev, outs, q))
 
     def _sample_runs(self, d, frame: UploadedImage, sbuf, n: int, q) -> SampleResult:
@@ -695,7 +716,8 @@ class OpenCLBackend(Backend):
         outs = self._outputs(q, ("textures", (n, d.runs.order.size), np.float32), ("n_outside", n, np.int32))
         gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
         ev = d.kernel(q, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height), sbuf,
-                      np.int32(n), d.tri_vert, d.tri_run, d.run_ab, d.run_dst, outs[0][1], outs[1][1])
+                      np.int32(n), *d.sizes, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab, d.run_dst, outs[0][1],
+                      outs[1][1])
         return SampleResult(*self._finish("sample", ev, outs, q))
 
     def _score(self, model: PreparedModel, frame: UploadedImage, shapes, c, sigma_s, robust_scale=None) -> ScoreResult:
@@ -715,21 +737,18 @@ class OpenCLBackend(Backend):
         outs = self._outputs(q, ("E", n, np.float32), ("rho", n, np.float32), ("n_outside", n, np.int32))
         inv = np.float32(1.0 / (2.0 * sigma_s**2))
         inv_sp2 = np.float32(0.0 if robust_scale is None else 1.0 / robust_scale**2)
-        head = (frame.data, np.int32(frame.width), np.int32(frame.height), sbuf, cbuf, np.int32(n))
+        w = handle.warp.data
+        head = (frame.data, np.int32(frame.width), np.int32(frame.height), sbuf, cbuf, np.int32(n), *w.sizes)
         tail = (inv, inv_sp2, *(buf for _, buf in outs))
         d = self._variant_data(handle, variant)
-        runs = variant.kernel == "runs"
-        knl = d.kernel
-        if robust_scale is not None:  # the robust build of the same kernel
-            knl = self.kernel("aam_score.cl", d.options + ["-DAAM_ROBUST=1"], "aam_score_runs" if runs else "aam_score_group")
-        if runs:
+        knl = d.kernel if robust_scale is None else d.robust_kernel  # the robust error: a kernel of the same program
+        if variant.kernel == "runs":
             gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
-            ev = knl(q, (gs,), (RUNS_LOCAL_SIZE,), *head, d.tri_vert, d.tri_run, d.run_ab, d.run_mean,
-                     d.run_basis, *tail)
+            ev = knl(q, (gs,), (RUNS_LOCAL_SIZE,), *head, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab, d.run_model,
+                     *tail)
         else:
-            w = handle.warp.data
-            ev = knl(q, (self.local_size, n), (self.local_size, 1), *head, w.pix_vert, w.pix_w, d.mean_tex,
-                     d.basis, *tail)
+            ev = knl(q, (self.local_size, n), (self.local_size, 1), *head, w.pix_vert, w.pix_w, d.mean_tex, d.basis,
+                     *tail)
         return ScoreResult(*self._finish("score" if record else None, ev, outs, q))
 
     def _tune(self, handle, frame: UploadedImage, shapes, c, sigma_s) -> None:
