@@ -224,7 +224,7 @@ class Profile:
             yield item
 
 
-def profile(files, model, seconds, n_frames):
+def profile(files, model, seconds, n_frames, n_particles=None):
     """One table per tracker: ms per frame and share for decode, prediction (the AAM update of
     eq. 14), noise, score, weights and resampling, the estimate, the refinement, output and
     the rest; OpenCL, 1000 particles (ac and ac-aam: 500). Of warm passes (as
@@ -234,7 +234,7 @@ def profile(files, model, seconds, n_frames):
     from aamtrack import particles
 
     rows, data = [], []
-    for kind, n in (("aam-pf", 1000), ("ac", 500), ("ac-aam", 500)):
+    for kind, n in (("aam-pf", n_particles or 1000), ("ac", n_particles or 500), ("ac-aam", n_particles or 500)):
         prof = Profile()
         be = get_backend("opencl")
         cold_n, cold_s = one_pass(make_tracker(kind, model, be, n), files, model.n_points, seconds)
@@ -258,6 +258,8 @@ def profile(files, model, seconds, n_frames):
                 prof.wrap(pf_tr.fitter, "fit", "refinement / AAM search")
             if ac_tr is not None:
                 prof.wrap(ac_tr, "_result", "estimate")
+            if hasattr(tr, "detector"):  # the re-detection and local searches while occluded (made on first use)
+                prof.wrap(tr.detector, "detect", "re-detection, local search")
             if kind == "ac-aam":
                 prof.wrap(tr.fitter, "fit_from_shape", "refinement / AAM search")
 
@@ -301,7 +303,8 @@ def main():
         idx = seq.training_frames
         model = train([seq.frames[i] for i in idx], [seq.landmarks[i] for i in idx], contour=seq.contour)
         with tempfile.TemporaryDirectory() as d:
-            rows, data = profile(seq.write(d), model, args.seconds, len(seq.frames))
+            rows, data = profile(seq.write(d), model, args.seconds, len(seq.frames),
+                                 int(args.particles) if args.particles else None)
         print(f"where a frame's time goes (OpenCL; texture {model.n_pixels} pixels, {model.n_modes} modes; "
               f"exclusive times, nested calls counted once; warm passes, the first pass's extra time as start-up)")
         print(table(["tracker", "part", "ms per frame", "share"], rows))
