@@ -17,6 +17,8 @@
  * mean and sd first, so that path samples every pixel twice. Both errors are kernels of one
  * program, and the table sizes are arguments: one build serves a model's every table and error.
  *
+ * aam_residuals_runs returns a search's residuals of each shape instead (CPU devices).
+ *
  * Two variants compute the same function: aam_score_runs (one work-item per particle looping
  * over the pixels triangle by triangle in AAM_VEC-wide vectors, built where AAM_RUNS is 1: the
  * shape that wins on CPU devices) and aam_score_group (one work-group per particle with a local-memory reduction:
@@ -286,6 +288,95 @@ __kernel void aam_score_runs_robust(__global const float *frame, const int w, co
     if (pid < n)
         aam_score_runs_one(frame, w, h, shapes, c, n, n_points, n_pixels, n_tris, run_vectors, tri_vert, tri_run, run_ab,
                            run_model, inv_two_s2, inv_sp2, E_out, rho_out, n_outside, pid, true);
+}
+/*
+ * \brief A search's residuals of every shape, in triangle runs (CPU devices):
+ *   r[i][j] = standardise(texture_i)_j - (g_bar_j + sum_k c[i][k] basis[k][j]),  E[i] = sum_j r[i][j]^2
+ * (aamtrack.texture.residuals of the sampled textures and eq. 3's model textures), so that the
+ * host receives what it multiplies by instead of standardising and subtracting on its side.
+ *
+ * Work-item i: shape i. Its samples stored where run_dst says (texture order) with their exact
+ * mean and sd (pass 1, the samples shifted by one of them), then each read back, standardised,
+ * the model texture subtracted and stored in its place (pass 2: no second sampling). A flat texture (sd at most
+ * AAM_FLAT_STD) standardises to zeros. Buffers as aam_score_runs, and run_dst
+ * [run_vectors * AAM_VEC] int (the texture pixel of each run pixel, any value in the padding),
+ * r [n][n_pixels] float out, E [n] float out (the float32 residuals' squares, summed per run
+ * and then in aam_real).
+ */
+__kernel void aam_residuals_runs(__global const float *frame, const int w, const int h,
+                                 __global const float *shapes, __global const float *c, const int n,
+                                 const int n_points, const int n_pixels, const int n_tris, const int run_vectors,
+                                 __global const int *tri_vert, __global const int *tri_run,
+                                 __global const float *run_ab, __global const float *run_model,
+                                 __global const int *run_dst, __global float *r_out, __global float *E_out,
+                                 __global int *n_outside)
+{
+    const int pid = get_global_id(0);
+    if (pid >= n)
+        return;
+    __global const float *shape = shapes + (size_t)pid * 2 * n_points;
+    __global float *out = r_out + (size_t)pid * n_pixels;
+    float cc[N_MODES];
+    for (int k = 0; k < N_MODES; ++k)
+        cc[k] = c[(size_t)pid * N_MODES + k];
+    const float wm = (float)(w - 1), hm = (float)(h - 1);
+    __global const aam_floatv *ra = (__global const aam_floatv *)run_ab;
+    __global const aam_floatv *rb = ra + run_vectors;
+    __global const aam_floatv *rmod = (__global const aam_floatv *)run_model;
+    __global const aam_intv *dst = (__global const aam_intv *)run_dst;
+    float ox, oy, ux, uy, vx, vy;
+    /* Pass 1: the samples (minus one of them, against cancellation) stored in texture order,
+     * and their exact mean and sd (each run sums on its own, then into the totals). */
+    int ignored = 0;
+    const float shift = aam_bilinear(frame, w, h, shape[2 * tri_vert[0]], shape[2 * tri_vert[0] + 1], &ignored);
+    aam_real S1 = 0, S2 = 0;
+    aam_intv minus_outside = 0;
+    for (int t = 0; t < n_tris; ++t) {
+        const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, &ox, &oy, &ux, &uy, &vx, &vy);
+        const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
+        aam_floatv e1 = 0.0f, e2 = 0.0f;
+        for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC) {
+            const aam_floatv hv = aam_run_samples(frame, w, h, ra, rb, jv, ox, oy, ux, uy, vx, vy, shift, interior,
+                                                  true, left, &minus_outside);
+            e1 += hv;
+            e2 = hv * hv + e2;
+            const aam_intv d = dst[jv];
+#define AAM_STORE(i) if (i < left) out[d.s##i] = hv.s##i;
+            AAM_EACH(AAM_STORE)
+#undef AAM_STORE
+        }
+        S1 += aam_hsum(e1);
+        S2 += aam_hsum(e2);
+    }
+    const aam_real m1 = S1 / n_pixels, var = S2 / n_pixels - m1 * m1;
+    const aam_real sd = var > 0 ? sqrt(var) : 0;
+    const float mean = (float)m1, inv_sd = sd > (aam_real)AAM_FLAT_STD ? (float)(1 / sd) : 0.0f;
+    /* Pass 2: every pixel's residual, from its stored sample (0 in the padding, where the
+     * model texture is 0 too), stored in its place. */
+    aam_real E = 0;
+    for (int t = 0; t < n_tris; ++t) {
+        const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
+        aam_floatv acc = 0.0f;
+        for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC) {
+            const aam_intv d = dst[jv];
+#define AAM_LOAD(i) (i < left ? out[d.s##i] : mean)
+            const aam_floatv hv = (aam_floatv)AAM_LANES(AAM_LOAD) - mean;
+#undef AAM_LOAD
+            __global const aam_floatv *mb = rmod + jv * (N_MODES + 1);
+            aam_floatv gm = mb[0];
+#pragma unroll
+            for (int k = 0; k < N_MODES; ++k)
+                gm = cc[k] * mb[k + 1] + gm;
+            const aam_floatv q = hv * inv_sd - gm;
+            acc = q * q + acc;
+#define AAM_STORE(i) if (i < left) out[d.s##i] = q.s##i;
+            AAM_EACH(AAM_STORE)
+#undef AAM_STORE
+        }
+        E += aam_hsum(acc);
+    }
+    E_out[pid] = (float)E;
+    n_outside[pid] = -aam_hsumi(minus_outside);
 }
 /* The lane macros are this block's own. */
 #undef AAM_LANES

@@ -9,10 +9,10 @@ import pytest
 
 from aamtrack.backends import ModelTables, NumpyBackend, WarpTables
 from aamtrack.mesh import build_texture_table, delaunay
-from aamtrack.texture import standardise
+from aamtrack.texture import FLAT_TEXTURE_STD, standardise
 
 from conftest import opencl_devices
-from tolerances import E_RTOL, OUTSIDE_ATOL, RHO_RTOL, ROBUST_E_RTOL, SAMPLE_ATOL
+from tolerances import E_RTOL, OUTSIDE_ATOL, RESIDUAL_ATOL, RHO_RTOL, ROBUST_E_RTOL, SAMPLE_ATOL
 
 cl = pytest.importorskip("pyopencl")
 from aamtrack.backends.opencl import (  # noqa: E402
@@ -265,6 +265,48 @@ def test_sample_matches_reference(device, n_shapes, sliver, variant):
     i, j = np.unravel_index(np.argmax(err), err.shape)
     assert err[i, j] < SAMPLE_ATOL, f"max sample error {err[i, j]:.3g} at shape {i}, pixel {j}"
     assert np.max(np.abs(got.n_outside - exp.n_outside)) <= OUTSIDE_ATOL
+
+
+@pytest.mark.parametrize("variant", ["runs-pairs", "runs-4byte", "group"])
+@pytest.mark.parametrize("n_shapes", [1, 4, 9, 70])
+def test_residuals_match_reference(device, n_shapes, variant):
+    """A search's residuals (aam_residuals_runs on CPU devices; the group variant's samples
+    standardised on the host in float32) against the reference's float64: random tables of
+    awkward sizes and 1-15 modes, shapes partly and wholly off the image, a flat texture (a
+    shape on a constant patch), outputs NaN-prefilled."""
+    rng = np.random.default_rng(300 + n_shapes)
+    ref_pts, tables = random_tables(rng, target_pixels=int(rng.integers(200, 3000)), n_modes=int(rng.integers(1, 16)))
+    w, h = 173, 91
+    frame = frame_of(rng, w, h)
+    frame[:, :40] = 33.0  # a constant patch
+    shapes = random_shapes(rng, ref_pts, n_shapes, w, h, off_fraction=0.3)
+    flat = ref_pts - ref_pts.min(axis=0)
+    shapes[0] = flat * (30.0 / max(np.ptp(flat), 1e-9)) + [3.0, 40.0]  # inside the constant patch
+    if n_shapes > 1:
+        shapes[1] = ref_pts + 1e4  # wholly off the image
+    shapes = shapes.astype(np.float32)
+    c = (0.5 * rng.normal(size=(n_shapes, tables.n_modes))).astype(np.float32)
+    be, hdl = backend_for(device, variant, tables)
+    ref, rh = reference(tables)
+    got = be.residuals(hdl, be.upload(frame), shapes, c)
+    exp = ref.residuals(rh, frame, shapes.astype(np.float64), c.astype(np.float64))
+    assert got.r.dtype == np.float32 and got.E.dtype == np.float64 and exp.r.dtype == np.float64
+    assert got.r.shape == exp.r.shape == (n_shapes, tables.n_pixels) and got.r.flags.c_contiguous
+    assert np.all(np.isfinite(got.r))
+    raw = ref.sample(rh, frame, shapes.astype(np.float64)).textures
+    model_tex = tables.mean_texture + c.astype(np.float64) @ tables.texture_basis.T  # eq. 3
+    np.testing.assert_allclose(exp.r, standardise(raw) - model_tex, rtol=0, atol=1e-12)  # the reference's definition
+    np.testing.assert_allclose(exp.E, np.sum(exp.r ** 2, axis=1), rtol=1e-12)
+    sd = raw.std(axis=1)
+    assert sd[0] <= FLAT_TEXTURE_STD  # the flat case is exercised: r = -model texture
+    tol = np.where(sd > FLAT_TEXTURE_STD, SAMPLE_ATOL / np.maximum(sd, FLAT_TEXTURE_STD), 0.0) + RESIDUAL_ATOL
+    err = np.abs(got.r - exp.r) / tol[:, None]
+    i, j = np.unravel_index(np.argmax(err), err.shape)
+    assert err[i, j] < 1, f"residual error {abs(got.r[i, j] - exp.r[i, j]):.3g} at shape {i}, pixel {j} (bound {tol[i]:.3g})"
+    check_close("E", got.E, exp.E, E_RTOL)
+    assert np.max(np.abs(got.n_outside - exp.n_outside)) <= OUTSIDE_ATOL
+    empty = be.residuals(hdl, frame, shapes[:0], c[:0])
+    assert empty.r.shape == (0, tables.n_pixels) and empty.E.shape == (0,)
 
 
 def test_wholly_off_and_nan_shapes_stay_finite(device):

@@ -27,3 +27,8 @@ OUTSIDE_ATOL = 2
 #: fit's residuals of about 0.02 then carry about 1e-5 relative error each, and the sum's
 #: float32 rounding over thousands of pixels adds less.
 ROBUST_E_RTOL = 1e-3
+
+#: Absolute error of a search's residual (a standardised grey level minus the model texture)
+#: against float64, per texture: a sample's error (SAMPLE_ATOL) divided by the texture's standard
+#: deviation, plus this for the float32 standardisation and model texture (values of order 1).
+RESIDUAL_ATOL = 1e-4

@@ -43,7 +43,6 @@ from .backends import Backend, NumpyBackend
 from .checks import as_shape
 from .mesh import warp_positions
 from .model import AppearanceModel, apply_update
-from .texture import residuals as texture_residuals
 from .texture import FLAT_TEXTURE_STD, robust_error, standardise
 
 #: Search iterations per fit, unless told otherwise (the trackers' and the command line's default).
@@ -155,10 +154,9 @@ class Fitter:
         self.damping = np.asarray(damping, dtype=np.float64)
         #: the texture basis ``(k, m)`` in float32, the model's part of the Jacobian
         self.texture_basis_t = np.ascontiguousarray(model.texture_basis.T, dtype=np.float32)
-        #: residuals in float32 (the backend's results are float32): eq. 3's mean texture and the
-        #: update matrix ``(m, 4 + k)`` in float32 for them
+        #: residuals in float32 (the backend's results are float32): the update matrix
+        #: ``(m, 4 + k)`` in float32 for them
         self.single = np.dtype(self.backend.result_dtype) == np.float32
-        self.mean_texture32 = np.asarray(model.mean_texture, dtype=np.float32)
         self.R_t = np.ascontiguousarray(model.update_matrix().T, dtype=np.float32 if self.single else np.float64)
         sd = model.appearance_sd
         size = model.reference_size
@@ -174,20 +172,13 @@ class Fitter:
         self.ref_modes = np.ascontiguousarray(pos[1:].transpose(2, 0, 1), dtype=np.float32)
 
     def residuals(self, frame, P: np.ndarray, C: np.ndarray) -> Residuals:
-        """Residuals of states ``P (K, 4)``, ``C (K, k)`` on a frame (one backend call), in the
-        backend's precision: a float32 backend's samples are standardised, eq. 3 subtracted and
-        ``E`` summed in float32 (a search's damped step 0.85 of the float64 time), the NumPy
-        reference's in float64."""
-        shapes = self.model.image_shape(P, C)
-        res = self.backend.sample(self.prepared, frame, shapes)
-        if self.single:
-            model_tex = np.asarray(C, dtype=np.float32) @ self.texture_basis_t
-            model_tex += self.mean_texture32
-            r, E = texture_residuals(res.textures, model_tex, np.float32)
-        else:
-            r, E = texture_residuals(res.textures, self.model.model_texture(C))
-        objective = E if self.robust_scale is None else robust_error(r, self.robust_scale)
-        return Residuals(r, E, res.n_outside, objective)
+        """Residuals of states ``P (K, 4)``, ``C (K, k)`` on a frame (one backend call,
+        :meth:`~aamtrack.backends.Backend.residuals`), in the backend's precision: the OpenCL
+        backend's in float32 (on a CPU device computed by the sample kernel's program, else its
+        samples standardised on the host in float32), the NumPy reference's in float64."""
+        res = self.backend.residuals(self.prepared, frame, self.model.image_shape(P, C), C)
+        objective = res.E if self.robust_scale is None else robust_error(res.r, self.robust_scale)
+        return Residuals(res.r, res.E, res.n_outside, objective)
 
     def pixel_weights(self, r: np.ndarray) -> np.ndarray | None:
         """The robust search's per-pixel weights ``(..., m)`` of residuals ``r (..., m)``

@@ -6,8 +6,8 @@ handles that the caller keeps and passes back.
 
 from __future__ import annotations
 
-from .base import (Backend, EdgeResult, ModelTables, PreparedModel, PreparedWarp, SampleResult, ScoreResult,
-                   UploadedImage, WarpTables)
+from .base import (Backend, EdgeResult, ModelTables, PreparedModel, PreparedWarp, ResidualResult, SampleResult,
+                   ScoreResult, UploadedImage, WarpTables)
 from .numpy_backend import NumpyBackend
 
 BACKENDS = ("auto", "opencl", "numpy")
@@ -42,5 +42,5 @@ def get_backend(name: str = "opencl", device: str | None = None, profile: bool =
     raise InputError(f"unknown backend {name!r}; choose one of {', '.join(BACKENDS)}")
 
 
-__all__ = ["Backend", "EdgeResult", "ModelTables", "PreparedModel", "PreparedWarp", "SampleResult", "ScoreResult",
+__all__ = ["Backend", "EdgeResult", "ModelTables", "PreparedModel", "PreparedWarp", "ResidualResult", "SampleResult", "ScoreResult",
            "UploadedImage", "WarpTables", "NumpyBackend", "get_backend", "BACKENDS"]

@@ -1,9 +1,10 @@
 """The backend contract: the per-shape work of a whole frame at once, with no hidden state.
 
-A backend samples the textures of many shapes (``sample``) and scores many particles in one fused
+A backend samples the textures of many shapes (``sample``), scores many particles in one fused
 pass (``score``: sample, normalise, synthesise the model texture, the error ``E`` of eq. 4 and
-the Lorentzian ``rho`` of eq. 16 of Hoffmann et al. 2007). The trackers never loop over
-particles. Everything a backend holds for the caller is a *handle* that the caller keeps and
+the Lorentzian ``rho`` of eq. 16 of Hoffmann et al. 2007) and returns a search's residuals
+(``residuals``: the normalised textures minus eq. 3's model textures, with ``E``). The trackers
+never loop over particles. Everything a backend holds for the caller is a *handle* that the caller keeps and
 passes back, as pyopencl's programs and buffers are:
 
 - ``prepare_warp(WarpTables) -> PreparedWarp``: what ``sample`` needs (the warp tables);
@@ -29,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..checks import as_frame
+from ..texture import residuals as texture_residuals
 
 
 @dataclass(frozen=True)
@@ -47,6 +49,17 @@ class ScoreResult:
 
     E: np.ndarray
     rho: np.ndarray
+    n_outside: np.ndarray
+
+
+@dataclass(frozen=True)
+class ResidualResult:
+    """Per shape: ``r (N, m)`` its standardised texture minus eq. 3's model texture, ``E (N,)
+    float64`` the sum of ``r`` squared (eq. 4), ``n_outside (N,) int32`` samples off the image.
+    ``r`` is float32 from OpenCL, float64 from NumPy."""
+
+    r: np.ndarray
+    E: np.ndarray
     n_outside: np.ndarray
 
 
@@ -261,6 +274,24 @@ class Backend(ABC):
             return ScoreResult(z, z, np.zeros(0, np.int32))
         return self._score(model, f, shapes, c, sigma_s, robust_scale)
 
+    def residuals(self, model: PreparedModel, frame, shapes: np.ndarray, c: np.ndarray) -> ResidualResult:
+        """A search's residuals of ``(N, n, 2)`` shapes (x, y image pixels) with appearance
+        ``c (N, k)`` on a frame (a handle or an array): each shape's texture sampled and
+        standardised (:func:`aamtrack.texture.standardise`), minus eq. 3's model texture
+        ``g_bar + Phi c``, as :func:`aamtrack.texture.residuals`."""
+        model = self._own(model, None)
+        if not isinstance(model, PreparedModel):
+            raise TypeError(f"residuals takes a PreparedModel, got {type(model).__name__}")
+        f = self.as_frame(frame)
+        shapes = _check_shapes(shapes, model.tables.n_points)
+        n, k = len(shapes), model.tables.n_modes
+        c = np.asarray(c)
+        if c.size != n * k:
+            raise ValueError(f"c must have shape ({n}, {k}), got {c.shape}")
+        if n == 0:
+            return ResidualResult(np.zeros((0, model.tables.n_pixels), self.result_dtype), np.zeros(0), np.zeros(0, np.int32))
+        return self._residuals(model, f, shapes, c.reshape(n, k))
+
     def edge_search(self, edges, points: np.ndarray, normals: np.ndarray, length: int,
                     accept: np.ndarray | None = None) -> EdgeResult:
         """For ``(N, M, 2)`` points and unit normals (x, y), the nearest edge along each normal,
@@ -307,6 +338,14 @@ class Backend(ABC):
     @abstractmethod
     def _score(self, model: PreparedModel, frame: UploadedImage, shapes: np.ndarray, c: np.ndarray,
                sigma_s: float, robust_scale: float | None) -> ScoreResult: ...
+
+    def _residuals(self, model: PreparedModel, frame: UploadedImage, shapes: np.ndarray, c: np.ndarray) -> ResidualResult:
+        """The reference: :meth:`_sample`, then the host's :func:`aamtrack.texture.residuals` in
+        float64 (the model texture as :meth:`aamtrack.model.AppearanceModel.model_texture`)."""
+        res = self._sample(model.warp, frame, shapes)
+        t = model.tables
+        r, E = texture_residuals(res.textures, t.mean_texture + np.asarray(c, dtype=np.float64) @ t.texture_basis.T)
+        return ResidualResult(r, E, res.n_outside)
 
     @abstractmethod
     def _edge_search(self, edges: UploadedImage, points: np.ndarray, normals: np.ndarray, length: int,

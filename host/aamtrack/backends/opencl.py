@@ -29,9 +29,10 @@ from types import SimpleNamespace
 import numpy as np
 
 from ..errors import BackendUnavailable
+from ..texture import residuals as texture_residuals
 from . import tuning
-from .base import (Backend, EdgeResult, ModelTables, PreparedModel, PreparedWarp, SampleResult, ScoreResult,
-                   UploadedImage, WarpTables, group_by_triangle)
+from .base import (Backend, EdgeResult, ModelTables, PreparedModel, PreparedWarp, ResidualResult, SampleResult,
+                   ScoreResult, UploadedImage, WarpTables, group_by_triangle)
 
 log = logging.getLogger(__name__)
 
@@ -719,6 +720,36 @@ class OpenCLBackend(Backend):
                       np.int32(n), *d.sizes, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab, d.run_dst, outs[0][1],
                       outs[1][1])
         return SampleResult(*self._finish("sample", ev, outs, q))
+
+    def _residuals(self, model: PreparedModel, frame: UploadedImage, shapes, c) -> ResidualResult:
+        """``aam_residuals_runs`` (a kernel of the score program) where the runs kernels run,
+        else the samples and the host's float32 arithmetic (:func:`aamtrack.texture.residuals`,
+        the model's float32 tables made at the first call)."""
+        handle, warp = model.data, model.warp.data
+        n, m = len(shapes), model.tables.n_pixels
+        variant = handle.variant or self.variant
+        if variant.kernel != "runs" or warp.runs is None:
+            if getattr(handle, "host_model", None) is None:
+                handle.host_model = (np.asarray(model.tables.mean_texture, np.float32),
+                                     np.ascontiguousarray(model.tables.texture_basis.T, dtype=np.float32))
+            mean, basis_t = handle.host_model
+            res = self._sample(model.warp, frame, shapes)
+            model_tex = np.asarray(c, dtype=np.float32) @ basis_t
+            model_tex += mean
+            r, E = texture_residuals(res.textures, model_tex, np.float32)
+            return ResidualResult(r, E, res.n_outside)
+        d = self._variant_data(handle, variant)
+        knl = self.kernel("aam_score.cl", d.options, "aam_residuals_runs")
+        q = self.queue_for(n * m)
+        sbuf = self._to_device("shapes", shapes, np.float32, q)
+        cbuf = self._to_device("c", c, np.float32, q)
+        outs = self._outputs(q, ("residuals", (n, m), np.float32), ("E", n, np.float32), ("n_outside", n, np.int32))
+        gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
+        ev = knl(q, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height), sbuf, cbuf,
+                 np.int32(n), *warp.sizes, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab, d.run_model, warp.run_dst,
+                 *(buf for _, buf in outs))
+        r, E, n_outside = self._finish("residuals", ev, outs, q)
+        return ResidualResult(r, E.astype(np.float64), n_outside)
 
     def _score(self, model: PreparedModel, frame: UploadedImage, shapes, c, sigma_s, robust_scale=None) -> ScoreResult:
         handle = model.data
