@@ -586,6 +586,15 @@ def test_handles_and_frames_are_checked(device):
         a.score(ha, frame, shapes, c[:2], 1.0)
     with pytest.raises(ValueError, match="sigma_s"):
         a.score(ha, frame, shapes, c, 0.0)
+    # residuals take the same checks
+    with pytest.raises(ValueError, match="belongs to another backend"):
+        b.residuals(ha, frame, shapes, c)
+    with pytest.raises(TypeError, match="residuals takes a PreparedModel"):
+        a.residuals(ha.warp, frame, shapes, c)
+    with pytest.raises(ValueError, match="shapes must have shape"):
+        a.residuals(ha, frame, shapes[:, :3], c)
+    with pytest.raises(ValueError, match="c must have shape"):
+        a.residuals(ha, frame, shapes, c[:2])
     # a plain array, a colour frame and an uploaded one give the same scores
     colour = np.repeat(frame[:, :, None], 3, axis=2)
     e1 = a.score(ha, frame, shapes, c, 1.0).E

@@ -252,16 +252,8 @@ class Backend(ABC):
         ``c (N, k)`` on a frame (a handle or an array); ``sigma_s > 0`` is eq. 16's scale.
         ``robust_scale``: ``None`` for the paper's total error (eq. 4), or ``sigma_p > 0`` for
         the per-pixel robust error (:func:`aamtrack.texture.robust_error`)."""
-        model = self._own(model, None)
-        if not isinstance(model, PreparedModel):
-            raise TypeError(f"score takes a PreparedModel, got {type(model).__name__}")
-        f = self.as_frame(frame)
-        shapes = _check_shapes(shapes, model.tables.n_points)
-        n, k = len(shapes), model.tables.n_modes
-        c = np.asarray(c)
-        if c.size != n * k:
-            raise ValueError(f"c must have shape ({n}, {k}), got {c.shape}")
-        c = c.reshape(n, k)
+        model, f, shapes, c = self._particles(model, frame, shapes, c, "score")
+        n = len(shapes)
         sigma_s = float(sigma_s)
         if not (np.isfinite(sigma_s) and sigma_s > 0):
             raise ValueError(f"sigma_s must be a positive number, got {sigma_s}")
@@ -279,18 +271,24 @@ class Backend(ABC):
         ``c (N, k)`` on a frame (a handle or an array): each shape's texture sampled and
         standardised (:func:`aamtrack.texture.standardise`), minus eq. 3's model texture
         ``g_bar + Phi c``, as :func:`aamtrack.texture.residuals`."""
+        model, f, shapes, c = self._particles(model, frame, shapes, c, "residuals")
+        if len(shapes) == 0:
+            return ResidualResult(np.zeros((0, model.tables.n_pixels), self.result_dtype), np.zeros(0), np.zeros(0, np.int32))
+        return self._residuals(model, f, shapes, c)
+
+    def _particles(self, model, frame, shapes, c, op: str):
+        """The checked arguments of ``op`` (``score``, ``residuals``): this backend's
+        :class:`PreparedModel`, the uploaded frame, shapes ``(N, n, 2)`` and ``c (N, k)``."""
         model = self._own(model, None)
         if not isinstance(model, PreparedModel):
-            raise TypeError(f"residuals takes a PreparedModel, got {type(model).__name__}")
+            raise TypeError(f"{op} takes a PreparedModel, got {type(model).__name__}")
         f = self.as_frame(frame)
         shapes = _check_shapes(shapes, model.tables.n_points)
         n, k = len(shapes), model.tables.n_modes
         c = np.asarray(c)
         if c.size != n * k:
             raise ValueError(f"c must have shape ({n}, {k}), got {c.shape}")
-        if n == 0:
-            return ResidualResult(np.zeros((0, model.tables.n_pixels), self.result_dtype), np.zeros(0), np.zeros(0, np.int32))
-        return self._residuals(model, f, shapes, c.reshape(n, k))
+        return model, f, shapes, c.reshape(n, k)
 
     def edge_search(self, edges, points: np.ndarray, normals: np.ndarray, length: int,
                     accept: np.ndarray | None = None) -> EdgeResult:
