@@ -3,9 +3,9 @@
 A backend samples the textures of many shapes (``sample``), scores many particles in one fused
 pass (``score``: sample, normalise, synthesise the model texture, the error ``E`` of eq. 4 and
 the Lorentzian ``rho`` of eq. 16 of Hoffmann et al. 2007) and returns a search's residuals
-(``residuals``: the normalised textures minus eq. 3's model textures, with ``E``). The trackers
-never loop over particles. Everything a backend holds for the caller is a *handle* that the caller keeps and
-passes back, as pyopencl's programs and buffers are:
+(``residuals``: the normalised textures minus eq. 3's model textures, with ``E``). The
+trackers never loop over particles. Everything a backend holds for the caller is a *handle*
+that the caller keeps and passes back, as pyopencl's programs and buffers are:
 
 - ``prepare_warp(WarpTables) -> PreparedWarp``: what ``sample`` needs (the warp tables);
 - ``prepare(ModelTables) -> PreparedModel``: what ``score`` needs (and ``sample``: it carries

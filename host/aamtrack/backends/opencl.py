@@ -454,7 +454,7 @@ def build_options(tables: ModelTables | WarpTables | None, variant: KernelVarian
     program cache key. The table sizes (landmarks, pixels, triangles) and the robust error are
     kernel arguments: one program per device serves a model's every table (its pixel subset,
     its pyramid levels of as many modes) and both errors, where each was a build of its own
-    (30-60 ms each even from PoCL's cache, most of it PoCL preprocessing its OpenCL C header
+    (30-80 ms each even from PoCL's cache, most of it PoCL preprocessing its OpenCL C header
     to hash the source; 2-vCPU AMD EPYC, PoCL 3.0)."""
     opts = [f"-DLOCAL_SIZE={local_size}", f"-DAAM_HEADER_HASH=0x{header_hash()}", f"-I{kernel_dir()}"]
     if isinstance(tables, ModelTables):
