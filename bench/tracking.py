@@ -136,9 +136,10 @@ def cold_and_warm(make, files, n_points, n_frames, seconds, on_warm=None):
     """The frame rate of a tracker once its programs are built, and what its first run costs more.
 
     ``make()`` gives a new tracker on one backend kept for every pass. The first pass over the
-    sequence is cold: each OpenCL program is built at its first launch (about 30-40 ms each from
-    PoCL's cache on a 2-vCPU AMD EPYC, 6-8 per tracker; the robust and re-detection programs
-    only when the sequence first needs them). Then new trackers track the whole sequence again
+    sequence is cold: each OpenCL program is built at its first launch (30-80 ms each from
+    PoCL's cache on a 2-vCPU AMD EPYC, 3 for aam-pf: the sample program and the score program
+    on each of the backend's two devices), and each kernel is readied at its own first launch
+    (the robust and re-detection ones only when the sequence first needs them). Then new trackers track the whole sequence again
     on the same backend (every pass the same frames, seeds and decisions) until ``seconds`` of
     them (at least one; a pass is cut at ``seconds``). ``on_warm()`` is called before the warm
     passes (to reset counters). Returns ``{"fps", "frames", "seconds", "cold_fps",
@@ -161,7 +162,7 @@ def cold_and_warm(make, files, n_points, n_frames, seconds, on_warm=None):
 
 
 def speed(files, model, particles, seconds, backends=("opencl", "numpy"), kinds=("aam-pf", "ac", "ac-aam"), pf_options=None,
-          n_frames=None):
+          *, n_frames):
     """Whole-tracker frame rates (:func:`cold_and_warm`) per tracker, particle count and backend,
     with the share of the warm time in the kernel (``score``; ``edge_search`` for ac, ac-aam)."""
     rows, data = [], []
@@ -326,7 +327,7 @@ def main():
         files = seq.write(d)
         counts = tuple(int(x) for x in args.particles.split(",")) if args.particles else (100, 1000) if args.quick else (100, 1000, 10000)
         rows, data = speed(files, model, counts, args.seconds, tuple(args.backends.split(",")), tuple(args.trackers.split(",")),
-                           pf_options, len(seq.frames))
+                           pf_options, n_frames=len(seq.frames))
     print()
     print(f"whole tracker, frame decode to CSV row; texture {model.n_pixels} pixels, {model.n_modes} modes; fps of "
           f"warm passes of the {len(seq.frames)}-frame sequence (the first pass's fps and extra time beside); kernel time: "

@@ -174,7 +174,7 @@ class Fitter:
     def residuals(self, frame, P: np.ndarray, C: np.ndarray) -> Residuals:
         """Residuals of states ``P (K, 4)``, ``C (K, k)`` on a frame (one backend call,
         :meth:`~aamtrack.backends.Backend.residuals`), in the backend's precision: the OpenCL
-        backend's in float32 (on a CPU device computed by the sample kernel's program, else its
+        backend's in float32 (on a CPU device computed by a kernel of the score program, else its
         samples standardised on the host in float32), the NumPy reference's in float64."""
         res = self.backend.residuals(self.prepared, frame, self.model.image_shape(P, C), C)
         objective = res.E if self.robust_scale is None else robust_error(res.r, self.robust_scale)

@@ -630,6 +630,7 @@ class OpenCLBackend(Backend):
                        robust_kernel=self.kernel("aam_score.cl", opts, name + "_robust"))
         if runs is not None:
             data = SimpleNamespace(**kernels, run_sizes=runs_sizes(runs),
+                                   residual_kernel=self.kernel("aam_score.cl", opts, "aam_residuals_runs"),
                                    tri_vert=self._const(runs.tri_vert, np.int32), tri_run=self._const(runs.tri_run, np.int32),
                                    run_ab=self._const(runs.run_ab, np.float32), run_model=self._const(runs.run_model(), np.float32))
         else:
@@ -739,15 +740,14 @@ class OpenCLBackend(Backend):
             r, E = texture_residuals(res.textures, model_tex, np.float32)
             return ResidualResult(r, E, res.n_outside)
         d = self._variant_data(handle, variant)
-        knl = self.kernel("aam_score.cl", d.options, "aam_residuals_runs")
         q = self.queue_for(n * m)
         sbuf = self._to_device("shapes", shapes, np.float32, q)
         cbuf = self._to_device("c", c, np.float32, q)
         outs = self._outputs(q, ("residuals", (n, m), np.float32), ("E", n, np.float32), ("n_outside", n, np.int32))
         gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
-        ev = knl(q, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height), sbuf, cbuf,
-                 np.int32(n), *warp.sizes, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab, d.run_model, warp.run_dst,
-                 *(buf for _, buf in outs))
+        ev = d.residual_kernel(q, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height),
+                               sbuf, cbuf, np.int32(n), *warp.sizes, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab,
+                               d.run_model, warp.run_dst, *(buf for _, buf in outs))
         r, E, n_outside = self._finish("residuals", ev, outs, q)
         return ResidualResult(r, E.astype(np.float64), n_outside)
 
