@@ -17,7 +17,8 @@
  * mean and sd first, so that path samples every pixel twice. Both errors are kernels of one
  * program, and the table sizes are arguments: one build serves a model's every table and error.
  *
- * aam_residuals_runs returns a search's residuals of each shape instead (CPU devices).
+ * aam_residuals_runs returns a search's residuals of each shape instead, and aam_search_runs does
+ * a search's whole regression phase on the device (CPU devices).
  *
  * Two variants compute the same function: aam_score_runs (one work-item per particle looping
  * over the pixels triangle by triangle in AAM_VEC-wide vectors, built where AAM_RUNS is 1: the
@@ -303,30 +304,27 @@ __kernel void aam_score_runs_robust(__global const float *frame, const int w, co
  * r [n][n_pixels] float out, E [n] float out (the float32 residuals' squares, summed per run
  * and then in aam_real).
  */
-__kernel void aam_residuals_runs(__global const float *frame, const int w, const int h,
-                                 __global const float *shapes, __global const float *c, const int n,
-                                 const int n_points, const int n_pixels, const int n_tris, const int run_vectors,
-                                 __global const int *tri_vert, __global const int *tri_run,
-                                 __global const float *run_ab, __global const float *run_model,
-                                 __global const int *run_dst, __global float *r_out, __global float *E_out,
-                                 __global int *n_outside)
+/* The residuals of one shape (aam_residuals_runs' two passes), stored in texture order through
+ * run_dst (texture_order) or in run order, AAM_VEC-aligned with 0 in the padding (a search's
+ * own buffers: no scatter and gather); returns E (the float32 squares, summed per run and then
+ * in aam_real) and counts the samples off the image into *outside. */
+__attribute__((always_inline))
+inline aam_real aam_shape_residuals(__global const float *frame, const int w, const int h,
+                                    __global const float *shape, const float *cc, const int n_pixels,
+                                    const int n_tris, const int run_vectors, __global const int *tri_vert,
+                                    __global const int *tri_run, __global const float *run_ab,
+                                    __global const float *run_model, __global const int *run_dst,
+                                    __global float *out, const bool texture_order, int *outside)
 {
-    const int pid = get_global_id(0);
-    if (pid >= n)
-        return;
-    __global const float *shape = shapes + (size_t)pid * 2 * n_points;
-    __global float *out = r_out + (size_t)pid * n_pixels;
-    float cc[N_MODES];
-    for (int k = 0; k < N_MODES; ++k)
-        cc[k] = c[(size_t)pid * N_MODES + k];
     const float wm = (float)(w - 1), hm = (float)(h - 1);
     __global const aam_floatv *ra = (__global const aam_floatv *)run_ab;
     __global const aam_floatv *rb = ra + run_vectors;
     __global const aam_floatv *rmod = (__global const aam_floatv *)run_model;
     __global const aam_intv *dst = (__global const aam_intv *)run_dst;
+    __global aam_floatv *outv = (__global aam_floatv *)out;
     float ox, oy, ux, uy, vx, vy;
-    /* Pass 1: the samples (minus one of them, against cancellation) stored in texture order,
-     * and their exact mean and sd (each run sums on its own, then into the totals). */
+    /* Pass 1: the samples (minus one of them, against cancellation) stored, and their exact
+     * mean and sd (each run sums on its own, then into the totals). */
     int ignored = 0;
     const float shift = aam_bilinear(frame, w, h, shape[2 * tri_vert[0]], shape[2 * tri_vert[0] + 1], &ignored);
     aam_real S1 = 0, S2 = 0;
@@ -340,10 +338,14 @@ __kernel void aam_residuals_runs(__global const float *frame, const int w, const
                                                   true, left, &minus_outside);
             e1 += hv;
             e2 = hv * hv + e2;
-            const aam_intv d = dst[jv];
+            if (texture_order) {
+                const aam_intv d = dst[jv];
 #define AAM_STORE(i) if (i < left) out[d.s##i] = hv.s##i;
-            AAM_EACH(AAM_STORE)
+                AAM_EACH(AAM_STORE)
 #undef AAM_STORE
+            } else {
+                outv[jv] = hv;
+            }
         }
         S1 += aam_hsum(e1);
         S2 += aam_hsum(e2);
@@ -359,9 +361,15 @@ __kernel void aam_residuals_runs(__global const float *frame, const int w, const
         aam_floatv acc = 0.0f;
         for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC) {
             const aam_intv d = dst[jv];
+            aam_floatv hv;
+            if (texture_order) {
 #define AAM_LOAD(i) (i < left ? out[d.s##i] : mean)
-            const aam_floatv hv = (aam_floatv)AAM_LANES(AAM_LOAD) - mean;
+                hv = (aam_floatv)AAM_LANES(AAM_LOAD) - mean;
 #undef AAM_LOAD
+            } else {
+                hv = outv[jv] - mean;
+                hv = (AAM_LANE_IDS < left) ? hv : (aam_floatv)0.0f;
+            }
             __global const aam_floatv *mb = rmod + jv * (N_MODES + 1);
             aam_floatv gm = mb[0];
 #pragma unroll
@@ -369,15 +377,207 @@ __kernel void aam_residuals_runs(__global const float *frame, const int w, const
                 gm = cc[k] * mb[k + 1] + gm;
             const aam_floatv q = hv * inv_sd - gm;
             acc = q * q + acc;
+            if (texture_order) {
 #define AAM_STORE(i) if (i < left) out[d.s##i] = q.s##i;
-            AAM_EACH(AAM_STORE)
+                AAM_EACH(AAM_STORE)
 #undef AAM_STORE
+            } else {
+                outv[jv] = q;
+            }
         }
         E += aam_hsum(acc);
     }
-    E_out[pid] = (float)E;
-    n_outside[pid] = -aam_hsumi(minus_outside);
+    *outside -= aam_hsumi(minus_outside);
+    return E;
 }
+
+__kernel void aam_residuals_runs(__global const float *frame, const int w, const int h,
+                                 __global const float *shapes, __global const float *c, const int n,
+                                 const int n_points, const int n_pixels, const int n_tris, const int run_vectors,
+                                 __global const int *tri_vert, __global const int *tri_run,
+                                 __global const float *run_ab, __global const float *run_model,
+                                 __global const int *run_dst, __global float *r_out, __global float *E_out,
+                                 __global int *n_outside)
+{
+    const int pid = get_global_id(0);
+    if (pid >= n)
+        return;
+    float cc[N_MODES];
+    for (int k = 0; k < N_MODES; ++k)
+        cc[k] = c[(size_t)pid * N_MODES + k];
+    int outside = 0;
+    const aam_real E = aam_shape_residuals(frame, w, h, shapes + (size_t)pid * 2 * n_points, cc, n_pixels, n_tris,
+                                           run_vectors, tri_vert, tri_run, run_ab, run_model, run_dst,
+                                           r_out + (size_t)pid * n_pixels, true, &outside);
+    E_out[pid] = (float)E;
+    n_outside[pid] = outside;
+}
+
+/* Eq. 2 placed by a pose: shape[i] = A(p) (mean_shape[i] + sum_k c_k shape_basis[k][i]) + t,
+ * A(p) = [[1 + p0, -p1], [p1, 1 + p0]], t = (p2, p3), written as (x, y) pairs. */
+inline void aam_make_shape(const aam_real *p, const float *cc, __global const float *mean_shape,
+                           __global const float *shape_basis, const int n_points, __global float *shape)
+{
+    const aam_real s = 1 + p[0], b = p[1];
+    for (int i = 0; i < n_points; ++i) {
+        aam_real x = mean_shape[2 * i], y = mean_shape[2 * i + 1];
+        for (int k = 0; k < N_MODES; ++k) {
+            x += (aam_real)cc[k] * shape_basis[(k * n_points + i) * 2];
+            y += (aam_real)cc[k] * shape_basis[(k * n_points + i) * 2 + 1];
+        }
+        shape[2 * i] = (float)(s * x - b * y + p[2]);
+        shape[2 * i + 1] = (float)(b * x + s * y + p[3]);
+    }
+}
+
+#define AAM_N_PARAMS (4 + N_MODES)
+
+/*
+ * \brief The regression phase of an AAM search, one work-item per state (CPU devices):
+ * aamtrack.backends.base.Backend._search on the device, with no host round trip per step.
+ *
+ * From state (p, c) (c already clipped): its residuals r (aam_shape_residuals, run order), then
+ * per iteration the update delta = R r (eqs. 5, 6), tried with damping[0], damping[1], ... in
+ * turn: the state p o (f delta_p), clip(c + f delta_c) (limit[k] = |c_k| at most) is taken
+ * where its E (rounded to float, as the host compares) is lower. The search stops when no
+ * factor lowers E (converged), when the relative decrease (E_old - E_new) / E_old is below tol
+ * (converged), or after max_iter iterations. The state's arithmetic is in aam_real.
+ *
+ * Global size: n rounded up to a multiple of the local size; any local size. Sizes and the
+ * buffers frame, tri_vert, tri_run, run_ab, run_model, run_dst as aam_residuals_runs, and
+ *   P_in [n][4], C_in [n][N_MODES] float: the starting poses and appearance parameters
+ *   mean_shape [n_points][2], shape_basis [N_MODES][n_points][2] float: eq. 2 (x, y)
+ *   run_update [run_vectors][4 + N_MODES][AAM_VEC] float: per vector of run pixels the
+ *             columns of R (0 in the padding), 32-byte aligned
+ *   limit [N_MODES], damping [n_damping] float
+ *   shape_scratch [n][n_points][2], r_scratch [n][2][run_vectors * AAM_VEC] float: work space
+ *   P_out [n][4], C_out [n][N_MODES], r_out [n][n_pixels] (texture order), E_out [n] float out;
+ *   n_outside, iterations, steps (accepted steps), converged [n] int out;
+ *   history [n][max_iter + 1] float out: E at the start and after each accepted step (the rest
+ *   left as it was).
+ */
+__kernel void aam_search_runs(__global const float *frame, const int w, const int h,
+                              __global const float *P_in, __global const float *C_in, const int n,
+                              const int n_points, const int n_pixels, const int n_tris, const int run_vectors,
+                              __global const int *tri_vert, __global const int *tri_run,
+                              __global const float *run_ab, __global const float *run_model,
+                              __global const int *run_dst, __global const float *mean_shape,
+                              __global const float *shape_basis, __global const float *run_update,
+                              __global const float *limit, __global const float *damping, const int n_damping,
+                              const float tol, const int max_iter, __global float *shape_scratch,
+                              __global float *r_scratch, __global float *P_out, __global float *C_out,
+                              __global float *r_out, __global float *E_out, __global int *n_outside,
+                              __global int *iterations, __global int *steps, __global int *converged,
+                              __global float *history)
+{
+    const int pid = get_global_id(0);
+    if (pid >= n)
+        return;
+    const int run_pixels = run_vectors * AAM_VEC;
+    __global float *shape = shape_scratch + (size_t)pid * 2 * n_points;
+    __global float *r_cur = r_scratch + (size_t)pid * 2 * run_pixels;
+    __global float *r_new = r_cur + run_pixels;
+    __global float *hist = history + (size_t)pid * (max_iter + 1);
+    aam_real p[4], c[N_MODES];
+    float cc[N_MODES];
+    for (int j = 0; j < 4; ++j)
+        p[j] = P_in[4 * pid + j];
+    for (int k = 0; k < N_MODES; ++k) {
+        c[k] = C_in[(size_t)pid * N_MODES + k];
+        cc[k] = (float)c[k];
+    }
+    aam_make_shape(p, cc, mean_shape, shape_basis, n_points, shape);
+    int outside = 0;
+    aam_real E = (float)aam_shape_residuals(frame, w, h, shape, cc, n_pixels, n_tris, run_vectors, tri_vert, tri_run,
+                                            run_ab, run_model, run_dst, r_cur, false, &outside);
+    hist[0] = (float)E;
+    int it = 0, n_steps = 0, done = 0;
+    __global const aam_floatv *rupd = (__global const aam_floatv *)run_update;
+    for (it = 1; it <= max_iter; ++it) {
+        /* delta = R r, in float32 sums per lane */
+        aam_floatv acc[AAM_N_PARAMS];
+        for (int j = 0; j < AAM_N_PARAMS; ++j)
+            acc[j] = 0.0f;
+        __global const aam_floatv *rv = (__global const aam_floatv *)r_cur;
+        for (int jv = 0; jv < run_vectors; ++jv) {
+            const aam_floatv x = rv[jv];
+            __global const aam_floatv *col = rupd + jv * AAM_N_PARAMS;
+#pragma unroll
+            for (int j = 0; j < AAM_N_PARAMS; ++j)
+                acc[j] = col[j] * x + acc[j];
+        }
+        aam_real delta[AAM_N_PARAMS];
+        for (int j = 0; j < AAM_N_PARAMS; ++j)
+            delta[j] = aam_hsum(acc[j]);
+        bool found = false;
+        aam_real rel = 0;
+        for (int d = 0; d < n_damping && !found; ++d) {
+            const aam_real f = damping[d];
+            /* p o (f delta_p) (aamtrack.shapes.compose_poses) and the clipped appearance */
+            const aam_real s1 = 1 + p[0], b1 = p[1], s2 = 1 + f * delta[0], b2 = f * delta[1];
+            const aam_real t2 = f * delta[2], t3 = f * delta[3];
+            aam_real q[4] = {s1 * s2 - b1 * b2 - 1, b1 * s2 + s1 * b2, s1 * t2 - b1 * t3 + p[2], b1 * t2 + s1 * t3 + p[3]};
+            aam_real cn[N_MODES];
+            float cf[N_MODES];
+            for (int k = 0; k < N_MODES; ++k) {
+                const aam_real lim = limit[k], v = c[k] + f * delta[4 + k];
+                cn[k] = v < -lim ? -lim : (v > lim ? lim : v);
+                cf[k] = (float)cn[k];
+            }
+            aam_make_shape(q, cf, mean_shape, shape_basis, n_points, shape);
+            int out_new = 0;
+            const aam_real E_new = (float)aam_shape_residuals(frame, w, h, shape, cf, n_pixels, n_tris, run_vectors,
+                                                              tri_vert, tri_run, run_ab, run_model, run_dst, r_new,
+                                                              false, &out_new);
+            if (E_new < E) {
+                found = true;
+                rel = (E - E_new) / (E > 1e-300 ? E : 1e-300);
+                for (int j = 0; j < 4; ++j)
+                    p[j] = q[j];
+                for (int k = 0; k < N_MODES; ++k) {
+                    c[k] = cn[k];
+                    cc[k] = cf[k];
+                }
+                E = E_new;
+                outside = out_new;
+                __global float *tmp = r_cur;
+                r_cur = r_new;
+                r_new = tmp;
+                hist[++n_steps] = (float)E;
+            }
+        }
+        if (!found || rel < tol) {
+            done = 1;
+            break;
+        }
+    }
+    if (it > max_iter)
+        it = max_iter;
+    for (int j = 0; j < 4; ++j)
+        P_out[4 * pid + j] = (float)p[j];
+    for (int k = 0; k < N_MODES; ++k)
+        C_out[(size_t)pid * N_MODES + k] = cc[k];
+    /* the residuals in texture order */
+    __global const aam_floatv *rv = (__global const aam_floatv *)r_cur;
+    __global const aam_intv *dst = (__global const aam_intv *)run_dst;
+    __global float *out = r_out + (size_t)pid * n_pixels;
+    for (int t = 0; t < n_tris; ++t) {
+        const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
+        for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC) {
+            const aam_floatv x = rv[jv];
+            const aam_intv d = dst[jv];
+#define AAM_STORE(i) if (i < left) out[d.s##i] = x.s##i;
+            AAM_EACH(AAM_STORE)
+#undef AAM_STORE
+        }
+    }
+    E_out[pid] = (float)E;
+    n_outside[pid] = outside;
+    iterations[pid] = it;
+    steps[pid] = n_steps;
+    converged[pid] = done;
+}
+#undef AAM_N_PARAMS
 /* The lane macros are this block's own. */
 #undef AAM_LANES
 #undef AAM_EACH

@@ -7,12 +7,13 @@ import sys
 import numpy as np
 import pytest
 
-from aamtrack.backends import ModelTables, NumpyBackend, WarpTables
+from aamtrack import shapes as shapes_mod
+from aamtrack.backends import ModelTables, NumpyBackend, SearchTables, WarpTables
 from aamtrack.mesh import build_texture_table, delaunay
 from aamtrack.texture import FLAT_TEXTURE_STD, standardise
 
 from conftest import opencl_devices
-from tolerances import E_RTOL, OUTSIDE_ATOL, RESIDUAL_ATOL, RHO_RTOL, ROBUST_E_RTOL, SAMPLE_ATOL
+from tolerances import E_RTOL, OUTSIDE_ATOL, RESIDUAL_ATOL, RHO_RTOL, ROBUST_E_RTOL, SAMPLE_ATOL, STATE_TOL
 
 cl = pytest.importorskip("pyopencl")
 from aamtrack.backends.opencl import (  # noqa: E402
@@ -307,6 +308,162 @@ def test_residuals_match_reference(device, n_shapes, variant):
     assert np.max(np.abs(got.n_outside - exp.n_outside)) <= OUTSIDE_ATOL
     empty = be.residuals(hdl, frame, shapes[:0], c[:0])
     assert empty.r.shape == (0, tables.n_pixels) and empty.E.shape == (0,)
+
+
+def random_search_tables(rng, ref_pts, tables, step_scale):
+    """Random :class:`SearchTables` for ``tables``: shape modes of a few pixels, an update matrix
+    whose steps move a shape by about ``step_scale`` of a pixel per unit residual, limits."""
+    n, k, m = len(ref_pts), tables.n_modes, tables.n_pixels
+    basis = rng.normal(0, 1.0, size=(k, n, 2))
+    R = rng.normal(size=(4 + k, m)) / np.sqrt(m) * step_scale
+    R[:2] *= 1e-2  # the pose's scale and rotation terms are relative
+    return SearchTables(ref_pts - ref_pts.mean(axis=0), basis, R, rng.uniform(0.5, 2.0, k))
+
+
+def check_state(name, got, exp, tol=STATE_TOL):
+    """States (poses or appearance parameters) within ``tol`` of ``1 + |value|``."""
+    err = np.abs(got - exp) / (1 + np.abs(exp))
+    assert np.all(np.isfinite(got)) and err.max(initial=0) < tol, f"{name}: error {err.max():.3g} of 1 + |value|"
+
+
+def reference_step_margin(ref, rh, frame, P, C, damping):
+    """Per state, the smallest relative gap ``|E_k - E_0| / E_0`` between the reference's
+    start and the candidates that its damped step compares (up to the one it takes): states
+    whose gap exceeds a float32 rounding decide the same on every backend."""
+    s = rh.tables.search
+    E0 = ref.residuals(rh, frame, s.image_shapes(P, C), C)
+    delta = E0.r @ s.update_matrix.T
+    gaps = np.full(len(P), np.inf)
+    open_ = np.ones(len(P), bool)
+    for f in damping:
+        Pk = shapes_mod.compose_poses(P, f * delta[:, :4])
+        Ck = np.clip(C + f * delta[:, 4:], -s.appearance_limit, s.appearance_limit)
+        Ek = ref.residuals(rh, frame, s.image_shapes(Pk, Ck), Ck).E
+        gap = np.abs(Ek - E0.E) / np.maximum(E0.E, 1e-30)
+        gaps[open_] = np.minimum(gaps[open_], gap[open_])
+        open_ &= ~(Ek < E0.E)
+    return gaps
+
+
+@pytest.mark.parametrize("variant", ["runs-pairs", "runs-4byte", "group"])
+@pytest.mark.parametrize("n_states", [1, 6, 23])
+def test_search_step_matches_reference(device, n_states, variant):
+    """One iteration of a search (aam_search_runs on CPU devices, the host loop over the
+    residuals elsewhere) against the float64 reference: random tables of awkward sizes and
+    1-15 modes, random shape modes and update matrix, states partly and wholly off the image,
+    outputs NaN-prefilled. Where the reference's accept-or-reject gaps exceed float32
+    rounding, the same damping factor is taken and the state, residuals, E and history agree;
+    both outcomes occur."""
+    rng = np.random.default_rng(700 + n_states)
+    ref_pts, tables = random_tables(rng, target_pixels=int(rng.integers(200, 2500)), n_modes=int(rng.integers(1, 16)))
+    w, h = 151, 97
+    frame = frame_of(rng, w, h)
+    tables = ModelTables(tables.warp, tables.mean_texture, tables.texture_basis,
+                         random_search_tables(rng, ref_pts, tables, step_scale=3.0))
+    k = tables.n_modes
+    P = np.zeros((n_states, 4))
+    P[:, 0] = rng.uniform(-0.3, 0.3, n_states)
+    P[:, 1] = rng.uniform(-0.3, 0.3, n_states)
+    P[:, 2:] = rng.uniform([10, 10], [w - 10, h - 10], (n_states, 2))
+    if n_states > 1:
+        P[1, 2:] = [-1e4, 5e3]  # wholly off the image
+        P[-1, 2] = 0.0  # straddling a border
+    C = np.clip(rng.normal(size=(n_states, k)), -tables.search.appearance_limit, tables.search.appearance_limit)
+    P, C = P.astype(np.float32).astype(np.float64), C.astype(np.float32).astype(np.float64)
+    damping = np.array([1.0, 0.5, 0.25, 0.125])
+    be, hdl = backend_for(device, variant, tables)
+    ref, rh = reference(tables)
+    got = be.search(hdl, be.upload(frame), P, C, damping=damping, tol=0.0, max_iter=1)
+    exp = ref.search(rh, frame, P, C, damping=damping, tol=0.0, max_iter=1)
+    assert got.r.shape == (n_states, tables.n_pixels) and got.history.shape == (n_states, 2)
+    assert got.P.dtype == got.C.dtype == got.E.dtype == np.float64 and got.converged.dtype == bool
+    np.testing.assert_array_equal(got.iterations, 1)
+    np.testing.assert_array_equal(got.converged, got.steps == 0)  # tol 0: only a step that no factor improves
+    sure = reference_step_margin(ref, rh, frame, P, C, damping) > 1e-3
+    assert sure.sum() >= max(1, n_states // 2)
+    np.testing.assert_array_equal(got.steps[sure], exp.steps[sure])
+    if n_states > 6:
+        assert 0 < exp.steps[sure].sum() < sure.sum()  # steps taken and refused
+    check_state("P", got.P[sure], exp.P[sure])
+    check_state("C", got.C[sure], exp.C[sure])
+    check_close("E", got.E[sure], exp.E[sure], E_RTOL)
+    assert np.max(np.abs(got.n_outside[sure] - exp.n_outside[sure])) <= OUTSIDE_ATOL
+    sd = ref.sample(rh, frame, tables.search.image_shapes(exp.P, exp.C)).textures.std(axis=1)
+    tol = np.where(sd > FLAT_TEXTURE_STD, SAMPLE_ATOL / np.maximum(sd, FLAT_TEXTURE_STD), 0.0) + RESIDUAL_ATOL
+    err = (np.abs(got.r - exp.r) / tol[:, None])[sure]
+    assert np.all(np.isfinite(got.r)) and err.max() < 1, f"residual error bound exceeded ({err.max():.3g} of it)"
+    check_close("history", got.history[sure, 0], exp.history[sure, 0], E_RTOL)
+    assert np.all(np.isnan(got.history[got.steps == 0, 1]))
+
+
+@pytest.mark.parametrize("variant", ["runs-pairs", "group"])
+def test_search_converges_as_the_reference(device, variant, model, sequence):
+    """Whole regression phases of a trained model from displaced starts on a frame it has not
+    seen (the trackers' tolerance, 30 iterations): the device's searches end where the
+    reference's do (within a hundredth of a pixel), as converged, with E within 1e-3; every
+    history falls; max_iter 0 returns the start with its residuals."""
+    from conftest import similarity_jitter
+    rng = np.random.default_rng(11)
+    frame = sequence.frames[9]
+    tables = model.backend_tables()
+    be, hdl = backend_for(device, variant, tables)
+    ref, rh = reference(tables)
+    P, C = [], []
+    for _ in range(7):
+        pts = similarity_jitter(sequence.landmarks[9], rng, translation=0.05, scale=0.05, rotation_deg=5)
+        p, b_s = model.pose_and_shape_from_points(pts)
+        P.append(p)
+        C.append(model.appearance_from(b_s, None))
+    P, C = np.array(P, np.float32).astype(np.float64), np.array(C, np.float32).astype(np.float64)
+    kw = dict(damping=[1.0, 0.5, 0.25, 0.125], tol=1e-4, max_iter=30)
+    got = be.search(hdl, be.upload(frame), P, C, **kw)
+    exp = ref.search(rh, frame, P, C, **kw)
+    assert np.all(exp.converged) and np.all(got.converged)
+    assert np.all(exp.steps >= 2)
+    shapes_got, shapes_exp = model.image_shape(got.P, got.C), model.image_shape(exp.P, exp.C)
+    assert np.max(np.abs(shapes_got - shapes_exp)) < 1e-2
+    check_close("E", got.E, exp.E, 1e-3)
+    for res in (got, exp):
+        for i in range(len(P)):
+            hist = res.history[i, :res.steps[i] + 1]
+            assert np.all(np.diff(hist) < 0) and np.isclose(hist[-1], res.E[i])
+            assert np.all(np.isnan(res.history[i, res.steps[i] + 1:]))
+        assert np.all(res.iterations >= res.steps) and np.all(res.iterations <= 30)
+    start = be.search(hdl, frame, P, C, damping=[1.0], tol=0.0, max_iter=0)
+    resid = be.residuals(hdl, frame, model.image_shape(P, C), C)
+    np.testing.assert_array_equal(start.iterations, 0)
+    np.testing.assert_array_equal(start.steps, 0)
+    assert not start.converged.any() and start.history.shape == (len(P), 1)
+    check_state("P", start.P, P)
+    check_close("E", start.E, resid.E, E_RTOL)
+    np.testing.assert_allclose(start.r, resid.r, rtol=0, atol=RESIDUAL_ATOL)
+
+
+def test_search_arguments_are_checked(device, model):
+    """search refuses a bad state, damping, tolerance or iteration count, and tables with no
+    SearchTables, with messages that name the argument."""
+    be = backend_or_skip(device, None)
+    tables = model.backend_tables()
+    hdl = be.prepare(tables)
+    frame = np.zeros((40, 50), np.float32)
+    P, C = np.zeros((2, 4)), np.zeros((2, model.n_modes))
+    ok = dict(damping=[1.0], tol=0.0, max_iter=1)
+    with pytest.raises(ValueError, match="P must"):
+        be.search(hdl, frame, P[:, :3], C, **ok)
+    with pytest.raises(ValueError, match="C must"):
+        be.search(hdl, frame, P, C[:1], **ok)
+    for bad, match in (({"damping": []}, "damping"), ({"damping": [1.0, -0.5]}, "damping"),
+                       ({"tol": -1.0}, "tol"), ({"tol": np.nan}, "tol"), ({"max_iter": -1}, "max_iter"),
+                       ({"max_iter": 1.5}, "max_iter")):
+        with pytest.raises(ValueError, match=match):
+            be.search(hdl, frame, P, C, **{**ok, **bad})
+    bare = be.prepare(ModelTables(tables.warp, tables.mean_texture, tables.texture_basis))
+    with pytest.raises(ValueError, match="SearchTables"):
+        be.search(bare, frame, P, C, **ok)
+    with pytest.raises(TypeError, match="PreparedModel"):
+        be.search(hdl.warp, frame, P, C, **ok)
+    empty = be.search(hdl, frame, P[:0], C[:0], **ok)
+    assert empty.P.shape == (0, 4) and empty.r.shape == (0, model.n_pixels)
 
 
 def test_wholly_off_and_nan_shapes_stay_finite(device):

@@ -32,3 +32,9 @@ ROBUST_E_RTOL = 1e-3
 #: against float64, per texture: a sample's error (SAMPLE_ATOL) divided by the texture's standard
 #: deviation, plus this for the float32 standardisation and model texture (values of order 1).
 RESIDUAL_ATOL = 1e-4
+
+#: Error of a search's state (a pose or appearance parameter) against float64, relative to
+#: ``1 + |value|``: the kernel keeps the state in double where the device has it, but the update
+#: ``R r`` is a float32 sum over m pixels (relative error about 1e-6) and the states travel as
+#: float32 (translations of hundreds of pixels: 1e-5 absolute, 1e-7 relative).
+STATE_TOL = 1e-4

@@ -2,10 +2,12 @@
 
 1. From ``(p, c)`` the residual ``r = g_image - g_model`` (standardised texture sampled at the
    shape of eq. 2 placed by ``p``, minus eq. 3). The update ``[dp; dc] = [R_p; R_c] r`` (eqs. 5, 6)
-   is tried with damping k = 1, 0.5, 0.25, 0.125 (all candidates sampled in one backend call);
-   the first that lowers ``E = |r|^2`` (eq. 4) is taken (:meth:`Fitter.damped_step`, which
-   takes many states at once and also serves the particle filter). Iterate until no step lowers
-   ``E``, the relative decrease falls below ``tol`` or ``max_iter`` is reached.
+   is tried with damping k = 1, 0.5, 0.25, 0.125; the first that lowers ``E = |r|^2`` (eq. 4)
+   is taken. Iterate until no step lowers ``E``, the relative decrease falls below ``tol`` or
+   ``max_iter`` is reached. The whole phase is one backend call
+   (:meth:`~aamtrack.backends.Backend.search`: on a CPU OpenCL device one kernel launch, no
+   host round trip per step); :meth:`Fitter.damped_step`, one iteration of many states at
+   once, serves the particle filter.
 2. Fine-tuning: ``fine_tune_steps`` (default 2) Levenberg-Marquardt steps on ``E`` with a
    central-difference Jacobian of ``r`` with respect to the state (again one backend call for
    all the differences, and one for the four damping values tried).
@@ -189,12 +191,16 @@ class Fitter:
 
     def damped_step(self, frame, P: np.ndarray, C: np.ndarray, res: Residuals | None = None) -> DampedStep:
         """One AAM update of each of ``K`` states (eqs. 5, 6): ``[dp; dc] = R r``, tried with
-        every damping factor (all ``K x len(damping)`` candidates in one backend call); each
-        state takes the first factor that lowers its ``E``, or stays. ``res``: the states'
-        residuals if known."""
+        the damping factors in turn; each state takes the first factor that lowers its
+        objective, or stays. The plain search's is one iteration of the backend's
+        :meth:`~aamtrack.backends.Backend.search`; the robust search's is done here (all ``K x
+        len(damping)`` candidates in one backend call; ``res``: the states' residuals if known)."""
         m = self.model
         P = np.asarray(P, dtype=np.float64)
         C = np.asarray(C, dtype=np.float64)
+        if self.robust_scale is None:
+            out = self.backend.search(self.prepared, frame, P, C, damping=self.damping, tol=0.0, max_iter=1)
+            return DampedStep(out.P, out.C, Residuals(out.r, out.E, out.n_outside, out.E), out.steps > 0)
         K, D = len(P), len(self.damping)
         if res is None:
             res = self.residuals(frame, P, C)
@@ -231,11 +237,30 @@ class Fitter:
         frame = self.backend.as_frame(frame)
         P = np.asarray(p, dtype=np.float64).reshape(1, 4).copy()
         C = m.clip_appearance(np.asarray(c, dtype=np.float64).reshape(1, m.n_modes).copy())
+        max_iter = self.max_iter if max_iter is None else int(max_iter)
+        if self.robust_scale is None:  # the regression phase in one backend call
+            out = self.backend.search(self.prepared, frame, P, C, damping=self.damping, tol=self.tol, max_iter=max_iter)
+            P, C, res = out.P, out.C, Residuals(out.r, out.E, out.n_outside, out.E)
+            it, converged = int(out.iterations[0]), bool(out.converged[0])
+            history = [float(e) for e in out.history[0, :out.steps[0] + 1]]
+        else:
+            P, C, res, it, converged, history = self._robust_regression(frame, P, C, max_iter)
+        for _ in range(self.fine_tune_steps):
+            step = self._lm_step(frame, P, C, res)
+            if step is None:
+                break
+            P, C, res = step
+            history.append(float(res.objective[0]))
+        return FitResult(m.image_shape(P[0], C[0]), P[0], C[0], float(res.E[0]), it, converged, int(res.n_outside[0]), history)
+
+    def _robust_regression(self, frame, P, C, max_iter: int):
+        """The robust search's regression phase (:meth:`damped_step` until none lowers the
+        robust error): ``(P, C, residuals, iterations, converged, history)``."""
         res = self.residuals(frame, P, C)
         history = [float(res.objective[0])]
         converged = False
         it = 0
-        for it in range(1, (self.max_iter if max_iter is None else int(max_iter)) + 1):
+        for it in range(1, max_iter + 1):
             step = self.damped_step(frame, P, C, res)
             if not step.improved[0]:
                 converged = True
@@ -246,13 +271,7 @@ class Fitter:
             if rel < self.tol:
                 converged = True
                 break
-        for _ in range(self.fine_tune_steps):
-            step = self._lm_step(frame, P, C, res)
-            if step is None:
-                break
-            P, C, res = step
-            history.append(float(res.objective[0]))
-        return FitResult(m.image_shape(P[0], C[0]), P[0], C[0], float(res.E[0]), it, converged, int(res.n_outside[0]), history)
+        return P, C, res, it, converged, history
 
     def _lm_step(self, frame, P, C, res: Residuals):
         """One Levenberg-Marquardt step of a single state ``P (1, 4)``, ``C (1, k)``: the best of

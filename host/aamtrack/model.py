@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import shapes as sh
-from .backends.base import ModelTables, WarpTables
+from .backends.base import ModelTables, SearchTables, WarpTables
 from .errors import InputError
 from .mesh import TextureTable
 from .texture import standardise
@@ -157,6 +157,8 @@ class AppearanceModel:
                 warp=WarpTables(self.texture_table.pixel_vertices, self.texture_table.pixel_weights, self.n_points),
                 mean_texture=self.mean_texture,
                 texture_basis=self.texture_basis,
+                search=SearchTables(self.mean_shape.astype(np.float64), sh.to_points(self._shape_basis_t),
+                                    self.update_matrix(), self.APPEARANCE_CLIP_SD * self.appearance_sd),
             )
         return self._backend_tables
 
@@ -189,7 +191,10 @@ class AppearanceModel:
         """Eq. 3: standardised model textures ``(..., m)`` of ``c (..., k)``."""
         return self.mean_texture + np.asarray(c, dtype=np.float64) @ self.texture_basis.T
 
-    def clip_appearance(self, c: np.ndarray, n_sd: float = 3.0) -> np.ndarray:
+    #: A search's appearance parameters stay within this many training standard deviations.
+    APPEARANCE_CLIP_SD = 3.0
+
+    def clip_appearance(self, c: np.ndarray, n_sd: float = APPEARANCE_CLIP_SD) -> np.ndarray:
         """Clip each appearance parameter to ``+-n_sd`` training standard deviations."""
         lim = n_sd * self.appearance_sd
         return np.clip(c, -lim, lim)

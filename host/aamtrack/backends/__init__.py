@@ -7,7 +7,7 @@ handles that the caller keeps and passes back.
 from __future__ import annotations
 
 from .base import (Backend, EdgeResult, ModelTables, PreparedModel, PreparedWarp, ResidualResult, SampleResult,
-                   ScoreResult, UploadedImage, WarpTables)
+                   ScoreResult, SearchResult, SearchTables, UploadedImage, WarpTables)
 from .numpy_backend import NumpyBackend
 
 BACKENDS = ("auto", "opencl", "numpy")
@@ -43,4 +43,4 @@ def get_backend(name: str = "opencl", device: str | None = None, profile: bool =
 
 
 __all__ = ["Backend", "EdgeResult", "ModelTables", "PreparedModel", "PreparedWarp", "ResidualResult", "SampleResult", "ScoreResult",
-           "UploadedImage", "WarpTables", "NumpyBackend", "get_backend", "BACKENDS"]
+           "SearchResult", "SearchTables", "UploadedImage", "WarpTables", "NumpyBackend", "get_backend", "BACKENDS"]

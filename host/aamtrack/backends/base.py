@@ -3,8 +3,9 @@
 A backend samples the textures of many shapes (``sample``), scores many particles in one fused
 pass (``score``: sample, normalise, synthesise the model texture, the error ``E`` of eq. 4 and
 the Lorentzian ``rho`` of eq. 16 of Hoffmann et al. 2007) and returns a search's residuals
-(``residuals``: the normalised textures minus eq. 3's model textures, with ``E``). The
-trackers never loop over particles. Everything a backend holds for the caller is a *handle*
+(``residuals``: the normalised textures minus eq. 3's model textures, with ``E``) and runs
+a search's regression phase for many states (``search``: the damped updates of eqs. 5 and 6
+until none lowers ``E``). The trackers never loop over particles. Everything a backend holds for the caller is a *handle*
 that the caller keeps and passes back, as pyopencl's programs and buffers are:
 
 - ``prepare_warp(WarpTables) -> PreparedWarp``: what ``sample`` needs (the warp tables);
@@ -29,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import shapes as sh
 from ..checks import as_frame
 from ..texture import residuals as texture_residuals
 
@@ -61,6 +63,27 @@ class ResidualResult:
     r: np.ndarray
     E: np.ndarray
     n_outside: np.ndarray
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """The regression phase of ``N`` searches (:meth:`Backend.search`): the final states ``P
+    (N, 4)`` and ``C (N, k)`` float64 with their residuals ``r (N, m)`` (the backend's result
+    dtype), ``E (N,)`` float64 and ``n_outside (N,) int32``; ``iterations (N,) int32`` (the
+    iteration it stopped at, as :meth:`aamtrack.fitting.Fitter.fit` counts), ``steps (N,)
+    int32`` accepted steps, ``converged (N,) bool`` (stopped because no factor lowered ``E`` or
+    the decrease fell below ``tol``), and ``history (N, max_iter + 1) float64``: ``E`` at the
+    start and after each accepted step, NaN after the last (``history[i, :steps[i] + 1]``)."""
+
+    P: np.ndarray
+    C: np.ndarray
+    r: np.ndarray
+    E: np.ndarray
+    n_outside: np.ndarray
+    iterations: np.ndarray
+    steps: np.ndarray
+    converged: np.ndarray
+    history: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -102,19 +125,47 @@ def group_by_triangle(pixel_vertices: np.ndarray):
 
 
 @dataclass(frozen=True)
+class SearchTables:
+    """What a search needs of a model beyond its texture model (:meth:`Backend.search`).
+
+    Attributes
+    ----------
+    mean_shape : ``(n, 2) float64``  eq. 2's mean shape in the reference frame, (x, y).
+    shape_basis : ``(k, n, 2) float64``  its change per appearance parameter: the reference shape
+        of ``c`` is ``mean_shape + sum_k c_k shape_basis[k]``, placed in the image by the pose
+        ``p`` as :meth:`aamtrack.model.AppearanceModel.image_shape` does.
+    update_matrix : ``(4 + k, m) float64``  ``R`` of eqs. 5 and 6: ``[dp; dc] = R r``.
+    appearance_limit : ``(k,) float64``  each appearance parameter is clipped to ``+-`` it.
+    """
+
+    mean_shape: np.ndarray
+    shape_basis: np.ndarray
+    update_matrix: np.ndarray
+    appearance_limit: np.ndarray
+
+    def image_shapes(self, P: np.ndarray, C: np.ndarray) -> np.ndarray:
+        """Image shapes ``(N, n, 2)`` (x, y pixels) of poses ``P (N, 4)`` and ``C (N, k)``."""
+        ref = self.mean_shape + np.tensordot(np.asarray(C, dtype=np.float64), self.shape_basis, axes=(-1, 0))
+        return sh.apply_pose(P, ref)
+
+
+@dataclass(frozen=True)
 class ModelTables:
-    """What ``score`` needs of a model: its warp and its texture model.
+    """What ``score`` needs of a model: its warp and its texture model (and, for
+    :meth:`Backend.search`, its search tables).
 
     Attributes
     ----------
     warp : :class:`WarpTables`.
     mean_texture : ``(m,) float64``  ``g_bar`` in the standardised texture space.
     texture_basis : ``(m, k) float64``  ``Phi_g Phi_c,g`` (eq. 3), so ``g_model = g_bar + basis @ c``.
+    search : :class:`SearchTables` or ``None`` (a pixel subset's tables have none).
     """
 
     warp: WarpTables
     mean_texture: np.ndarray
     texture_basis: np.ndarray
+    search: SearchTables | None = None
 
     @property
     def n_points(self) -> int:
@@ -276,6 +327,42 @@ class Backend(ABC):
             return ResidualResult(np.zeros((0, model.tables.n_pixels), self.result_dtype), np.zeros(0), np.zeros(0, np.int32))
         return self._residuals(model, f, shapes, c)
 
+    def search(self, model: PreparedModel, frame, P: np.ndarray, C: np.ndarray, *, damping, tol: float,
+               max_iter: int) -> SearchResult:
+        """The regression phase of ``N`` AAM searches on a frame (a handle or an array), from
+        poses ``P (N, 4)`` and appearance ``C (N, k)`` (already clipped to the model's
+        ``appearance_limit``). Each iteration computes ``delta = R r`` (eqs. 5, 6) and tries the
+        ``damping`` factors ``f`` in turn: the state ``p o (f delta_p)``, ``clip(c + f
+        delta_c)`` (:func:`aamtrack.model.apply_update`) is taken at the first that lowers
+        ``E`` (eq. 4). A search stops when no factor lowers ``E``, when the relative decrease
+        falls below ``tol``, or after ``max_iter`` iterations. The model's tables need
+        :class:`SearchTables`."""
+        model = self._own(model, None)
+        if not isinstance(model, PreparedModel):
+            raise TypeError(f"search takes a PreparedModel, got {type(model).__name__}")
+        f = self.as_frame(frame)
+        P, C = np.asarray(P, dtype=np.float64), np.asarray(C, dtype=np.float64)
+        if P.ndim != 2 or P.shape[1] != 4:
+            raise ValueError(f"P must have shape (N, 4), got {P.shape}")
+        if C.shape != (len(P), model.tables.n_modes):
+            raise ValueError(f"C must have shape ({len(P)}, {model.tables.n_modes}), got {C.shape}")
+        if model.tables.search is None:
+            raise ValueError("search needs a model's SearchTables (ModelTables.search is None)")
+        damping = np.asarray(damping, dtype=np.float64).ravel()
+        if damping.size == 0 or not np.all(np.isfinite(damping) & (damping > 0)):
+            raise ValueError(f"damping must be positive factors, got {damping}")
+        tol = float(tol)
+        if not (np.isfinite(tol) and tol >= 0):
+            raise ValueError(f"tol must be a non-negative number, got {tol}")
+        if int(max_iter) != max_iter or max_iter < 0:
+            raise ValueError(f"max_iter must be a non-negative whole number, got {max_iter}")
+        n, max_iter = len(P), int(max_iter)
+        if n == 0:
+            z, zi = np.zeros(0), np.zeros(0, np.int32)
+            return SearchResult(P, C, np.zeros((0, model.tables.n_pixels), self.result_dtype), z, zi, zi, zi,
+                                np.zeros(0, bool), np.zeros((0, max_iter + 1)))
+        return self._search(model, f, P, C, damping, tol, max_iter)
+
     def _particles(self, model, frame, shapes, c, op: str):
         """The checked arguments of ``op`` (``score``, ``residuals``): this backend's
         :class:`PreparedModel`, the uploaded frame, shapes ``(N, n, 2)`` and ``c (N, k)``."""
@@ -344,6 +431,44 @@ class Backend(ABC):
         t = model.tables
         r, E = texture_residuals(res.textures, t.mean_texture + np.asarray(c, dtype=np.float64) @ t.texture_basis.T)
         return ResidualResult(r, E, res.n_outside)
+
+    def _search(self, model: PreparedModel, frame: UploadedImage, P: np.ndarray, C: np.ndarray, damping: np.ndarray,
+                tol: float, max_iter: int) -> SearchResult:
+        """The reference: :meth:`_residuals` of every state and of all its damped candidates
+        at once per iteration (``R r`` in the result dtype, the states in float64)."""
+        s = model.tables.search
+        R_t = np.asarray(s.update_matrix.T, dtype=self.result_dtype)
+        N, D = len(P), len(damping)
+        P, C = P.copy(), C.copy()
+        res = self._residuals(model, frame, s.image_shapes(P, C), C)
+        r, E, n_outside = np.array(res.r), np.array(res.E, dtype=np.float64), np.array(res.n_outside, dtype=np.int32)
+        history = np.full((N, max_iter + 1), np.nan)
+        history[:, 0] = E
+        iterations, steps, converged = np.zeros(N, np.int32), np.zeros(N, np.int32), np.zeros(N, bool)
+        active = np.arange(N)
+        for it in range(1, max_iter + 1):
+            if active.size == 0:
+                break
+            iterations[active] = it
+            delta = (r[active] @ R_t).astype(np.float64)  # (A, 4 + k)
+            step = (damping[None, :, None] * delta[:, None, :]).reshape(len(active) * D, -1)
+            Pk = sh.compose_poses(np.repeat(P[active], D, axis=0), step[:, :4])
+            Ck = np.clip(np.repeat(C[active], D, axis=0) + step[:, 4:], -s.appearance_limit, s.appearance_limit)
+            cand = self._residuals(model, frame, s.image_shapes(Pk, Ck), Ck)
+            cand_E = np.asarray(cand.E, dtype=np.float64)
+            better = cand_E.reshape(len(active), D) < E[active, None]
+            found = better.any(axis=1)
+            rows = (np.arange(len(active)) * D + np.argmax(better, axis=1))[found]
+            took = active[found]
+            rel = (E[took] - cand_E[rows]) / np.maximum(E[took], 1e-300)
+            P[took], C[took], r[took], E[took] = Pk[rows], Ck[rows], cand.r[rows], cand_E[rows]
+            n_outside[took] = cand.n_outside[rows]
+            steps[took] += 1
+            history[took, steps[took]] = E[took]
+            stop = np.concatenate([active[~found], took[rel < tol]])
+            converged[stop] = True
+            active = np.setdiff1d(active, stop)
+        return SearchResult(P, C, r, E, n_outside, iterations, steps, converged, history)
 
     @abstractmethod
     def _edge_search(self, edges: UploadedImage, points: np.ndarray, normals: np.ndarray, length: int,

@@ -32,6 +32,7 @@ from ..errors import BackendUnavailable
 from ..texture import residuals as texture_residuals
 from . import tuning
 from .base import (Backend, EdgeResult, ModelTables, PreparedModel, PreparedWarp, ResidualResult, SampleResult,
+                   SearchResult,
                    ScoreResult, UploadedImage, WarpTables, group_by_triangle)
 
 log = logging.getLogger(__name__)
@@ -406,6 +407,17 @@ class TriangleRuns:
         return np.ascontiguousarray(rows.reshape(len(rows), -1, vec).transpose(1, 0, 2), dtype=np.float32)
 
 
+    def run_columns(self, rows: np.ndarray, vec: int = RUNS_VECTOR) -> np.ndarray:
+        """Per-pixel rows ``(P, m)`` (texture order) as a runs kernel reads them: ``(M / vec, P,
+        vec) float32``, per vector of run pixels each row's values side by side, 0 in the
+        padding (``aam_search_runs``' update matrix)."""
+        rows = np.asarray(rows)
+        out = np.zeros((len(rows), self.n_run_pixels), np.float32)
+        pixels = self.run_dst >= 0
+        out[:, pixels] = rows[:, self.run_dst[pixels]]
+        return np.ascontiguousarray(out.reshape(len(rows), -1, vec).transpose(1, 0, 2))
+
+
 def triangle_runs(tables: ModelTables | WarpTables, vec: int = RUNS_VECTOR) -> TriangleRuns:
     """Group a model's (or a warp's) texture pixels by triangle (see :class:`TriangleRuns`)."""
     vec = max(int(vec), 1)
@@ -629,7 +641,7 @@ class OpenCLBackend(Backend):
         kernels = dict(options=opts, kernel=self.kernel("aam_score.cl", opts, name),
                        robust_kernel=self.kernel("aam_score.cl", opts, name + "_robust"))
         if runs is not None:
-            data = SimpleNamespace(**kernels, run_sizes=runs_sizes(runs),
+            data = SimpleNamespace(**kernels, runs=runs, run_sizes=runs_sizes(runs), search_kernel=None,
                                    residual_kernel=self.kernel("aam_score.cl", opts, "aam_residuals_runs"),
                                    tri_vert=self._const(runs.tri_vert, np.int32), tri_run=self._const(runs.tri_run, np.int32),
                                    run_ab=self._const(runs.run_ab, np.float32), run_model=self._const(runs.run_model(), np.float32))
@@ -750,6 +762,45 @@ class OpenCLBackend(Backend):
                                d.run_model, warp.run_dst, *(buf for _, buf in outs))
         r, E, n_outside = self._finish("residuals", ev, outs, q)
         return ResidualResult(r, E.astype(np.float64), n_outside)
+
+    def _search(self, model: PreparedModel, frame: UploadedImage, P, C, damping, tol, max_iter) -> SearchResult:
+        """``aam_search_runs`` (a kernel of the score program: each state's whole regression
+        phase in one work-item, no host round trip per step) where the runs kernels run, else
+        the reference's host loop over :meth:`_residuals`."""
+        handle, warp = model.data, model.warp.data
+        variant = handle.variant or self.variant
+        if variant.kernel != "runs" or warp.runs is None:
+            return super()._search(model, frame, P, C, damping, tol, max_iter)
+        d = self._variant_data(handle, variant)
+        if getattr(d, "search_kernel", None) is None:  # the search tables, at the first search
+            s = model.tables.search
+            d.search_kernel = self.kernel("aam_score.cl", d.options, "aam_search_runs")
+            d.search_tables = (self._const(s.mean_shape, np.float32), self._const(s.shape_basis, np.float32),
+                               self._const(d.runs.run_columns(s.update_matrix), np.float32),
+                               self._const(s.appearance_limit, np.float32))
+        tables = model.tables
+        n, m, k, n_pts = len(P), tables.n_pixels, tables.n_modes, tables.n_points
+        # the search samples a state's texture at least once an iteration
+        q = self.queue_for(n * m * (max_iter + 1))
+        pbuf = self._to_device("P", P, np.float32, q)
+        cbuf = self._to_device("c", C, np.float32, q)
+        dbuf = self._to_device("damping", damping, np.float32, q)
+        shape_scratch = self._buffer("search_shapes", 4 * n * n_pts * 2)
+        r_scratch = self._buffer("search_residuals", 4 * n * 2 * d.runs.n_run_pixels)
+        outs = self._outputs(q, ("P_out", (n, 4), np.float32), ("C_out", (n, k), np.float32),
+                             ("residuals", (n, m), np.float32), ("E", n, np.float32), ("n_outside", n, np.int32),
+                             ("iterations", n, np.int32), ("steps", n, np.int32), ("converged", n, np.int32),
+                             ("history", (n, max_iter + 1), np.float32))
+        gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
+        ev = d.search_kernel(q, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height),
+                             pbuf, cbuf, np.int32(n), *warp.sizes, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab,
+                             d.run_model, warp.run_dst, *d.search_tables, dbuf, np.int32(len(damping)),
+                             np.float32(tol), np.int32(max_iter), shape_scratch, r_scratch, *(buf for _, buf in outs))
+        P_out, C_out, r, E, n_outside, iterations, steps, converged, history = self._finish("search", ev, outs, q)
+        history = history.astype(np.float64)
+        history[np.arange(max_iter + 1)[None, :] > steps[:, None]] = np.nan
+        return SearchResult(P_out.astype(np.float64), C_out.astype(np.float64), r, E.astype(np.float64), n_outside,
+                            iterations, steps, converged.astype(bool), history)
 
     def _score(self, model: PreparedModel, frame: UploadedImage, shapes, c, sigma_s, robust_scale=None) -> ScoreResult:
         handle = model.data
