@@ -196,6 +196,25 @@ def test_the_pyramid_search_reaches_further(model, sequence):
     assert ok[True] >= 0.8 * n and ok[True] >= ok[False] + 0.1 * n, ok
 
 
+def test_a_frames_coarser_level_is_made_once_for_its_searches(model, sequence):
+    """Searches of one uploaded frame share its coarser level (made at the first), and end
+    where searches of fresh uploads of the frame do."""
+    from aamtrack.backends import get_backend
+    from aamtrack.pyramid import downsample
+    be = get_backend("auto")
+    fitter = Fitter(model, be)
+    fh = be.upload(sequence.frames[23])
+    rng = np.random.default_rng(5)
+    starts = [similarity_jitter(sequence.landmarks[23], rng) for _ in range(3)]
+    shared = [fitter.fit_from_shape(fh, s) for s in starts]
+    coarser = fh.derived["coarser"]
+    np.testing.assert_array_equal(coarser.source, downsample(sequence.frames[23].astype(np.float32)))
+    assert fitter.fit_from_shape(fh, starts[0]).shape.tobytes() == shared[0].shape.tobytes()
+    assert fh.derived["coarser"] is coarser
+    for s, res in zip(starts, shared):
+        np.testing.assert_array_equal(fitter.fit_from_shape(be.upload(sequence.frames[23]), s).shape, res.shape)
+
+
 def test_contour_spec():
     assert ContourSpec.parse("0-13:closed", 14) == ContourSpec(tuple(range(14)), True)
     assert ContourSpec.parse("0-16:open", 68).closed is False

@@ -364,6 +364,15 @@ class Fitter:
         Jt[4:] -= self.texture_basis_t
         return Jt
 
+    def _coarser_frame(self, frame):
+        """The next coarser level of an uploaded frame, made and uploaded at its first search
+        (a tracker's or detector's several searches of a frame share it: the level costs 0.12
+        ms to make and upload at 480 x 360, 0.5 ms at 1280 x 720)."""
+        coarser = frame.derived.get("coarser")
+        if coarser is None:
+            coarser = frame.derived["coarser"] = self.backend.upload(levels.downsample(frame.source))
+        return coarser
+
     def fit_from_shape(self, frame, points: np.ndarray, max_iter: int | None = None, pyramid: bool = True) -> FitResult:
         """Search from a starting shape ``(n, 2)`` (x, y image pixels), coarse to fine where the
         model has pyramid levels (and ``pyramid``: ``False`` searches the finest level only, as
@@ -372,7 +381,7 @@ class Fitter:
         frame = self.backend.as_frame(frame)
         points = as_shape(points, "initial shape", self.model.n_points)
         if pyramid and self.coarse is not None and frame.source is not None:
-            coarse = self.coarse.fit_from_shape(levels.downsample(frame.source), levels.to_coarser(points), max_iter)
+            coarse = self.coarse.fit_from_shape(self._coarser_frame(frame), levels.to_coarser(points), max_iter)
             points = levels.to_finer(coarse.shape)
         p, c = self.initial_state(frame, points)
         return self.fit(frame, p, c, max_iter=max_iter)

@@ -26,7 +26,7 @@ float32); the NumPy reference returns float64. Counts are int32, ``found`` is bo
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -229,7 +229,9 @@ class PreparedModel:
 class UploadedImage:
     """A frame (``kind == "frame"``) or a binary edge map (``"edges"``) on a backend;
     ``width`` and ``height`` in pixels; ``source``: the grey ``(rows, cols) float32`` frame it
-    was made from (kept by reference, for the coarser levels of a pyramid search)."""
+    was made from (kept by reference, for the coarser levels of a pyramid search);
+    ``derived``: what was made of it once for every use of the frame (its coarser level), kept
+    as long as the handle."""
 
     owner: "Backend"
     kind: str
@@ -237,6 +239,7 @@ class UploadedImage:
     height: int
     data: object
     source: np.ndarray | None = None
+    derived: dict = field(default_factory=dict, repr=False)
 
 
 class Backend(ABC):
