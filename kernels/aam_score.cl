@@ -17,8 +17,9 @@
  * mean and sd first, so that path samples every pixel twice. Both errors are kernels of one
  * program, and the table sizes are arguments: one build serves a model's every table and error.
  *
- * aam_residuals_runs returns a search's residuals of each shape instead, and aam_search_runs does
- * a search's whole regression phase on the device (CPU devices).
+ * aam_residuals_runs returns a search's residuals of each shape instead, aam_search_runs does
+ * a search's whole regression phase on the device and aam_jacobian_runs its Levenberg-Marquardt
+ * steps' Jacobian (CPU devices).
  *
  * Two variants compute the same function: aam_score_runs (one work-item per particle looping
  * over the pixels triangle by triangle in AAM_VEC-wide vectors, built where AAM_RUNS is 1: the
@@ -578,6 +579,163 @@ __kernel void aam_search_runs(__global const float *frame, const int w, const in
     converged[pid] = done;
 }
 #undef AAM_N_PARAMS
+
+/* The affine map of triangle t of a shape: (first vertex, edge 1, edge 2) as
+ * a[0..1], a[2..3], a[4..5] (x, y each). */
+inline void aam_triangle_map(__global const float *shape, __global const int *tri_vert, const int t, float *a)
+{
+    const int i0 = 2 * tri_vert[3 * t], i1 = 2 * tri_vert[3 * t + 1], i2 = 2 * tri_vert[3 * t + 2];
+    a[0] = shape[i0];
+    a[1] = shape[i0 + 1];
+    a[2] = shape[i1] - a[0];
+    a[3] = shape[i1 + 1] - a[1];
+    a[4] = shape[i2] - a[0];
+    a[5] = shape[i2 + 1] - a[1];
+}
+
+/*
+ * \brief A search's Jacobian from the image gradient, one work-item per state (CPU devices):
+ * aamtrack.backends.base.Backend._jacobian on the device, J^T [4 + N_MODES][n_pixels] per state.
+ *
+ * Pass 1, per vector of run pixels: the texture t0 at the state's shape and at the shape
+ * shifted by +-step in x and in y; the gradient (Ix, Iy) = differences / (2 step) turned into
+ * the reference frame, g = A(p)^T (Ix, Iy); the raw columns g . d(position)/d(state): the pose
+ * terms A(p) ref and its rotation (ref: the pixel's position in the state's reference shape),
+ * the translation g, and per appearance parameter g . (the pixel's position in its shape
+ * mode); stored in run order with t0, their sums and their sums against t0 accumulated. Pass
+ * 2: through the standardisation, J = (J_raw - mean(J_raw) - t' mean(t' J_raw)) / sd with t'
+ * the standardised t0, and minus the texture basis for the appearance rows; a flat texture
+ * (sd at most AAM_FLAT_STD) has no image part. Stored in texture order through run_dst.
+ *
+ * Global size: n rounded up to a multiple of the local size; any local size. Sizes and the
+ * buffers frame, tri_vert, tri_run, run_ab, run_model, run_dst, P_in, C_in, mean_shape and
+ * shape_basis as aam_search_runs, and
+ *   shape_scratch [n][2][n_points][2], jac_scratch [n][run_vectors][5 + N_MODES][AAM_VEC] float:
+ *             work space (jac_scratch 32-byte aligned)
+ *   jt_out [n][4 + N_MODES][n_pixels] float out
+ */
+__kernel void aam_jacobian_runs(__global const float *frame, const int w, const int h,
+                                __global const float *P_in, __global const float *C_in, const int n,
+                                const int n_points, const int n_pixels, const int n_tris, const int run_vectors,
+                                __global const int *tri_vert, __global const int *tri_run,
+                                __global const float *run_ab, __global const float *run_model,
+                                __global const int *run_dst, __global const float *mean_shape,
+                                __global const float *shape_basis, const float step,
+                                __global float *shape_scratch, __global float *jac_scratch, __global float *jt_out)
+{
+    const int pid = get_global_id(0);
+    if (pid >= n)
+        return;
+    const int K = 4 + N_MODES, S = 5 + N_MODES;  /* rows of J; slots per vector in the scratch: t0, then J */
+    __global float *shape = shape_scratch + (size_t)pid * 4 * n_points;
+    __global float *ref = shape + 2 * n_points;
+    __global aam_floatv *scr = (__global aam_floatv *)jac_scratch + (size_t)pid * run_vectors * S;
+    aam_real p[4] = {P_in[4 * pid], P_in[4 * pid + 1], P_in[4 * pid + 2], P_in[4 * pid + 3]};
+    const aam_real zero_pose[4] = {0, 0, 0, 0};
+    float cc[N_MODES];
+    for (int k = 0; k < N_MODES; ++k)
+        cc[k] = C_in[(size_t)pid * N_MODES + k];
+    aam_make_shape(p, cc, mean_shape, shape_basis, n_points, shape);
+    aam_make_shape(zero_pose, cc, mean_shape, shape_basis, n_points, ref);
+    const float s = (float)(1 + p[0]), b = (float)p[1], inv_2step = 0.5f / step;
+    const float wm = (float)(w - 1), hm = (float)(h - 1);
+    __global const aam_floatv *ra = (__global const aam_floatv *)run_ab;
+    __global const aam_floatv *rb = ra + run_vectors;
+    int ignored = 0;
+    const float shift = aam_bilinear(frame, w, h, shape[2 * tri_vert[0]], shape[2 * tri_vert[0] + 1], &ignored);
+    aam_intv unused = 0;
+    aam_real S1 = 0, S2 = 0, SJ[4 + N_MODES], TJ[4 + N_MODES];
+    for (int j = 0; j < K; ++j)
+        SJ[j] = TJ[j] = 0;
+    /* Pass 1 */
+    for (int t = 0; t < n_tris; ++t) {
+        float a[6], r[6], md[N_MODES][6];
+        aam_triangle_map(shape, tri_vert, t, a);
+        aam_triangle_map(ref, tri_vert, t, r);
+        for (int k = 0; k < N_MODES; ++k)
+            aam_triangle_map(shape_basis + (size_t)k * 2 * n_points, tri_vert, t, md[k]);
+        /* the fast path where the shifted triangles stay inside too */
+        bool interior = true;
+        for (int q = 0; q < 3; ++q) {
+            const float px = shape[2 * tri_vert[3 * t + q]], py = shape[2 * tri_vert[3 * t + q] + 1];
+            interior = interior && px >= step + AAM_MARGIN && px <= wm - step - AAM_MARGIN &&
+                       py >= step + AAM_MARGIN && py <= hm - step - AAM_MARGIN;
+        }
+        const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
+        aam_floatv e1 = 0.0f, e2 = 0.0f, sj[4 + N_MODES], tj[4 + N_MODES];
+        for (int j = 0; j < K; ++j)
+            sj[j] = tj[j] = 0.0f;
+        for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC) {
+            const aam_floatv t0 = aam_run_samples(frame, w, h, ra, rb, jv, a[0], a[1], a[2], a[3], a[4], a[5], shift,
+                                                  interior, true, left, &unused);
+            const aam_floatv tx1 = aam_run_samples(frame, w, h, ra, rb, jv, a[0] + step, a[1], a[2], a[3], a[4], a[5],
+                                                   0.0f, interior, true, left, &unused);
+            const aam_floatv tx2 = aam_run_samples(frame, w, h, ra, rb, jv, a[0] - step, a[1], a[2], a[3], a[4], a[5],
+                                                   0.0f, interior, true, left, &unused);
+            const aam_floatv ty1 = aam_run_samples(frame, w, h, ra, rb, jv, a[0], a[1] + step, a[2], a[3], a[4], a[5],
+                                                   0.0f, interior, true, left, &unused);
+            const aam_floatv ty2 = aam_run_samples(frame, w, h, ra, rb, jv, a[0], a[1] - step, a[2], a[3], a[4], a[5],
+                                                   0.0f, interior, true, left, &unused);
+            const aam_floatv Ix = (tx1 - tx2) * inv_2step, Iy = (ty1 - ty2) * inv_2step;
+            const aam_floatv gx = s * Ix + b * Iy, gy = s * Iy - b * Ix;
+            const aam_floatv al = ra[jv], be = rb[jv];
+            const aam_floatv rx = be * r[4] + (al * r[2] + r[0]), ry = be * r[5] + (al * r[3] + r[1]);
+            __global aam_floatv *slot = scr + (size_t)jv * S;
+            aam_floatv J[4 + N_MODES];
+            J[0] = gx * rx + gy * ry;
+            J[1] = gy * rx - gx * ry;
+            J[2] = gx;
+            J[3] = gy;
+            for (int k = 0; k < N_MODES; ++k)
+                J[4 + k] = gx * (be * md[k][4] + (al * md[k][2] + md[k][0])) + gy * (be * md[k][5] + (al * md[k][3] + md[k][1]));
+            slot[0] = t0;
+            e1 += t0;
+            e2 = t0 * t0 + e2;
+            for (int j = 0; j < K; ++j) {
+                slot[1 + j] = J[j];
+                sj[j] += J[j];
+                tj[j] = J[j] * t0 + tj[j];
+            }
+        }
+        S1 += aam_hsum(e1);
+        S2 += aam_hsum(e2);
+        for (int j = 0; j < K; ++j) {
+            SJ[j] += aam_hsum(sj[j]);
+            TJ[j] += aam_hsum(tj[j]);
+        }
+    }
+    const aam_real m1 = S1 / n_pixels, var = S2 / n_pixels - m1 * m1;
+    const aam_real sd = var > 0 ? sqrt(var) : 0;
+    const bool flat = !(sd > (aam_real)AAM_FLAT_STD);
+    const float mean = (float)m1, inv_sd = flat ? 0.0f : (float)(1 / sd);
+    float mj[4 + N_MODES], gj[4 + N_MODES];  /* each row's mean, and its mean against t' */
+    for (int j = 0; j < K; ++j) {
+        mj[j] = (float)(SJ[j] / n_pixels);
+        gj[j] = flat ? 0.0f : (float)((TJ[j] - m1 * SJ[j]) / (sd * n_pixels));
+    }
+    /* Pass 2 */
+    __global const aam_floatv *rmod = (__global const aam_floatv *)run_model;
+    __global const aam_intv *dst = (__global const aam_intv *)run_dst;
+    __global float *out = jt_out + (size_t)pid * K * n_pixels;
+    for (int t = 0; t < n_tris; ++t) {
+        const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
+        for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC) {
+            __global const aam_floatv *slot = scr + (size_t)jv * S;
+            const aam_floatv tp = (slot[0] - mean) * inv_sd;
+            __global const aam_floatv *mb = rmod + jv * (N_MODES + 1);
+            const aam_intv d = dst[jv];
+            for (int j = 0; j < K; ++j) {
+                aam_floatv v = flat ? (aam_floatv)0.0f : (slot[1 + j] - mj[j] - gj[j] * tp) * inv_sd;
+                if (j >= 4)
+                    v -= mb[j - 3];
+                __global float *row = out + (size_t)j * n_pixels;
+#define AAM_STORE(i) if (i < left) row[d.s##i] = v.s##i;
+                AAM_EACH(AAM_STORE)
+#undef AAM_STORE
+            }
+        }
+    }
+}
 /* The lane macros are this block's own. */
 #undef AAM_LANES
 #undef AAM_EACH

@@ -13,7 +13,8 @@ from aamtrack.mesh import build_texture_table, delaunay
 from aamtrack.texture import FLAT_TEXTURE_STD, standardise
 
 from conftest import opencl_devices
-from tolerances import E_RTOL, OUTSIDE_ATOL, RESIDUAL_ATOL, RHO_RTOL, ROBUST_E_RTOL, SAMPLE_ATOL, STATE_TOL
+from tolerances import (E_RTOL, JACOBIAN_RTOL, OUTSIDE_ATOL, RESIDUAL_ATOL, RHO_RTOL, ROBUST_E_RTOL, SAMPLE_ATOL,
+                        STATE_TOL)
 
 cl = pytest.importorskip("pyopencl")
 from aamtrack.backends.opencl import (  # noqa: E402
@@ -437,6 +438,52 @@ def test_search_converges_as_the_reference(device, variant, model, sequence):
     check_state("P", start.P, P)
     check_close("E", start.E, resid.E, E_RTOL)
     np.testing.assert_allclose(start.r, resid.r, rtol=0, atol=RESIDUAL_ATOL)
+
+
+@pytest.mark.parametrize("variant", ["runs-pairs", "runs-4byte", "group"])
+@pytest.mark.parametrize("n_states", [1, 5])
+def test_jacobian_matches_reference(device, n_states, variant):
+    """The gradient Jacobian (aam_jacobian_runs on CPU devices, the reference's float32 host
+    arithmetic elsewhere) against the float64 reference: random tables of awkward sizes and
+    1-15 modes, random shape modes, turned and scaled poses, a state partly off the image, one
+    wholly off and one on a constant patch (a flat texture: no image part), outputs
+    NaN-prefilled. Each row agrees to JACOBIAN_RTOL of its norm."""
+    rng = np.random.default_rng(900 + n_states)
+    ref_pts, tables = random_tables(rng, target_pixels=int(rng.integers(200, 2500)), n_modes=int(rng.integers(1, 16)))
+    w, h = 167, 103
+    frame = frame_of(rng, w, h)
+    frame[:, :45] = 50.0  # a constant patch
+    tables = ModelTables(tables.warp, tables.mean_texture, tables.texture_basis,
+                         random_search_tables(rng, ref_pts, tables, step_scale=1.0))
+    k, extent = tables.n_modes, np.ptp(ref_pts, axis=0).max()
+    P = np.zeros((n_states, 4))
+    P[:, 0] = rng.uniform(-0.2, 0.3, n_states)
+    P[:, 1] = rng.uniform(-0.3, 0.3, n_states)
+    P[:, 2:] = rng.uniform([70, 30], [w - 20, h - 30], (n_states, 2))
+    C = 0.3 * rng.normal(size=(n_states, k))
+    if n_states > 1:
+        P[1, 2:] = [-1e4, 3e3]  # wholly off the image
+        P[2] = [30.0 / extent - 1, 0.0, 22.0, 50.0]  # small, inside the constant patch
+        C[2] = 0.0
+        P[3, 2] = w - 2.0  # straddling the right border
+    P, C = P.astype(np.float32).astype(np.float64), C.astype(np.float32).astype(np.float64)
+    be, hdl = backend_for(device, variant, tables)
+    ref, rh = reference(tables)
+    got = be.jacobian(hdl, be.upload(frame), P, C, step=0.5)
+    exp = ref.jacobian(rh, frame, P, C, step=0.5)
+    assert got.dtype == np.float32 and exp.dtype == np.float64
+    assert got.shape == exp.shape == (n_states, 4 + k, tables.n_pixels)
+    assert np.all(np.isfinite(got))
+    err = np.linalg.norm(got - exp, axis=2) / np.maximum(np.linalg.norm(exp, axis=2), 1e-12)
+    i, j = np.unravel_index(np.argmax(err), err.shape)
+    assert err[i, j] < JACOBIAN_RTOL, f"state {i}, row {j}: relative error {err[i, j]:.3g}"
+    if n_states > 1:  # the flat texture: rows 0-3 zero, the others minus the basis
+        np.testing.assert_array_equal(got[2, :4], 0.0)
+        np.testing.assert_allclose(got[2, 4:], -tables.texture_basis.T, rtol=0, atol=1e-6)
+    assert np.all(np.abs(exp[0, :4]).max(axis=1) > 0)  # an image part to compare
+    with pytest.raises(ValueError, match="step"):
+        be.jacobian(hdl, frame, P, C, step=0.0)
+    assert be.jacobian(hdl, frame, P[:0], C[:0]).shape == (0, 4 + k, tables.n_pixels)
 
 
 def test_search_arguments_are_checked(device, model):

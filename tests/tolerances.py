@@ -38,3 +38,8 @@ RESIDUAL_ATOL = 1e-4
 #: ``R r`` is a float32 sum over m pixels (relative error about 1e-6) and the states travel as
 #: float32 (translations of hundreds of pixels: 1e-5 absolute, 1e-7 relative).
 STATE_TOL = 1e-4
+
+#: Error of a row of the gradient Jacobian against float64, relative to the row's norm: its
+#: image part is a difference of two samples (each within SAMPLE_ATOL) times reference
+#: positions of tens of pixels, through a float32 standardisation (1.2e-5 to 1.6e-5 measured).
+JACOBIAN_RTOL = 1e-4

@@ -40,12 +40,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import pyramid as levels
-from . import shapes as sh
 from .backends import Backend, NumpyBackend
 from .checks import as_shape
-from .mesh import warp_positions
 from .model import AppearanceModel, apply_update
-from .texture import FLAT_TEXTURE_STD, robust_error, standardise
+from .texture import robust_error, standardise
 
 #: Search iterations per fit, unless told otherwise (the trackers' and the command line's default).
 DEFAULT_MAX_ITER = 30
@@ -68,8 +66,6 @@ LM_DAMPING = np.array([1e-3, 1e-2, 1e-1, 1.0])
 JACOBIANS = ("gradient", "differences")
 #: The image gradient's central difference, pixels each side.
 GRADIENT_STEP = 0.5
-#: The shape's shifts sampled for it, ``(5, 1, 2)`` (x, y): none, +-x, +-y.
-GRADIENT_SHIFTS = GRADIENT_STEP * np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]], dtype=np.float64)[:, None, :]
 
 
 @dataclass
@@ -164,14 +160,6 @@ class Fitter:
         size = model.reference_size
         # Central-difference steps: 0.5% in scale/rotation terms, 0.5% of the size, 5% of a mode's sd.
         self.jacobian_steps = np.concatenate([[5e-3, 5e-3, 5e-3 * size, 5e-3 * size], 0.05 * sd])
-        # The gradient Jacobian's constants: each texture pixel's reference-frame position is
-        # linear in the shape part of c (its triangle's barycentric combination of eq. 2's
-        # points): ref = ref_mean + c @ ref_modes, (2, m) and (2, k, m), float32
-        # (the warp is linear in the shape: warp the mean shape and each mode as shapes)
-        basis = np.concatenate([model.mean_shape[None], sh.to_points(model.shape_basis.T)]).astype(np.float64)
-        pos = warp_positions(basis, model.texture_table.pixel_vertices, model.texture_table.pixel_weights)  # (1 + k, m, 2)
-        self.ref_mean = np.ascontiguousarray(pos[0].T, dtype=np.float32)
-        self.ref_modes = np.ascontiguousarray(pos[1:].transpose(2, 0, 1), dtype=np.float32)
 
     def residuals(self, frame, P: np.ndarray, C: np.ndarray) -> Residuals:
         """Residuals of states ``P (K, 4)``, ``C (K, k)`` on a frame (one backend call,
@@ -308,59 +296,27 @@ class Fitter:
         return Ps[j:j + 1], Cs[j:j + 1], cand.take(slice(j, j + 1))
 
     def jacobian_t(self, frame, P: np.ndarray, C: np.ndarray) -> np.ndarray:
-        """``J^T (K, m)`` float32, ``K = 4 + k``: the derivative of the residual of the state
-        ``P (1, 4)``, ``C (1, k)`` with respect to an update of it (:func:`~aamtrack.model.apply_update`).
+        """``J^T (K, m)`` in the backend's precision (float32 on OpenCL), ``K = 4 + k``: the
+        derivative of the residual of the state ``P (1, 4)``, ``C (1, k)`` with respect to an
+        update of it (:func:`~aamtrack.model.apply_update`).
 
-        ``r = standardise(texture) - model_texture(c)`` and the model texture is linear in
-        ``c``: its part of ``J`` is minus the texture basis. The image's part:
-
+        - ``"gradient"`` (the default): from the image gradient by the chain rule,
+          :meth:`~aamtrack.backends.Backend.jacobian` (five textures; on a CPU OpenCL device
+          one kernel launch that also does the standardisation);
         - ``"differences"``: central differences, ``2K`` textures sampled at the state moved by
-          ``+-jacobian_steps``;
-        - ``"gradient"`` (the default): by the chain rule, from the image gradient at each texture
-          pixel (central differences over +-``GRADIENT_STEP`` pixels: four textures of the
-          shape shifted in x and y) and the pixel's position as a function of the update (the
-          pose composed first, ``d pos = A(p) d(ref)``; the shape part through ``ref_modes``),
-          then through the standardisation, ``d t' = (d t - mean(d t) - t' mean(t' d t)) / sd``.
-          Five textures instead of ``2K``: the steepest-descent images ``grad I dW/dp`` of
-          Baker and Matthews, "Lucas-Kanade 20 Years On" (IJCV 2004), at the current state.
+          ``+-jacobian_steps`` (the model's part, minus the texture basis, exact).
         """
         m = self.model
         K = m.n_params
-        if self.jacobian == "differences":
-            h = self.jacobian_steps
-            deltas = np.vstack([np.diag(h), -np.diag(h)])
-            Pd, Cd = apply_update(np.repeat(P, 2 * K, axis=0), np.repeat(C, 2 * K, axis=0), deltas)
-            # float32 standardisation: 2K textures in float64 cost more than the rest of the step
-            S = standardise(self.backend.sample(self.prepared, frame, m.image_shape(Pd, Cd)).textures, np.float32)
-            Jt = S[:K] - S[K:]
-            Jt *= (1.0 / (2 * h)).astype(np.float32)[:, None]
-            Jt[4:] -= self.texture_basis_t
-            return Jt
-        p, c = P[0], np.asarray(C[0], dtype=np.float32)
-        tex = self.backend.sample(self.prepared, frame, m.image_shape(p, C[0])[None] + GRADIENT_SHIFTS).textures
-        tex = np.asarray(tex, dtype=np.float32)
-        Ix = (tex[1] - tex[2]) * np.float32(0.5 / GRADIENT_STEP)
-        Iy = (tex[3] - tex[4]) * np.float32(0.5 / GRADIENT_STEP)
-        # the gradient turned into the reference frame: g = A(p)^T grad I, A = [[s, -b], [b, s]]
-        s_, b_ = np.float32(1 + p[0]), np.float32(p[1])
-        gx, gy = s_ * Ix + b_ * Iy, s_ * Iy - b_ * Ix
-        rx, ry = self.ref_mean[0] + c @ self.ref_modes[0], self.ref_mean[1] + c @ self.ref_modes[1]
-        Jt = np.empty((K, m.n_pixels), np.float32)
-        Jt[0] = gx * rx + gy * ry  # d(scale term a): A(p) ref
-        Jt[1] = gy * rx - gx * ry  # d(rotation term b): A(p) (-ref_y, ref_x)
-        Jt[2], Jt[3] = gx, gy  # translation
-        np.multiply(self.ref_modes[0], gx, out=Jt[4:])
-        Jt[4:] += self.ref_modes[1] * gy
-        t0 = tex[0].astype(np.float64)
-        d0 = t0 - t0.mean()
-        sd = float(np.sqrt(np.mean(d0 * d0)))
-        if sd <= FLAT_TEXTURE_STD:
-            Jt[:] = 0.0  # a flat texture standardises to zeros, whatever moves it
-        else:
-            tp = (d0 / sd).astype(np.float32)
-            Jt -= Jt.mean(axis=1, keepdims=True)
-            Jt -= np.outer(Jt @ tp * np.float32(1.0 / m.n_pixels), tp)
-            Jt *= np.float32(1.0 / sd)
+        if self.jacobian == "gradient":
+            return self.backend.jacobian(self.prepared, frame, P, C, step=GRADIENT_STEP)[0]
+        h = self.jacobian_steps
+        deltas = np.vstack([np.diag(h), -np.diag(h)])
+        Pd, Cd = apply_update(np.repeat(P, 2 * K, axis=0), np.repeat(C, 2 * K, axis=0), deltas)
+        # float32 standardisation: 2K textures in float64 cost more than the rest of the step
+        S = standardise(self.backend.sample(self.prepared, frame, m.image_shape(Pd, Cd)).textures, np.float32)
+        Jt = S[:K] - S[K:]
+        Jt *= (1.0 / (2 * h)).astype(np.float32)[:, None]
         Jt[4:] -= self.texture_basis_t
         return Jt
 

@@ -27,11 +27,13 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
 from .. import shapes as sh
 from ..checks import as_frame
+from ..texture import FLAT_TEXTURE_STD
 from ..texture import residuals as texture_residuals
 
 
@@ -186,6 +188,17 @@ class ModelTables:
     @property
     def pixel_weights(self) -> np.ndarray:
         return self.warp.pixel_weights
+
+    @cached_property
+    def reference_positions(self) -> np.ndarray:
+        """``(2, 1 + k, m) float64``: the reference-frame position (x, then y) of every texture
+        pixel for the search's mean shape (``[:, 0]``) and its change per appearance parameter
+        (``[:, 1:]``): the warp is linear in the shape, so a pixel's position for ``c`` is
+        ``[:, 0] + c @ [:, 1:]`` (needs :attr:`search`)."""
+        s = self.search
+        shapes = np.concatenate([s.mean_shape[None], s.shape_basis])  # (1 + k, n, 2)
+        pos = np.einsum("nmkd,mk->nmd", shapes[:, self.pixel_vertices, :], np.asarray(self.pixel_weights, np.float64))
+        return np.ascontiguousarray(pos.transpose(2, 0, 1))
 
     def subset(self, step: int) -> tuple["ModelTables", np.ndarray]:
         """About one in ``step`` of the texture pixels, stratified by triangle (every ``step``-th
@@ -366,6 +379,42 @@ class Backend(ABC):
                                 np.zeros(0, bool), np.zeros((0, max_iter + 1)))
         return self._search(model, f, P, C, damping, tol, max_iter)
 
+    def jacobian(self, model: PreparedModel, frame, P: np.ndarray, C: np.ndarray, step: float = 0.5) -> np.ndarray:
+        """``J^T (N, 4 + k, m)`` in the result dtype: for each state ``P (N, 4)``, ``C (N, k)``
+        the derivative of its residual ``r`` (:meth:`residuals`) with respect to an update of
+        the state (:func:`aamtrack.model.apply_update`: the pose composed, ``c`` added), from
+        the image gradient.
+
+        ``r = standardise(texture) - model_texture(c)``; the model texture is linear in ``c``, so
+        its part of ``J`` is minus the texture basis. The image's part, by the chain rule: the
+        image gradient at each texture pixel (central differences over ``+-step`` pixels, four
+        textures of the shape shifted in x and y), turned into the reference frame by the pose
+        (``g = A(p)^T grad I``), times the pixel's reference position's derivative (the pose
+        terms: ``A(p) ref`` and its rotation, the translation; the shape's: the position per
+        appearance parameter, :attr:`ModelTables.reference_positions`), then through the
+        standardisation ``d t' = (d t - mean(d t) - t' mean(t' d t)) / sd``. A flat texture
+        (sd at most :data:`aamtrack.texture.FLAT_TEXTURE_STD`) has no image part. These are
+        the steepest-descent images ``grad I dW/dp`` of Baker and Matthews, "Lucas-Kanade 20
+        Years On" (IJCV 2004), at the current state. The model's tables need
+        :class:`SearchTables`."""
+        model = self._own(model, None)
+        if not isinstance(model, PreparedModel):
+            raise TypeError(f"jacobian takes a PreparedModel, got {type(model).__name__}")
+        f = self.as_frame(frame)
+        P, C = np.asarray(P, dtype=np.float64), np.asarray(C, dtype=np.float64)
+        if P.ndim != 2 or P.shape[1] != 4:
+            raise ValueError(f"P must have shape (N, 4), got {P.shape}")
+        if C.shape != (len(P), model.tables.n_modes):
+            raise ValueError(f"C must have shape ({len(P)}, {model.tables.n_modes}), got {C.shape}")
+        if model.tables.search is None:
+            raise ValueError("jacobian needs a model's SearchTables (ModelTables.search is None)")
+        step = float(step)
+        if not (np.isfinite(step) and step > 0):
+            raise ValueError(f"step must be a positive number of pixels, got {step}")
+        if len(P) == 0:
+            return np.zeros((0, 4 + model.tables.n_modes, model.tables.n_pixels), self.result_dtype)
+        return self._jacobian(model, f, P, C, step)
+
     def _particles(self, model, frame, shapes, c, op: str):
         """The checked arguments of ``op`` (``score``, ``residuals``): this backend's
         :class:`PreparedModel`, the uploaded frame, shapes ``(N, n, 2)`` and ``c (N, k)``."""
@@ -472,6 +521,43 @@ class Backend(ABC):
             converged[stop] = True
             active = np.setdiff1d(active, stop)
         return SearchResult(P, C, r, E, n_outside, iterations, steps, converged, history)
+
+    def _jacobian(self, model: PreparedModel, frame: UploadedImage, P: np.ndarray, C: np.ndarray, step: float) -> np.ndarray:
+        """The reference: five :meth:`_sample` textures per state, the rest on the host in the
+        result dtype (float32 products of ``K x m`` arrays: float64 ones cost more than the rest
+        of a Levenberg-Marquardt step), the texture's mean and sd in float64."""
+        t = model.tables
+        N, n, m, K = len(P), t.n_points, t.n_pixels, 4 + t.n_modes
+        dt = np.dtype(self.result_dtype)
+        shifts = step * np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]], dtype=np.float64)[:, None, :]
+        shapes = t.search.image_shapes(P, C)[:, None] + shifts  # (N, 5, n, 2)
+        tex = np.asarray(self._sample(model.warp, frame, shapes.reshape(-1, n, 2)).textures, dtype=dt).reshape(N, 5, m)
+        half = dt.type(0.5 / step)
+        Ix, Iy = (tex[:, 1] - tex[:, 2]) * half, (tex[:, 3] - tex[:, 4]) * half
+        # the gradient turned into the reference frame: g = A(p)^T grad I, A = [[s, -b], [b, s]]
+        s_, b_ = (1 + P[:, 0, None]).astype(dt), P[:, 1, None].astype(dt)
+        gx, gy = s_ * Ix + b_ * Iy, s_ * Iy - b_ * Ix
+        pos = t.reference_positions.astype(dt)  # (2, 1 + k, m)
+        ref = pos[:, 0][:, None] + np.einsum("nk,dkm->dnm", C.astype(dt), pos[:, 1:])  # (2, N, m)
+        Jt = np.empty((N, K, m), dt)
+        Jt[:, 0] = gx * ref[0] + gy * ref[1]  # d(scale term a): A(p) ref
+        Jt[:, 1] = gy * ref[0] - gx * ref[1]  # d(rotation term b): A(p) (-ref_y, ref_x)
+        Jt[:, 2], Jt[:, 3] = gx, gy  # translation
+        np.multiply(pos[0, 1:][None], gx[:, None], out=Jt[:, 4:])
+        Jt[:, 4:] += pos[1, 1:][None] * gy[:, None]
+        t0 = tex[:, 0].astype(np.float64)
+        d0 = t0 - t0.mean(axis=1, keepdims=True)
+        sd = np.sqrt(np.mean(d0 * d0, axis=1))
+        for i in range(N):
+            if sd[i] <= FLAT_TEXTURE_STD:
+                Jt[i] = 0.0  # a flat texture standardises to zeros, whatever moves it
+                continue
+            tp = (d0[i] / sd[i]).astype(dt)
+            Jt[i] -= Jt[i].mean(axis=1, keepdims=True)
+            Jt[i] -= np.outer(Jt[i] @ tp * dt.type(1.0 / m), tp)
+            Jt[i] *= dt.type(1.0 / sd[i])
+        Jt[:, 4:] -= np.asarray(t.texture_basis.T, dtype=dt)
+        return Jt
 
     @abstractmethod
     def _edge_search(self, edges: UploadedImage, points: np.ndarray, normals: np.ndarray, length: int,

@@ -767,18 +767,10 @@ class OpenCLBackend(Backend):
         """``aam_search_runs`` (a kernel of the score program: each state's whole regression
         phase in one work-item, no host round trip per step) where the runs kernels run, else
         the reference's host loop over :meth:`_residuals`."""
-        handle, warp = model.data, model.warp.data
-        variant = handle.variant or self.variant
-        if variant.kernel != "runs" or warp.runs is None:
+        d = self._search_data(model)
+        if d is None:
             return super()._search(model, frame, P, C, damping, tol, max_iter)
-        d = self._variant_data(handle, variant)
-        if getattr(d, "search_kernel", None) is None:  # the search tables, at the first search
-            s = model.tables.search
-            d.search_kernel = self.kernel("aam_score.cl", d.options, "aam_search_runs")
-            d.search_tables = (self._const(s.mean_shape, np.float32), self._const(s.shape_basis, np.float32),
-                               self._const(d.runs.run_columns(s.update_matrix), np.float32),
-                               self._const(s.appearance_limit, np.float32))
-        tables = model.tables
+        tables, warp = model.tables, model.warp.data
         n, m, k, n_pts = len(P), tables.n_pixels, tables.n_modes, tables.n_points
         # the search samples a state's texture at least once an iteration
         q = self.queue_for(n * m * (max_iter + 1))
@@ -801,6 +793,45 @@ class OpenCLBackend(Backend):
         history[np.arange(max_iter + 1)[None, :] > steps[:, None]] = np.nan
         return SearchResult(P_out.astype(np.float64), C_out.astype(np.float64), r, E.astype(np.float64), n_outside,
                             iterations, steps, converged.astype(bool), history)
+
+    def _search_data(self, model: PreparedModel):
+        """The runs variant's data of a prepared model with its search kernels and tables
+        (made at the first search or Jacobian), or ``None`` where the runs kernels do not run."""
+        handle, warp = model.data, model.warp.data
+        variant = handle.variant or self.variant
+        if variant.kernel != "runs" or warp.runs is None:
+            return None
+        d = self._variant_data(handle, variant)
+        if d.search_kernel is None:
+            s = model.tables.search
+            d.search_kernel = self.kernel("aam_score.cl", d.options, "aam_search_runs")
+            d.jacobian_kernel = self.kernel("aam_score.cl", d.options, "aam_jacobian_runs")
+            d.search_tables = (self._const(s.mean_shape, np.float32), self._const(s.shape_basis, np.float32),
+                               self._const(d.runs.run_columns(s.update_matrix), np.float32),
+                               self._const(s.appearance_limit, np.float32))
+        return d
+
+    def _jacobian(self, model: PreparedModel, frame: UploadedImage, P, C, step) -> np.ndarray:
+        """``aam_jacobian_runs`` (a kernel of the score program: the five textures, the chain
+        rule and the standardisation in one pass and a second) where the runs kernels run, else
+        the reference's samples and host arithmetic in float32."""
+        d = self._search_data(model)
+        if d is None:
+            return super()._jacobian(model, frame, P, C, step)
+        tables, warp = model.tables, model.warp.data
+        n, m, k, n_pts = len(P), tables.n_pixels, tables.n_modes, tables.n_points
+        q = self.queue_for(5 * n * m)
+        pbuf = self._to_device("P", P, np.float32, q)
+        cbuf = self._to_device("c", C, np.float32, q)
+        shape_scratch = self._buffer("search_shapes", 4 * n * 2 * n_pts * 2)
+        jac_scratch = self._buffer("jacobian_scratch", 4 * n * d.runs.n_run_pixels * (5 + k))
+        outs = self._outputs(q, ("jacobian", (n, 4 + k, m), np.float32))
+        gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
+        ev = d.jacobian_kernel(q, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height),
+                               pbuf, cbuf, np.int32(n), *warp.sizes, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab,
+                               d.run_model, warp.run_dst, *d.search_tables[:2], np.float32(step), shape_scratch,
+                               jac_scratch, *(buf for _, buf in outs))
+        return self._finish("jacobian", ev, outs, q)[0]
 
     def _score(self, model: PreparedModel, frame: UploadedImage, shapes, c, sigma_s, robust_scale=None) -> ScoreResult:
         handle = model.data
