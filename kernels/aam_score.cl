@@ -432,6 +432,7 @@ inline void aam_make_shape(const aam_real *p, const float *cc, __global const fl
 }
 
 #define AAM_N_PARAMS (4 + N_MODES)
+#define AAM_RECORD (AAM_N_PARAMS + 5)  /* a search record's fields before its history */
 
 /*
  * \brief The regression phase of an AAM search, one work-item per state (CPU devices):
@@ -446,19 +447,21 @@ inline void aam_make_shape(const aam_real *p, const float *cc, __global const fl
  *
  * Global size: n rounded up to a multiple of the local size; any local size. Sizes and the
  * buffers frame, tri_vert, tri_run, run_ab, run_model, run_dst as aam_residuals_runs, and
- *   P_in [n][4], C_in [n][N_MODES] float: the starting poses and appearance parameters
+ *   states [n][4 + N_MODES] float: the starting poses p and appearance parameters c
  *   mean_shape [n_points][2], shape_basis [N_MODES][n_points][2] float: eq. 2 (x, y)
  *   run_update [run_vectors][4 + N_MODES][AAM_VEC] float: per vector of run pixels the
  *             columns of R (0 in the padding), 32-byte aligned
  *   limit [N_MODES], damping [n_damping] float
  *   shape_scratch [n][n_points][2], r_scratch [n][2][run_vectors * AAM_VEC] float: work space
- *   P_out [n][4], C_out [n][N_MODES], r_out [n][n_pixels] (texture order), E_out [n] float out;
- *   n_outside, iterations, steps (accepted steps), converged [n] int out;
- *   history [n][max_iter + 1] float out: E at the start and after each accepted step (the rest
- *   left as it was).
+ *   r_out [n][n_pixels] float out: the final residuals (texture order)
+ *   record [n][AAM_RECORD + max_iter + 1] float out, one copy back for all of a state's
+ *             results: the final p, c and E, then n_outside, the iteration it stopped at, the
+ *             accepted steps and whether it converged (ints, their bits stored as floats:
+ *             as_float), then E at the start and after each accepted step (the rest of the
+ *             history left as it was).
  */
 __kernel void aam_search_runs(__global const float *frame, const int w, const int h,
-                              __global const float *P_in, __global const float *C_in, const int n,
+                              __global const float *states, const int n,
                               const int n_points, const int n_pixels, const int n_tris, const int run_vectors,
                               __global const int *tri_vert, __global const int *tri_run,
                               __global const float *run_ab, __global const float *run_model,
@@ -466,10 +469,7 @@ __kernel void aam_search_runs(__global const float *frame, const int w, const in
                               __global const float *shape_basis, __global const float *run_update,
                               __global const float *limit, __global const float *damping, const int n_damping,
                               const float tol, const int max_iter, __global float *shape_scratch,
-                              __global float *r_scratch, __global float *P_out, __global float *C_out,
-                              __global float *r_out, __global float *E_out, __global int *n_outside,
-                              __global int *iterations, __global int *steps, __global int *converged,
-                              __global float *history)
+                              __global float *r_scratch, __global float *r_out, __global float *record)
 {
     const int pid = get_global_id(0);
     if (pid >= n)
@@ -478,13 +478,14 @@ __kernel void aam_search_runs(__global const float *frame, const int w, const in
     __global float *shape = shape_scratch + (size_t)pid * 2 * n_points;
     __global float *r_cur = r_scratch + (size_t)pid * 2 * run_pixels;
     __global float *r_new = r_cur + run_pixels;
-    __global float *hist = history + (size_t)pid * (max_iter + 1);
+    __global float *rec = record + (size_t)pid * (AAM_RECORD + max_iter + 1);
+    __global float *hist = rec + AAM_RECORD;
     aam_real p[4], c[N_MODES];
     float cc[N_MODES];
     for (int j = 0; j < 4; ++j)
-        p[j] = P_in[4 * pid + j];
+        p[j] = states[(size_t)pid * AAM_N_PARAMS + j];
     for (int k = 0; k < N_MODES; ++k) {
-        c[k] = C_in[(size_t)pid * N_MODES + k];
+        c[k] = states[(size_t)pid * AAM_N_PARAMS + 4 + k];
         cc[k] = (float)c[k];
     }
     aam_make_shape(p, cc, mean_shape, shape_basis, n_points, shape);
@@ -555,9 +556,9 @@ __kernel void aam_search_runs(__global const float *frame, const int w, const in
     if (it > max_iter)
         it = max_iter;
     for (int j = 0; j < 4; ++j)
-        P_out[4 * pid + j] = (float)p[j];
+        rec[j] = (float)p[j];
     for (int k = 0; k < N_MODES; ++k)
-        C_out[(size_t)pid * N_MODES + k] = cc[k];
+        rec[4 + k] = cc[k];
     /* the residuals in texture order */
     __global const aam_floatv *rv = (__global const aam_floatv *)r_cur;
     __global const aam_intv *dst = (__global const aam_intv *)run_dst;
@@ -572,13 +573,14 @@ __kernel void aam_search_runs(__global const float *frame, const int w, const in
 #undef AAM_STORE
         }
     }
-    E_out[pid] = (float)E;
-    n_outside[pid] = outside;
-    iterations[pid] = it;
-    steps[pid] = n_steps;
-    converged[pid] = done;
+    rec[AAM_N_PARAMS] = (float)E;
+    rec[AAM_N_PARAMS + 1] = as_float(outside);
+    rec[AAM_N_PARAMS + 2] = as_float(it);
+    rec[AAM_N_PARAMS + 3] = as_float(n_steps);
+    rec[AAM_N_PARAMS + 4] = as_float(done);
 }
 #undef AAM_N_PARAMS
+#undef AAM_RECORD
 
 /* The affine map of triangle t of a shape: (first vertex, edge 1, edge 2) as
  * a[0..1], a[2..3], a[4..5] (x, y each). */
@@ -608,14 +610,14 @@ inline void aam_triangle_map(__global const float *shape, __global const int *tr
  * (sd at most AAM_FLAT_STD) has no image part. Stored in texture order through run_dst.
  *
  * Global size: n rounded up to a multiple of the local size; any local size. Sizes and the
- * buffers frame, tri_vert, tri_run, run_ab, run_model, run_dst, P_in, C_in, mean_shape and
+ * buffers frame, tri_vert, tri_run, run_ab, run_model, run_dst, states, mean_shape and
  * shape_basis as aam_search_runs, and
  *   shape_scratch [n][2][n_points][2], jac_scratch [n][run_vectors][5 + N_MODES][AAM_VEC] float:
  *             work space (jac_scratch 32-byte aligned)
  *   jt_out [n][4 + N_MODES][n_pixels] float out
  */
 __kernel void aam_jacobian_runs(__global const float *frame, const int w, const int h,
-                                __global const float *P_in, __global const float *C_in, const int n,
+                                __global const float *states, const int n,
                                 const int n_points, const int n_pixels, const int n_tris, const int run_vectors,
                                 __global const int *tri_vert, __global const int *tri_run,
                                 __global const float *run_ab, __global const float *run_model,
@@ -630,11 +632,12 @@ __kernel void aam_jacobian_runs(__global const float *frame, const int w, const 
     __global float *shape = shape_scratch + (size_t)pid * 4 * n_points;
     __global float *ref = shape + 2 * n_points;
     __global aam_floatv *scr = (__global aam_floatv *)jac_scratch + (size_t)pid * run_vectors * S;
-    aam_real p[4] = {P_in[4 * pid], P_in[4 * pid + 1], P_in[4 * pid + 2], P_in[4 * pid + 3]};
+    __global const float *state = states + (size_t)pid * (4 + N_MODES);
+    aam_real p[4] = {state[0], state[1], state[2], state[3]};
     const aam_real zero_pose[4] = {0, 0, 0, 0};
     float cc[N_MODES];
     for (int k = 0; k < N_MODES; ++k)
-        cc[k] = C_in[(size_t)pid * N_MODES + k];
+        cc[k] = state[4 + k];
     aam_make_shape(p, cc, mean_shape, shape_basis, n_points, shape);
     aam_make_shape(zero_pose, cc, mean_shape, shape_basis, n_points, ref);
     const float s = (float)(1 + p[0]), b = (float)p[1], inv_2step = 0.5f / step;

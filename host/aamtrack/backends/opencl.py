@@ -641,7 +641,7 @@ class OpenCLBackend(Backend):
         kernels = dict(options=opts, kernel=self.kernel("aam_score.cl", opts, name),
                        robust_kernel=self.kernel("aam_score.cl", opts, name + "_robust"))
         if runs is not None:
-            data = SimpleNamespace(**kernels, runs=runs, run_sizes=runs_sizes(runs), search_kernel=None,
+            data = SimpleNamespace(**kernels, runs=runs, run_sizes=runs_sizes(runs), search_kernel=None, damping={},
                                    residual_kernel=self.kernel("aam_score.cl", opts, "aam_residuals_runs"),
                                    tri_vert=self._const(runs.tri_vert, np.int32), tri_run=self._const(runs.tri_run, np.int32),
                                    run_ab=self._const(runs.run_ab, np.float32), run_model=self._const(runs.run_model(), np.float32))
@@ -774,25 +774,29 @@ class OpenCLBackend(Backend):
         n, m, k, n_pts = len(P), tables.n_pixels, tables.n_modes, tables.n_points
         # the search samples a state's texture at least once an iteration
         q = self.queue_for(n * m * (max_iter + 1))
-        pbuf = self._to_device("P", P, np.float32, q)
-        cbuf = self._to_device("c", C, np.float32, q)
-        dbuf = self._to_device("damping", damping, np.float32, q)
+        sbuf = self._to_device("states", np.hstack([P, C]), np.float32, q)
+        key = tuple(np.asarray(damping, np.float32).tolist())
+        dbuf = d.damping.get(key)
+        if dbuf is None:  # a fitter's damping factors: one constant buffer, not an upload a search
+            dbuf = d.damping[key] = self._const(np.array(key, np.float32), np.float32)
         shape_scratch = self._buffer("search_shapes", 4 * n * n_pts * 2)
         r_scratch = self._buffer("search_residuals", 4 * n * 2 * d.runs.n_run_pixels)
-        outs = self._outputs(q, ("P_out", (n, 4), np.float32), ("C_out", (n, k), np.float32),
-                             ("residuals", (n, m), np.float32), ("E", n, np.float32), ("n_outside", n, np.int32),
-                             ("iterations", n, np.int32), ("steps", n, np.int32), ("converged", n, np.int32),
-                             ("history", (n, max_iter + 1), np.float32))
+        n_rec = 4 + k + 5  # the kernel's AAM_RECORD: p, c, E and four ints, then the history
+        # two copies back (residuals, records) where each result in its own buffer took nine
+        outs = self._outputs(q, ("residuals", (n, m), np.float32), ("search_records", (n, n_rec + max_iter + 1), np.float32))
         gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
         ev = d.search_kernel(q, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height),
-                             pbuf, cbuf, np.int32(n), *warp.sizes, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab,
-                             d.run_model, warp.run_dst, *d.search_tables, dbuf, np.int32(len(damping)),
+                             sbuf, np.int32(n), *warp.sizes, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab,
+                             d.run_model, warp.run_dst, *d.search_tables, dbuf, np.int32(len(key)),
                              np.float32(tol), np.int32(max_iter), shape_scratch, r_scratch, *(buf for _, buf in outs))
-        P_out, C_out, r, E, n_outside, iterations, steps, converged, history = self._finish("search", ev, outs, q)
-        history = history.astype(np.float64)
+        r, rec = self._finish("search", ev, outs, q)
+        ints = rec[:, 4 + k + 1:n_rec].view(np.int32)  # n_outside, iterations, steps, converged
+        steps = ints[:, 2].copy()
+        history = rec[:, n_rec:].astype(np.float64)
         history[np.arange(max_iter + 1)[None, :] > steps[:, None]] = np.nan
-        return SearchResult(P_out.astype(np.float64), C_out.astype(np.float64), r, E.astype(np.float64), n_outside,
-                            iterations, steps, converged.astype(bool), history)
+        return SearchResult(rec[:, :4].astype(np.float64), rec[:, 4:4 + k].astype(np.float64), r,
+                            rec[:, 4 + k].astype(np.float64), ints[:, 0].copy(), ints[:, 1].copy(), steps,
+                            ints[:, 3] != 0, history)
 
     def _search_data(self, model: PreparedModel):
         """The runs variant's data of a prepared model with its search kernels and tables
@@ -821,14 +825,13 @@ class OpenCLBackend(Backend):
         tables, warp = model.tables, model.warp.data
         n, m, k, n_pts = len(P), tables.n_pixels, tables.n_modes, tables.n_points
         q = self.queue_for(5 * n * m)
-        pbuf = self._to_device("P", P, np.float32, q)
-        cbuf = self._to_device("c", C, np.float32, q)
+        sbuf = self._to_device("states", np.hstack([P, C]), np.float32, q)
         shape_scratch = self._buffer("search_shapes", 4 * n * 2 * n_pts * 2)
         jac_scratch = self._buffer("jacobian_scratch", 4 * n * d.runs.n_run_pixels * (5 + k))
         outs = self._outputs(q, ("jacobian", (n, 4 + k, m), np.float32))
         gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
         ev = d.jacobian_kernel(q, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height),
-                               pbuf, cbuf, np.int32(n), *warp.sizes, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab,
+                               sbuf, np.int32(n), *warp.sizes, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab,
                                d.run_model, warp.run_dst, *d.search_tables[:2], np.float32(step), shape_scratch,
                                jac_scratch, *(buf for _, buf in outs))
         return self._finish("jacobian", ev, outs, q)[0]
