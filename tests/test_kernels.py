@@ -4,6 +4,7 @@ import os
 import subprocess
 import sys
 
+import cv2
 import numpy as np
 import pytest
 
@@ -397,12 +398,95 @@ def test_search_step_matches_reference(device, n_states, variant):
     assert np.all(np.isnan(got.history[got.steps == 0, 1]))
 
 
+def reference_lm_candidates(ref, rh, frame, P, C, lm_damping, step=0.5):
+    """Per state, the reference's Levenberg-Marquardt candidates from the start: ``(E0 (N,),
+    [(P (D, 4), C (D, k), E (D,))])``."""
+    s = rh.tables.search
+    start = ref.residuals(rh, frame, s.image_shapes(P, C), C)
+    Jt = ref.jacobian(rh, frame, P, C, step)
+    out = []
+    for i in range(len(P)):
+        JtJ, g = Jt[i] @ Jt[i].T, Jt[i] @ start.r[i]
+        x = np.array([-np.linalg.solve(JtJ + mu * np.diag(np.diag(JtJ) + 1e-12), g) for mu in lm_damping])
+        Pk = shapes_mod.compose_poses(np.repeat(P[i:i + 1], len(x), axis=0), x[:, :4])
+        Ck = np.clip(C[i] + x[:, 4:], -s.appearance_limit, s.appearance_limit)
+        out.append((Pk, Ck, ref.residuals(rh, frame, s.image_shapes(Pk, Ck), Ck).E))
+    return start.E, out
+
+
+@pytest.mark.parametrize("variant", ["runs-pairs", "runs-4byte", "group"])
+@pytest.mark.parametrize("n_states", [1, 9])
+def test_search_lm_step_matches_reference(device, n_states, variant):
+    """One Levenberg-Marquardt step of a search (aam_search_runs with no regression iteration:
+    the gradient Jacobian, J J^T and J r on the device, four systems solved there, the best
+    candidate) against the float64 reference: random tables of awkward sizes and 1-15 modes,
+    states partly and wholly off the image, outputs NaN-prefilled. Where the reference's gaps
+    between candidates exceed float32 rounding the same candidate (or none) is taken and the
+    state, E and residuals agree; steps are taken and refused."""
+    rng = np.random.default_rng(1100 + n_states)
+    ref_pts, tables = random_tables(rng, target_pixels=int(rng.integers(300, 2500)), n_modes=int(rng.integers(1, 16)))
+    w, h = 149, 101
+    frame = frame_of(rng, w, h)
+    # the left half smooth enough for a step to help, the right half noise where it mostly does not
+    frame[:, :w // 2] = cv2.GaussianBlur(frame, (0, 0), 2.0)[:, :w // 2]
+    st = random_search_tables(rng, ref_pts, tables, step_scale=1.0)
+    # the appearance held near 0 (a step's appearance part, which always helps, is clipped
+    # away): the pose part decides
+    st = SearchTables(st.mean_shape, st.shape_basis, st.update_matrix, np.full(tables.n_modes, 1e-3))
+    tables = ModelTables(tables.warp, tables.mean_texture, tables.texture_basis, st)
+    k = tables.n_modes
+    P = np.zeros((n_states, 4))
+    P[:, 0] = rng.uniform(-0.2, 0.2, n_states)
+    P[:, 1] = rng.uniform(-0.2, 0.2, n_states)
+    P[:, 2:] = rng.uniform([30, 25], [w - 30, h - 25], (n_states, 2))
+    if n_states > 1:
+        P[1, 2:] = [-1e4, 5e3]  # wholly off the image
+        P[-1, 2] = 1.0  # straddling a border
+    C = np.clip(0.3 * rng.normal(size=(n_states, k)), -tables.search.appearance_limit, tables.search.appearance_limit)
+    P, C = P.astype(np.float32).astype(np.float64), C.astype(np.float32).astype(np.float64)
+    lm = np.array([1e-3, 1e-2, 1e-1, 1.0])
+    be, hdl = backend_for(device, variant, tables)
+    ref, rh = reference(tables)
+    # a coarse gradient (4 pixels each side): on the noise its steps overshoot and are refused
+    kw = dict(damping=[1.0], tol=0.0, max_iter=0, lm_steps=1, lm_damping=lm, gradient_step=4.0)
+    got = be.search(hdl, be.upload(frame), P, C, **kw)
+    exp = ref.search(rh, frame, P, C, **kw)
+    assert got.history.shape == (n_states, 2) and got.lm_steps.dtype == np.int32
+    np.testing.assert_array_equal(got.steps, 0)
+    E0, cands = reference_lm_candidates(ref, rh, frame, P, C, lm, step=4.0)
+    best = np.array([E.min() for _, _, E in cands])
+    sure = np.abs(best - E0) > 1e-3 * E0  # accepted or refused by more than float32 rounding
+    assert sure.sum() >= max(1, n_states // 2)
+    np.testing.assert_array_equal(got.lm_steps[sure], exp.lm_steps[sure])
+    if n_states > 1:
+        assert 0 < exp.lm_steps[sure].sum() < sure.sum()  # steps taken and refused
+    for i in np.flatnonzero(sure):
+        if exp.lm_steps[i] == 0:  # refused: the start, with its residuals
+            check_state("P", got.P[i], P[i])
+            check_close("E", got.E[i:i + 1], E0[i:i + 1], E_RTOL)
+            continue
+        # taken: one of the reference's candidates within a near-tie of its best (the small
+        # damping values' candidates differ by about 1e-4 in E)
+        Pk, Ck, Ek = cands[i]
+        near = np.flatnonzero(Ek <= best[i] * (1 + 1e-3))
+        err = [max(np.max(np.abs(got.P[i] - Pk[j]) / (1 + np.abs(Pk[j]))), np.max(np.abs(got.C[i] - Ck[j]) / (1 + np.abs(Ck[j]))))
+               for j in near]
+        j = near[int(np.argmin(err))]
+        assert min(err) < STATE_TOL, f"state {i}: no reference candidate within {STATE_TOL} (closest {min(err):.3g})"
+        check_close("E", got.E[i:i + 1], Ek[j:j + 1], E_RTOL)
+        check_close("history", got.history[i, 1:2], Ek[j:j + 1], E_RTOL)
+    assert np.all(np.isnan(got.history[got.lm_steps == 0, 1]))
+    assert np.all(np.isfinite(got.r))
+
+
 @pytest.mark.parametrize("variant", ["runs-pairs", "group"])
-def test_search_converges_as_the_reference(device, variant, model, sequence):
-    """Whole regression phases of a trained model from displaced starts on a frame it has not
-    seen (the trackers' tolerance, 30 iterations): the device's searches end where the
-    reference's do (within a hundredth of a pixel), as converged, with E within 1e-3; every
-    history falls; max_iter 0 returns the start with its residuals."""
+@pytest.mark.parametrize("lm_steps", [0, 3])
+def test_search_converges_as_the_reference(device, variant, lm_steps, model, sequence):
+    """Whole searches of a trained model from displaced starts on a frame it has not seen (the
+    trackers' tolerance, 30 iterations, then none or three Levenberg-Marquardt steps): the
+    device's searches end where the reference's do (within a hundredth of a pixel), as
+    converged, with E within 1e-3; every history falls; max_iter 0 returns the start with its
+    residuals."""
     from conftest import similarity_jitter
     rng = np.random.default_rng(11)
     frame = sequence.frames[9]
@@ -416,19 +500,22 @@ def test_search_converges_as_the_reference(device, variant, model, sequence):
         P.append(p)
         C.append(model.appearance_from(b_s, None))
     P, C = np.array(P, np.float32).astype(np.float64), np.array(C, np.float32).astype(np.float64)
-    kw = dict(damping=[1.0, 0.5, 0.25, 0.125], tol=1e-4, max_iter=30)
+    kw = dict(damping=[1.0, 0.5, 0.25, 0.125], tol=1e-4, max_iter=30, lm_steps=lm_steps)
     got = be.search(hdl, be.upload(frame), P, C, **kw)
     exp = ref.search(rh, frame, P, C, **kw)
     assert np.all(exp.converged) and np.all(got.converged)
     assert np.all(exp.steps >= 2)
+    if lm_steps:
+        assert np.all(exp.lm_steps >= 1) and np.all(got.lm_steps >= 1)
     shapes_got, shapes_exp = model.image_shape(got.P, got.C), model.image_shape(exp.P, exp.C)
     assert np.max(np.abs(shapes_got - shapes_exp)) < 1e-2
     check_close("E", got.E, exp.E, 1e-3)
     for res in (got, exp):
         for i in range(len(P)):
-            hist = res.history[i, :res.steps[i] + 1]
+            last = res.steps[i] + res.lm_steps[i]
+            hist = res.history[i, :last + 1]
             assert np.all(np.diff(hist) < 0) and np.isclose(hist[-1], res.E[i])
-            assert np.all(np.isnan(res.history[i, res.steps[i] + 1:]))
+            assert np.all(np.isnan(res.history[i, last + 1:]))
         assert np.all(res.iterations >= res.steps) and np.all(res.iterations <= 30)
     start = be.search(hdl, frame, P, C, damping=[1.0], tol=0.0, max_iter=0)
     resid = be.residuals(hdl, frame, model.image_shape(P, C), C)

@@ -8,9 +8,10 @@
    (:meth:`~aamtrack.backends.Backend.search`: on a CPU OpenCL device one kernel launch, no
    host round trip per step); :meth:`Fitter.damped_step`, one iteration of many states at
    once, serves the particle filter.
-2. Fine-tuning: ``fine_tune_steps`` (default 2) Levenberg-Marquardt steps on ``E`` with a
-   central-difference Jacobian of ``r`` with respect to the state (again one backend call for
-   all the differences, and one for the four damping values tried).
+2. Fine-tuning: ``fine_tune_steps`` (default 2) Levenberg-Marquardt steps on ``E`` with the
+   Jacobian of ``r`` with respect to the state (from the image gradient, or by central
+   differences), the best of four damping values each step; with the gradient Jacobian they
+   are part of the same backend call.
 
 With ``robust_scale`` (``sigma_p``) the search minimises the per-pixel robust error instead
 (:func:`aamtrack.texture.robust_error`, Geman-McClure, after Gross, Matthews and Baker 2006), by
@@ -226,14 +227,18 @@ class Fitter:
         P = np.asarray(p, dtype=np.float64).reshape(1, 4).copy()
         C = m.clip_appearance(np.asarray(c, dtype=np.float64).reshape(1, m.n_modes).copy())
         max_iter = self.max_iter if max_iter is None else int(max_iter)
-        if self.robust_scale is None:  # the regression phase in one backend call
-            out = self.backend.search(self.prepared, frame, P, C, damping=self.damping, tol=self.tol, max_iter=max_iter)
+        host_lm_steps = self.fine_tune_steps
+        if self.robust_scale is None:  # the whole search in one backend call (its LM steps too, by the gradient)
+            lm = self.fine_tune_steps if self.jacobian == "gradient" else 0
+            out = self.backend.search(self.prepared, frame, P, C, damping=self.damping, tol=self.tol, max_iter=max_iter,
+                                      lm_steps=lm, lm_damping=LM_DAMPING, gradient_step=GRADIENT_STEP)
             P, C, res = out.P, out.C, Residuals(out.r, out.E, out.n_outside, out.E)
             it, converged = int(out.iterations[0]), bool(out.converged[0])
-            history = [float(e) for e in out.history[0, :out.steps[0] + 1]]
+            history = [float(e) for e in out.history[0, :out.steps[0] + out.lm_steps[0] + 1]]
+            host_lm_steps -= lm
         else:
             P, C, res, it, converged, history = self._robust_regression(frame, P, C, max_iter)
-        for _ in range(self.fine_tune_steps):
+        for _ in range(host_lm_steps):
             step = self._lm_step(frame, P, C, res)
             if step is None:
                 break

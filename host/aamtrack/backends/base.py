@@ -73,9 +73,11 @@ class SearchResult:
     (N, 4)`` and ``C (N, k)`` float64 with their residuals ``r (N, m)`` (the backend's result
     dtype), ``E (N,)`` float64 and ``n_outside (N,) int32``; ``iterations (N,) int32`` (the
     iteration it stopped at, as :meth:`aamtrack.fitting.Fitter.fit` counts), ``steps (N,)
-    int32`` accepted steps, ``converged (N,) bool`` (stopped because no factor lowered ``E`` or
-    the decrease fell below ``tol``), and ``history (N, max_iter + 1) float64``: ``E`` at the
-    start and after each accepted step, NaN after the last (``history[i, :steps[i] + 1]``)."""
+    int32`` accepted regression steps, ``converged (N,) bool`` (the regression stopped because
+    no factor lowered ``E`` or the decrease fell below ``tol``), ``lm_steps (N,) int32``
+    accepted Levenberg-Marquardt steps, and ``history (N, max_iter + 1 + lm_steps) float64``:
+    ``E`` at the start and after each accepted step, NaN after the last (``history[i,
+    :steps[i] + lm_steps[i] + 1]``)."""
 
     P: np.ndarray
     C: np.ndarray
@@ -85,6 +87,7 @@ class SearchResult:
     iterations: np.ndarray
     steps: np.ndarray
     converged: np.ndarray
+    lm_steps: np.ndarray
     history: np.ndarray
 
 
@@ -344,15 +347,23 @@ class Backend(ABC):
         return self._residuals(model, f, shapes, c)
 
     def search(self, model: PreparedModel, frame, P: np.ndarray, C: np.ndarray, *, damping, tol: float,
-               max_iter: int) -> SearchResult:
-        """The regression phase of ``N`` AAM searches on a frame (a handle or an array), from
-        poses ``P (N, 4)`` and appearance ``C (N, k)`` (already clipped to the model's
-        ``appearance_limit``). Each iteration computes ``delta = R r`` (eqs. 5, 6) and tries the
-        ``damping`` factors ``f`` in turn: the state ``p o (f delta_p)``, ``clip(c + f
-        delta_c)`` (:func:`aamtrack.model.apply_update`) is taken at the first that lowers
-        ``E`` (eq. 4). A search stops when no factor lowers ``E``, when the relative decrease
-        falls below ``tol``, or after ``max_iter`` iterations. The model's tables need
-        :class:`SearchTables`."""
+               max_iter: int, lm_steps: int = 0, lm_damping=(1e-3, 1e-2, 1e-1, 1.0),
+               gradient_step: float = 0.5) -> SearchResult:
+        """``N`` AAM searches on a frame (a handle or an array), from poses ``P (N, 4)`` and
+        appearance ``C (N, k)`` (already clipped to the model's ``appearance_limit``).
+
+        1. The regression phase: each iteration computes ``delta = R r`` (eqs. 5, 6) and tries
+           the ``damping`` factors ``f`` in turn: the state ``p o (f delta_p)``, ``clip(c + f
+           delta_c)`` (:func:`aamtrack.model.apply_update`) is taken at the first that lowers
+           ``E`` (eq. 4). It stops when no factor lowers ``E``, when the relative decrease falls
+           below ``tol``, or after ``max_iter`` iterations.
+        2. Up to ``lm_steps`` Levenberg-Marquardt steps: with ``J`` the gradient Jacobian at the
+           state (:meth:`jacobian`, ``gradient_step``), ``(J J^T + mu D) x = -J r`` (``D`` the
+           diagonal of ``J J^T``) for each ``mu`` of ``lm_damping``; the candidate of lowest
+           ``E`` is taken where it lowers ``E``, else the search ends (so does it where a
+           candidate's ``E`` is not a number).
+
+        The model's tables need :class:`SearchTables`."""
         model = self._own(model, None)
         if not isinstance(model, PreparedModel):
             raise TypeError(f"search takes a PreparedModel, got {type(model).__name__}")
@@ -370,14 +381,21 @@ class Backend(ABC):
         tol = float(tol)
         if not (np.isfinite(tol) and tol >= 0):
             raise ValueError(f"tol must be a non-negative number, got {tol}")
-        if int(max_iter) != max_iter or max_iter < 0:
-            raise ValueError(f"max_iter must be a non-negative whole number, got {max_iter}")
-        n, max_iter = len(P), int(max_iter)
+        for name, v in (("max_iter", max_iter), ("lm_steps", lm_steps)):
+            if int(v) != v or v < 0:
+                raise ValueError(f"{name} must be a non-negative whole number, got {v}")
+        lm_damping = np.asarray(lm_damping, dtype=np.float64).ravel()
+        if lm_damping.size == 0 or not np.all(np.isfinite(lm_damping) & (lm_damping > 0)):
+            raise ValueError(f"lm_damping must be positive numbers, got {lm_damping}")
+        gradient_step = float(gradient_step)
+        if not (np.isfinite(gradient_step) and gradient_step > 0):
+            raise ValueError(f"gradient_step must be a positive number of pixels, got {gradient_step}")
+        n, max_iter, lm_steps = len(P), int(max_iter), int(lm_steps)
         if n == 0:
             z, zi = np.zeros(0), np.zeros(0, np.int32)
             return SearchResult(P, C, np.zeros((0, model.tables.n_pixels), self.result_dtype), z, zi, zi, zi,
-                                np.zeros(0, bool), np.zeros((0, max_iter + 1)))
-        return self._search(model, f, P, C, damping, tol, max_iter)
+                                np.zeros(0, bool), zi, np.zeros((0, max_iter + 1 + lm_steps)))
+        return self._search(model, f, P, C, damping, tol, max_iter, lm_steps, lm_damping, gradient_step)
 
     def jacobian(self, model: PreparedModel, frame, P: np.ndarray, C: np.ndarray, step: float = 0.5) -> np.ndarray:
         """``J^T (N, 4 + k, m)`` in the result dtype: for each state ``P (N, 4)``, ``C (N, k)``
@@ -485,16 +503,17 @@ class Backend(ABC):
         return ResidualResult(r, E, res.n_outside)
 
     def _search(self, model: PreparedModel, frame: UploadedImage, P: np.ndarray, C: np.ndarray, damping: np.ndarray,
-                tol: float, max_iter: int) -> SearchResult:
+                tol: float, max_iter: int, lm_steps: int, lm_damping: np.ndarray, gradient_step: float) -> SearchResult:
         """The reference: :meth:`_residuals` of every state and of all its damped candidates
-        at once per iteration (``R r`` in the result dtype, the states in float64)."""
+        at once per iteration (``R r`` in the result dtype, the states in float64), then the
+        Levenberg-Marquardt steps (:meth:`_lm_steps`)."""
         s = model.tables.search
         R_t = np.asarray(s.update_matrix.T, dtype=self.result_dtype)
         N, D = len(P), len(damping)
         P, C = P.copy(), C.copy()
         res = self._residuals(model, frame, s.image_shapes(P, C), C)
         r, E, n_outside = np.array(res.r), np.array(res.E, dtype=np.float64), np.array(res.n_outside, dtype=np.int32)
-        history = np.full((N, max_iter + 1), np.nan)
+        history = np.full((N, max_iter + 1 + lm_steps), np.nan)
         history[:, 0] = E
         iterations, steps, converged = np.zeros(N, np.int32), np.zeros(N, np.int32), np.zeros(N, bool)
         active = np.arange(N)
@@ -520,7 +539,47 @@ class Backend(ABC):
             stop = np.concatenate([active[~found], took[rel < tol]])
             converged[stop] = True
             active = np.setdiff1d(active, stop)
-        return SearchResult(P, C, r, E, n_outside, iterations, steps, converged, history)
+        lm_taken = np.zeros(N, np.int32)
+        for i in range(N):
+            lm_taken[i] = self._lm_steps(model, frame, P, C, r, E, n_outside, history, i, steps[i], lm_steps, lm_damping,
+                                         gradient_step)
+        return SearchResult(P, C, r, E, n_outside, iterations, steps, converged, lm_taken, history)
+
+    def _lm_steps(self, model, frame, P, C, r, E, n_outside, history, i, done, lm_steps, lm_damping, step) -> int:
+        """The reference's Levenberg-Marquardt steps of state ``i`` (the arrays updated in
+        place, ``history`` from column ``done + 1``): ``J J^T`` and ``J r`` in the result dtype,
+        the four systems solved at once in float64 (each on its own, the singular ones left out,
+        where one is singular). Returns the steps taken."""
+        s = model.tables.search
+        dt = np.dtype(self.result_dtype)
+        for taken in range(lm_steps):
+            Jt = self._jacobian(model, frame, P[i:i + 1], C[i:i + 1], step)[0]
+            JtJ = (Jt @ Jt.T).astype(np.float64)
+            g = (Jt @ np.asarray(r[i], dtype=dt)).astype(np.float64)
+            dia = np.diag(np.diag(JtJ) + 1e-12)
+            try:
+                rhs = np.broadcast_to(g, (len(lm_damping), len(g)))[..., None]
+                x = -np.linalg.solve(JtJ + lm_damping[:, None, None] * dia, rhs)[..., 0]
+            except np.linalg.LinAlgError:
+                x = []
+                for mu in lm_damping:
+                    try:
+                        x.append(-np.linalg.solve(JtJ + mu * dia, g))
+                    except np.linalg.LinAlgError:
+                        continue
+                if not x:
+                    return taken
+                x = np.array(x)
+            Pk = sh.compose_poses(np.repeat(P[i:i + 1], len(x), axis=0), x[:, :4])
+            Ck = np.clip(C[i] + x[:, 4:], -s.appearance_limit, s.appearance_limit)
+            cand = self._residuals(model, frame, s.image_shapes(Pk, Ck), Ck)
+            cand_E = np.asarray(cand.E, dtype=np.float64)
+            j = int(np.argmin(cand_E))  # a NaN is the minimum here: the search ends
+            if not cand_E[j] < E[i]:
+                return taken
+            P[i], C[i], r[i], E[i], n_outside[i] = Pk[j], Ck[j], cand.r[j], cand_E[j], cand.n_outside[j]
+            history[i, done + 1 + taken] = E[i]
+        return lm_steps
 
     def _jacobian(self, model: PreparedModel, frame: UploadedImage, P: np.ndarray, C: np.ndarray, step: float) -> np.ndarray:
         """The reference: five :meth:`_sample` textures per state, the rest on the host in the

@@ -763,40 +763,51 @@ class OpenCLBackend(Backend):
         r, E, n_outside = self._finish("residuals", ev, outs, q)
         return ResidualResult(r, E.astype(np.float64), n_outside)
 
-    def _search(self, model: PreparedModel, frame: UploadedImage, P, C, damping, tol, max_iter) -> SearchResult:
+    def _search(self, model: PreparedModel, frame: UploadedImage, P, C, damping, tol, max_iter, lm_steps, lm_damping,
+                gradient_step) -> SearchResult:
         """``aam_search_runs`` (a kernel of the score program: each state's whole regression
         phase in one work-item, no host round trip per step) where the runs kernels run, else
         the reference's host loop over :meth:`_residuals`."""
         d = self._search_data(model)
         if d is None:
-            return super()._search(model, frame, P, C, damping, tol, max_iter)
+            return super()._search(model, frame, P, C, damping, tol, max_iter, lm_steps, lm_damping, gradient_step)
         tables, warp = model.tables, model.warp.data
         n, m, k, n_pts = len(P), tables.n_pixels, tables.n_modes, tables.n_points
         # the search samples a state's texture at least once an iteration
-        q = self.queue_for(n * m * (max_iter + 1))
+        q = self.queue_for(n * m * (max_iter + 1 + 5 * lm_steps))
         sbuf = self._to_device("states", np.hstack([P, C]), np.float32, q)
-        key = tuple(np.asarray(damping, np.float32).tolist())
-        dbuf = d.damping.get(key)
-        if dbuf is None:  # a fitter's damping factors: one constant buffer, not an upload a search
-            dbuf = d.damping[key] = self._const(np.array(key, np.float32), np.float32)
-        shape_scratch = self._buffer("search_shapes", 4 * n * n_pts * 2)
-        r_scratch = self._buffer("search_residuals", 4 * n * 2 * d.runs.n_run_pixels)
-        n_rec = 4 + k + 5  # the kernel's AAM_RECORD: p, c, E and four ints, then the history
+        dbuf, lm_buf = self._factors(d, damping), self._factors(d, lm_damping)
+        kp = -(-(4 + k) // 4) * 4  # the kernel's AAM_KP
+        shape_scratch = self._buffer("search_shapes", 4 * n * 2 * n_pts * 2)
+        r_scratch = self._buffer("search_residuals", 4 * n * 3 * d.runs.n_run_pixels)
+        jac_scratch = self._buffer("jacobian_scratch", 4 * n * d.runs.n_run_pixels * (1 + kp))
+        n_rec = 4 + k + 6  # the kernel's AAM_RECORD: p, c, E and five ints, then the history
+        n_hist = max_iter + 1 + lm_steps
         # two copies back (residuals, records) where each result in its own buffer took nine
-        outs = self._outputs(q, ("residuals", (n, m), np.float32), ("search_records", (n, n_rec + max_iter + 1), np.float32))
+        outs = self._outputs(q, ("residuals", (n, m), np.float32), ("search_records", (n, n_rec + n_hist), np.float32))
         gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
         ev = d.search_kernel(q, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height),
                              sbuf, np.int32(n), *warp.sizes, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab,
-                             d.run_model, warp.run_dst, *d.search_tables, dbuf, np.int32(len(key)),
-                             np.float32(tol), np.int32(max_iter), shape_scratch, r_scratch, *(buf for _, buf in outs))
+                             d.run_model, warp.run_dst, *d.search_tables, dbuf, np.int32(len(damping)),
+                             np.float32(tol), np.int32(max_iter), np.int32(lm_steps), lm_buf, np.int32(len(lm_damping)),
+                             np.float32(gradient_step), shape_scratch, r_scratch, jac_scratch, *(buf for _, buf in outs))
         r, rec = self._finish("search", ev, outs, q)
-        ints = rec[:, 4 + k + 1:n_rec].view(np.int32)  # n_outside, iterations, steps, converged
-        steps = ints[:, 2].copy()
+        ints = rec[:, 4 + k + 1:n_rec].view(np.int32)  # n_outside, iterations, steps, converged, lm steps
+        steps, lm_taken = ints[:, 2].copy(), ints[:, 4].copy()
         history = rec[:, n_rec:].astype(np.float64)
-        history[np.arange(max_iter + 1)[None, :] > steps[:, None]] = np.nan
+        history[np.arange(n_hist)[None, :] > (steps + lm_taken)[:, None]] = np.nan
         return SearchResult(rec[:, :4].astype(np.float64), rec[:, 4:4 + k].astype(np.float64), r,
                             rec[:, 4 + k].astype(np.float64), ints[:, 0].copy(), ints[:, 1].copy(), steps,
-                            ints[:, 3] != 0, history)
+                            ints[:, 3] != 0, lm_taken, history)
+
+    def _factors(self, d, values):
+        """A constant buffer of float32 ``values`` (a fitter's damping factors), one per distinct
+        set and prepared model: no upload per search."""
+        key = tuple(np.asarray(values, np.float32).tolist())
+        buf = d.damping.get(key)
+        if buf is None:
+            buf = d.damping[key] = self._const(np.array(key, np.float32), np.float32)
+        return buf
 
     def _search_data(self, model: PreparedModel):
         """The runs variant's data of a prepared model with its search kernels and tables
@@ -827,7 +838,7 @@ class OpenCLBackend(Backend):
         q = self.queue_for(5 * n * m)
         sbuf = self._to_device("states", np.hstack([P, C]), np.float32, q)
         shape_scratch = self._buffer("search_shapes", 4 * n * 2 * n_pts * 2)
-        jac_scratch = self._buffer("jacobian_scratch", 4 * n * d.runs.n_run_pixels * (5 + k))
+        jac_scratch = self._buffer("jacobian_scratch", 4 * n * d.runs.n_run_pixels * (1 + -(-(4 + k) // 4) * 4))
         outs = self._outputs(q, ("jacobian", (n, 4 + k, m), np.float32))
         gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
         ev = d.jacobian_kernel(q, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height),
