@@ -42,6 +42,7 @@ import numpy as np
 
 from . import pyramid as levels
 from .backends import Backend, NumpyBackend
+from .backends.base import lm_solutions
 from .checks import as_shape
 from .model import AppearanceModel, apply_update
 from .texture import robust_error, standardise
@@ -276,22 +277,10 @@ class Fitter:
         # pixels (relative error about 1e-7), at 0.6 of the float64 time
         w = self.pixel_weights(res.r[0])
         WJt = Jt if w is None else Jt * w.astype(np.float32)
-        JtJ = (WJt @ Jt.T).astype(np.float64)
-        g = (WJt @ res.r[0].astype(np.float32)).astype(np.float64)
-        dia = np.diag(np.diag(JtJ) + 1e-12)
-        try:  # the four damping values in one batched solve
-            rhs = np.broadcast_to(g, (len(LM_DAMPING), len(g)))[..., None]
-            steps = -np.linalg.solve(JtJ + LM_DAMPING[:, None, None] * dia, rhs)[..., 0]
-        except np.linalg.LinAlgError:  # a singular system: each on its own, the singular ones left out
-            steps = []
-            for mu in LM_DAMPING:
-                try:
-                    steps.append(-np.linalg.solve(JtJ + mu * dia, g))
-                except np.linalg.LinAlgError:
-                    continue
-            if not steps:
-                return None
-            steps = np.array(steps)
+        steps = lm_solutions((WJt @ Jt.T).astype(np.float64), (WJt @ res.r[0].astype(np.float32)).astype(np.float64),
+                             LM_DAMPING)
+        if len(steps) == 0:
+            return None
         Ps, Cs = apply_update(np.repeat(P, len(steps), axis=0), np.repeat(C, len(steps), axis=0), steps)
         Cs = m.clip_appearance(Cs)
         cand = self.residuals(frame, Ps, Cs)

@@ -554,22 +554,10 @@ class Backend(ABC):
         dt = np.dtype(self.result_dtype)
         for taken in range(lm_steps):
             Jt = self._jacobian(model, frame, P[i:i + 1], C[i:i + 1], step)[0]
-            JtJ = (Jt @ Jt.T).astype(np.float64)
-            g = (Jt @ np.asarray(r[i], dtype=dt)).astype(np.float64)
-            dia = np.diag(np.diag(JtJ) + 1e-12)
-            try:
-                rhs = np.broadcast_to(g, (len(lm_damping), len(g)))[..., None]
-                x = -np.linalg.solve(JtJ + lm_damping[:, None, None] * dia, rhs)[..., 0]
-            except np.linalg.LinAlgError:
-                x = []
-                for mu in lm_damping:
-                    try:
-                        x.append(-np.linalg.solve(JtJ + mu * dia, g))
-                    except np.linalg.LinAlgError:
-                        continue
-                if not x:
-                    return taken
-                x = np.array(x)
+            x = lm_solutions((Jt @ Jt.T).astype(np.float64), (Jt @ np.asarray(r[i], dtype=dt)).astype(np.float64),
+                             lm_damping)
+            if len(x) == 0:
+                return taken
             Pk = sh.compose_poses(np.repeat(P[i:i + 1], len(x), axis=0), x[:, :4])
             Ck = np.clip(C[i] + x[:, 4:], -s.appearance_limit, s.appearance_limit)
             cand = self._residuals(model, frame, s.image_shapes(Pk, Ck), Ck)
@@ -630,6 +618,25 @@ class Backend(ABC):
         if kind is not None and handle.kind != kind:
             raise ValueError(f"expected an uploaded {kind} map, got an uploaded {handle.kind}")
         return handle
+
+
+def lm_solutions(JtJ: np.ndarray, g: np.ndarray, lm_damping: np.ndarray) -> np.ndarray:
+    """The Levenberg-Marquardt steps ``x (D', K)`` float64 of ``(JtJ + mu D) x = -g`` for each
+    ``mu`` of ``lm_damping (D,)``, ``D`` the diagonal of ``JtJ (K, K)`` (plus 1e-12): all in one
+    batched solve, or, where one system is singular, each on its own with the singular ones left
+    out (``D' <= D``, in the order of ``lm_damping``)."""
+    dia = np.diag(np.diag(JtJ) + 1e-12)
+    try:
+        rhs = np.broadcast_to(g, (len(lm_damping), len(g)))[..., None]
+        return -np.linalg.solve(JtJ + np.asarray(lm_damping)[:, None, None] * dia, rhs)[..., 0]
+    except np.linalg.LinAlgError:
+        x = []
+        for mu in lm_damping:
+            try:
+                x.append(-np.linalg.solve(JtJ + mu * dia, g))
+            except np.linalg.LinAlgError:
+                continue
+        return np.array(x).reshape(len(x), len(g))
 
 
 def _check_shapes(shapes, n_points: int) -> np.ndarray:
