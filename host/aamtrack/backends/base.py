@@ -364,17 +364,7 @@ class Backend(ABC):
            candidate's ``E`` is not a number).
 
         The model's tables need :class:`SearchTables`."""
-        model = self._own(model, None)
-        if not isinstance(model, PreparedModel):
-            raise TypeError(f"search takes a PreparedModel, got {type(model).__name__}")
-        f = self.as_frame(frame)
-        P, C = np.asarray(P, dtype=np.float64), np.asarray(C, dtype=np.float64)
-        if P.ndim != 2 or P.shape[1] != 4:
-            raise ValueError(f"P must have shape (N, 4), got {P.shape}")
-        if C.shape != (len(P), model.tables.n_modes):
-            raise ValueError(f"C must have shape ({len(P)}, {model.tables.n_modes}), got {C.shape}")
-        if model.tables.search is None:
-            raise ValueError("search needs a model's SearchTables (ModelTables.search is None)")
+        model, f, P, C = self._states(model, frame, P, C, "search")
         damping = np.asarray(damping, dtype=np.float64).ravel()
         if damping.size == 0 or not np.all(np.isfinite(damping) & (damping > 0)):
             raise ValueError(f"damping must be positive factors, got {damping}")
@@ -415,9 +405,21 @@ class Backend(ABC):
         the steepest-descent images ``grad I dW/dp`` of Baker and Matthews, "Lucas-Kanade 20
         Years On" (IJCV 2004), at the current state. The model's tables need
         :class:`SearchTables`."""
+        model, f, P, C = self._states(model, frame, P, C, "jacobian")
+        step = float(step)
+        if not (np.isfinite(step) and step > 0):
+            raise ValueError(f"step must be a positive number of pixels, got {step}")
+        if len(P) == 0:
+            return np.zeros((0, 4 + model.tables.n_modes, model.tables.n_pixels), self.result_dtype)
+        return self._jacobian(model, f, P, C, step)
+
+    def _states(self, model, frame, P, C, op: str):
+        """The checked arguments of ``op`` (``search``, ``jacobian``): this backend's
+        :class:`PreparedModel` with :class:`SearchTables`, the uploaded frame, ``P (N, 4)`` and
+        ``C (N, k)`` float64."""
         model = self._own(model, None)
         if not isinstance(model, PreparedModel):
-            raise TypeError(f"jacobian takes a PreparedModel, got {type(model).__name__}")
+            raise TypeError(f"{op} takes a PreparedModel, got {type(model).__name__}")
         f = self.as_frame(frame)
         P, C = np.asarray(P, dtype=np.float64), np.asarray(C, dtype=np.float64)
         if P.ndim != 2 or P.shape[1] != 4:
@@ -425,13 +427,8 @@ class Backend(ABC):
         if C.shape != (len(P), model.tables.n_modes):
             raise ValueError(f"C must have shape ({len(P)}, {model.tables.n_modes}), got {C.shape}")
         if model.tables.search is None:
-            raise ValueError("jacobian needs a model's SearchTables (ModelTables.search is None)")
-        step = float(step)
-        if not (np.isfinite(step) and step > 0):
-            raise ValueError(f"step must be a positive number of pixels, got {step}")
-        if len(P) == 0:
-            return np.zeros((0, 4 + model.tables.n_modes, model.tables.n_pixels), self.result_dtype)
-        return self._jacobian(model, f, P, C, step)
+            raise ValueError(f"{op} needs a model's SearchTables (ModelTables.search is None)")
+        return model, f, P, C
 
     def _particles(self, model, frame, shapes, c, op: str):
         """The checked arguments of ``op`` (``score``, ``residuals``): this backend's
