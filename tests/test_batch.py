@@ -25,10 +25,13 @@ PARTICLES = 100
 
 def write_clip(path, sequence, start, n):
     """Frames ``start .. start + n - 1`` of the synthetic sequence as an MJPG video, and the
-    first frame's true landmarks beside it as ``<stem>.pts``."""
+    first frame's true landmarks beside it as ``<stem>.pts``; past its last frame the sequence
+    plays backwards, then forwards again (the motion stays continuous)."""
     h, w = sequence.frames.shape[1:3]
     out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 25, (w, h))
-    for f in sequence.frames[start:start + n]:
+    L = len(sequence.frames)
+    order = [i % (2 * L - 2) for i in range(start, start + n)]
+    for f in (sequence.frames[i if i < L else 2 * L - 2 - i] for i in order):
         g = np.clip(f, 0, 255).astype(np.uint8)
         out.write(cv2.cvtColor(g, cv2.COLOR_GRAY2BGR) if g.ndim == 2 else g)
     out.release()
@@ -165,7 +168,11 @@ def test_a_killed_worker_has_its_video_rerun(sequence, model_file, tmp_path):
     """SIGKILL the worker process that is tracking a video, halfway: the scheduler reruns the
     task (on the restarted or the other worker) and the video is done, its CSV the same as
     ``aamtrack track``'s."""
-    clip = write_clip(tmp_path / "long.avi", sequence, 0, 60)
+    # long enough that the worker is still tracking when the progress event arrives and the
+    # kill follows (at 100-300 frames per second 60 frames were done before the client's
+    # subscription took effect)
+    n_frames = 690
+    clip = write_clip(tmp_path / "long.avi", sequence, 0, n_frames)
     job = Job(clip, clip.with_suffix(".pts"), model_file, "aam-pf", 300, 4)
     out = tmp_path / "out"
     cluster, how = local_cluster(2)
@@ -183,7 +190,7 @@ def test_a_killed_worker_has_its_video_rerun(sequence, model_file, tmp_path):
             row = future.result(timeout=300)
     finally:
         cluster.close()
-    assert row["status"] == "done" and row["frames"] == 60
+    assert row["status"] == "done" and row["frames"] == n_frames
     ref = track_reference(clip, model_file, tmp_path / "ref.csv", seed=4, particles=300)
     assert (out / "long.csv").read_bytes() == ref
 
