@@ -777,10 +777,8 @@ class OpenCLBackend(Backend):
         q = self.queue_for(n * m * (max_iter + 1 + 5 * lm_steps))
         sbuf = self._to_device("states", np.hstack([P, C]), np.float32, q)
         dbuf, lm_buf = self._factors(d, damping), self._factors(d, lm_damping)
-        kp = -(-(4 + k) // 4) * 4  # the kernel's AAM_KP
-        shape_scratch = self._buffer("search_shapes", 4 * n * 2 * n_pts * 2)
+        shape_scratch, jac_scratch = self._search_scratch(d, n, k, n_pts)
         r_scratch = self._buffer("search_residuals", 4 * n * 3 * d.runs.n_run_pixels)
-        jac_scratch = self._buffer("jacobian_scratch", 4 * n * d.runs.n_run_pixels * (1 + kp))
         n_rec = 4 + k + 6  # the kernel's AAM_RECORD: p, c, E and five ints, then the history
         n_hist = max_iter + 1 + lm_steps
         # two copies back (residuals, records) where each result in its own buffer took nine
@@ -799,6 +797,14 @@ class OpenCLBackend(Backend):
         return SearchResult(rec[:, :4].astype(np.float64), rec[:, 4:4 + k].astype(np.float64), r,
                             rec[:, 4 + k].astype(np.float64), ints[:, 0].copy(), ints[:, 1].copy(), steps,
                             ints[:, 3] != 0, lm_taken, history)
+
+    def _search_scratch(self, d, n: int, k: int, n_points: int):
+        """The search and Jacobian kernels' work space for ``n`` states: two shapes each (image and
+        reference), and the Jacobian's slots per vector of run pixels (t0, then the rows rounded
+        up to 4: the kernels' ``1 + AAM_KP``)."""
+        kp = -(-(4 + k) // 4) * 4
+        return (self._buffer("search_shapes", 4 * n * 2 * n_points * 2),
+                self._buffer("jacobian_scratch", 4 * n * d.runs.n_run_pixels * (1 + kp)))
 
     def _factors(self, d, values):
         """A constant buffer of float32 ``values`` (a fitter's damping factors), one per distinct
@@ -837,8 +843,7 @@ class OpenCLBackend(Backend):
         n, m, k, n_pts = len(P), tables.n_pixels, tables.n_modes, tables.n_points
         q = self.queue_for(5 * n * m)
         sbuf = self._to_device("states", np.hstack([P, C]), np.float32, q)
-        shape_scratch = self._buffer("search_shapes", 4 * n * 2 * n_pts * 2)
-        jac_scratch = self._buffer("jacobian_scratch", 4 * n * d.runs.n_run_pixels * (1 + -(-(4 + k) // 4) * 4))
+        shape_scratch, jac_scratch = self._search_scratch(d, n, k, n_pts)
         outs = self._outputs(q, ("jacobian", (n, 4 + k, m), np.float32))
         gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
         ev = d.jacobian_kernel(q, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height),
