@@ -10,6 +10,7 @@ import pytest
 
 from aamtrack import shapes as shapes_mod
 from aamtrack.backends import ModelTables, NumpyBackend, SearchTables, WarpTables
+from aamtrack.backends.base import group_by_triangle
 from aamtrack.mesh import build_texture_table, delaunay
 from aamtrack.texture import FLAT_TEXTURE_STD, standardise
 
@@ -796,6 +797,22 @@ def test_triangle_runs_layout(seed):
     assert warp_runs.run_mean is None and warp_runs.run_basis is None
     np.testing.assert_array_equal(warp_runs.run_ab, runs.run_ab)
     np.testing.assert_array_equal(warp_runs.run_dst, runs.run_dst)
+
+
+@pytest.mark.parametrize("n_points,n_pixels", [(3, 1), (5, 7), (68, 5000), (300, 20000)])
+def test_pixels_grouped_by_triangle(n_points, n_pixels):
+    """The distinct vertex triples in lexicographic order, each pixel's triangle, the pixels
+    triangle by triangle in texture order within each (as np.unique over rows would give)."""
+    rng = np.random.default_rng(n_points)
+    verts = rng.integers(0, n_points, (n_pixels, 3))
+    tris, order, counts = group_by_triangle(verts)
+    assert np.all(np.diff(tris[:, 0]) >= 0) and len(np.unique(tris, axis=0)) == len(tris)
+    np.testing.assert_array_equal(tris, np.unique(verts, axis=0))
+    assert counts.sum() == n_pixels and np.all(counts > 0)
+    owner = np.repeat(np.arange(len(tris)), counts)
+    np.testing.assert_array_equal(verts[order], tris[owner])
+    for t in range(min(len(tris), 20)):  # texture order within a triangle
+        assert np.all(np.diff(order[owner == t]) > 0)
 
 
 @pytest.mark.parametrize("target_pixels", [61, 400, 1203])

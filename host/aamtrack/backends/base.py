@@ -124,8 +124,15 @@ def group_by_triangle(pixel_vertices: np.ndarray):
     """The texture pixels grouped by their triangle: ``(triangles (T, 3), order (m,), counts
     (T,))``, the distinct vertex triples (sorted), the pixels ordered triangle by triangle (in
     texture order within each) and the pixels per triangle."""
-    tris, tri_of = np.unique(np.asarray(pixel_vertices), axis=0, return_inverse=True)
+    verts = np.asarray(pixel_vertices, dtype=np.int64).reshape(-1, 3)
+    if len(verts) and verts.min() < 0:
+        raise ValueError("pixel vertices must be non-negative landmark indices")
+    # one integer per triple, in the rows' lexicographic order: a 1-D unique is ~40x faster
+    # than np.unique(axis=0), which sorts a structured view (8 ms of a 5000-pixel model)
+    base = int(verts.max()) + 1 if len(verts) else 1
+    keys, tri_of = np.unique((verts[:, 0] * base + verts[:, 1]) * base + verts[:, 2], return_inverse=True)
     tri_of = tri_of.ravel()
+    tris = np.stack([keys // (base * base), keys // base % base, keys % base], axis=1)
     return tris, np.argsort(tri_of, kind="stable"), np.bincount(tri_of, minlength=len(tris))
 
 
