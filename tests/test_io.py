@@ -1,5 +1,6 @@
 import json
 
+import cv2
 import numpy as np
 import pytest
 
@@ -192,3 +193,82 @@ def test_files_that_are_not_models_are_named_so(model, tmp_path):
     raw.write_bytes(pickle.dumps({"a": 1}))
     with pytest.raises(ModelFormatError, match="pickle"):
         load_model(raw)
+
+
+# -- frames ----------------------------------------------------------------------------------------
+def _reader_threads():
+    import threading
+
+    return [t for t in threading.enumerate() if t.name == "aamtrack-frame-reader"]
+
+
+def test_frames_read_ahead_are_the_frames_read_in_turn(sequence_files):
+    from aamtrack.video import FrameSource
+
+    ahead = FrameSource.open(sequence_files["video"])
+    inline = FrameSource.open(sequence_files["video"])
+    inline.read_ahead = 0
+    a, b = list(ahead), list(inline)
+    assert len(a) == len(b) == ahead.n_read == inline.n_read == 115
+    assert [i for i, _ in a] == list(range(115))
+    for (i, fa), (j, fb) in zip(a, b):
+        assert i == j and fa.dtype == np.float32 and fa.flags.c_contiguous and np.array_equal(fa, fb)
+    assert not ahead.stopped_early and not _reader_threads()
+
+
+def test_a_caller_that_stops_early_stops_the_reader(sequence_files):
+    from aamtrack.video import FrameSource
+
+    src = FrameSource.open(sequence_files["video"])
+    for i, _ in src:
+        if i == 3:
+            break
+    assert src.n_read == 4 and not _reader_threads()
+    it = iter(src)
+    next(it)
+    assert _reader_threads()
+    it.close()
+    assert not _reader_threads()
+
+
+def test_a_bad_frame_is_raised_in_its_place_after_the_frames_before_it(tmp_path):
+    from aamtrack.video import FrameSource
+
+    for k in range(5):
+        cv2.imwrite(str(tmp_path / f"f{k}.png"), np.full((20, 30), 10 * k, np.uint8))
+    (tmp_path / "f3.png").write_bytes(b"not an image")
+    seen = []
+    with pytest.raises(InputError, match="f3.png"):
+        for i, frame in FrameSource.open(tmp_path):
+            seen.append((i, float(frame[0, 0])))
+    assert seen == [(0, 0.0), (1, 10.0), (2, 20.0)] and not _reader_threads()
+
+
+def test_an_error_in_the_items_reaches_the_caller_with_its_traceback():
+    from aamtrack.video import read_ahead
+
+    def items():
+        yield 1
+        yield 2
+        raise RuntimeError("decoder failed")
+
+    got = []
+    with pytest.raises(RuntimeError, match="decoder failed") as e:
+        for x in read_ahead(items(), 1):
+            got.append(x)
+    assert got == [1, 2] and any(f.name == "items" for f in e.traceback)
+
+
+def test_eight_bit_and_float_frames_convert_alike():
+    from aamtrack.checks import as_frame
+
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (37, 53, 3), dtype=np.uint8)
+    grey = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    assert np.array_equal(as_frame(img), grey.astype(np.float32))
+    assert np.array_equal(as_frame(grey), grey.astype(np.float32))
+    assert np.array_equal(as_frame(grey.astype(np.float64)), grey.astype(np.float32))
+    bad = grey.astype(np.float64)
+    bad[3, 4] = np.nan
+    with pytest.raises(InputError, match="non-finite"):
+        as_frame(bad)
