@@ -29,6 +29,26 @@ def test_pca_reconstructs_the_training_data_at_full_variance(sequence):
         np.testing.assert_allclose(model.model_texture(c), tex, atol=1e-6)
 
 
+@pytest.mark.parametrize("p_lead,c_lead", [((), ()), ((7,), (7,)), ((), (5,)), ((6,), ()), ((2, 3), (3,)), ((0,), (0,))])
+def test_image_shape_is_eq_2_placed_by_the_pose(model, p_lead, c_lead):
+    """The shapes of poses and appearances of broadcasting leading shapes: the reference shape
+    of eq. 2 mapped by each pose, point by point."""
+    rng = np.random.default_rng(len(p_lead) * 10 + len(c_lead))
+    p = np.concatenate([rng.normal(0, 0.2, p_lead + (2,)), rng.normal(100, 30, p_lead + (2,))], axis=-1)
+    c = rng.normal(0, 1, c_lead + (model.n_modes,)) * model.appearance_sd
+    got = model.image_shape(p, c)
+    lead = np.broadcast_shapes(p_lead, c_lead)
+    assert got.shape == lead + (model.n_points, 2) and got.dtype == np.float64
+    ref = model.reference_shape(c)  # (..., n, 2)
+    pb = np.broadcast_to(p, lead + (4,))
+    rb = np.broadcast_to(ref, lead + ref.shape[-2:])
+    s, b, tx, ty = (pb[..., i, None] for i in range(4))
+    x, y = rb[..., 0], rb[..., 1]
+    exp = np.stack([(1 + s) * x - b * y + tx, b * x + (1 + s) * y + ty], axis=-1)
+    np.testing.assert_allclose(got, exp, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(got, sh.apply_pose(pb, rb), rtol=1e-12, atol=1e-9)
+
+
 def test_warp_reproduces_a_painted_texture():
     rng = np.random.default_rng(0)
     ref = np.array([[0, 0], [40, 2], [45, 38], [3, 42], [22, 20]], dtype=float)
