@@ -44,9 +44,45 @@ def test_a_restricted_search_stays_near_its_centre(sequence, model):
     grid = det._grid(320, 240, det.scale, centre, 0.5 * size)
     whole = det._grid(320, 240, det.scale)
     assert len(grid) < len(whole) / 4
-    assert np.all(np.abs(grid.mean(axis=1) - centre).max(axis=0) < 0.5 * size + 0.2 * size)
+    assert np.all(np.abs(grid.centres() - centre).max(axis=0) < 0.5 * size + 0.2 * size)
     found = det.detect(sequence.frames[5], centre=centre, radius=0.5 * size)
     assert normalised_error(found.fit.shape, sequence.landmarks[5]) < 0.05
+
+
+def test_the_grid_makes_each_hypothesis_and_the_candidates_as_the_whole_product_would(model):
+    """Hypothesis h is base h // P at offset h % P, at a coarser level halved per level; the
+    candidates are the greedy choice over every hypothesis's shape in order of E (the loop
+    below, over the shapes made all at once)."""
+    det = Detector(Fitter(model, NumpyBackend()), DetectionOptions(n_candidates=4))
+    grid = det._grid(320, 240, det.scale)
+    every = (grid.base[:, None] + grid.offsets[None, :, None, :]).reshape(-1, *grid.base.shape[1:])
+    assert len(grid) == len(every)
+    rng = np.random.default_rng(3)
+    idx = rng.integers(0, len(grid), 500)
+    assert np.array_equal(grid.shapes(idx), every[idx])
+    assert np.array_equal(grid.shapes(idx, 2), every[idx] * 0.5 * 0.5)
+    np.testing.assert_allclose(grid.centres(idx), every[idx].mean(axis=1), rtol=0, atol=1e-9)
+    for size in (1000, 7, len(grid), 10 * len(grid)):  # chunks across and within base shapes
+        seen = 0
+        for first, part in grid.chunks(size, 1):
+            assert first == seen and part.dtype == np.float32 and len(part) == min(size, len(grid) - first)
+            assert np.array_equal(part, (every[first:first + len(part)] * 0.5).astype(np.float32))
+            seen += len(part)
+        assert seen == len(grid)
+    size = float(shape_size(every[0]))
+    for trial in range(4):
+        E = rng.uniform(0, 1, len(grid))
+        E[rng.random(len(grid)) < 0.3] = np.inf
+        if trial == 3:
+            E[:] = np.inf  # nothing on the image
+        chosen = []
+        for j in np.argsort(E):
+            if not np.isfinite(E[j]) or len(chosen) >= 4:
+                break
+            if all(np.linalg.norm(every[j].mean(axis=0) - every[c].mean(axis=0)) > 0.3 * size for c in chosen):
+                chosen.append(j)
+        got = det._candidates(grid, E, 4)
+        assert len(got) == len(chosen) and all(np.array_equal(g, every[c]) for g, c in zip(got, chosen))
 
 
 def test_fit_check_limits(model):

@@ -144,6 +144,59 @@ class Detection:
     fits: list
 
 
+@dataclass(frozen=True)
+class HypothesisGrid:
+    """The hypotheses of a global search without their shapes made: hypothesis ``h`` is the
+    base shape ``base[h // P]`` (the mean shape at one scale and angle, centred on the
+    origin, ``(B, n, 2)``) moved to position ``offsets[h % P]`` (``(P, 2)``, x, y pixels of the
+    finest level). Tens of thousands of 68-point shapes are 50 MB of float64: a search makes
+    them a chunk at a time for scoring and the few candidates' at the end."""
+
+    base: np.ndarray
+    offsets: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.base) * len(self.offsets)
+
+    def shapes(self, idx, level: int = 0) -> np.ndarray:
+        """Shapes ``(len(idx), n, 2)`` float64 of hypotheses ``idx`` at pyramid ``level`` (0 the
+        finest; coarser levels halve the coordinates, as :func:`aamtrack.pyramid.to_coarser`)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        P = len(self.offsets)
+        f = 0.5 ** int(level)  # a power of two: (a + b) f == a f + b f exactly
+        return (self.base * f)[idx // P] + (self.offsets * f)[idx % P][:, None, :]
+
+    def chunks(self, size: int, level: int = 0):
+        """``(first, shapes)``: every hypothesis in order, ``size`` at a time, as ``(c, n, 2)``
+        float32 at pyramid ``level`` (the float64 shapes of :meth:`shapes` rounded once). The
+        array is one buffer, refilled for the next chunk: use it before asking for the next
+        (a score copies it to the device). Filled base by base with broadcast sums into one
+        buffer: 16384 hypotheses of a 68-point model take about 5 ms, where the gathers and new
+        arrays of :meth:`shapes` took 15."""
+        f = 0.5 ** int(level)
+        base, off = self.base * f, self.offsets * f
+        P, total = len(off), len(self)
+        buf = np.empty((max(min(int(size), total), 0),) + base.shape[1:], np.float32)
+        first = 0
+        while first < total:
+            m = min(int(size), total - first)
+            done = 0
+            while done < m:
+                b, p = divmod(first + done, P)
+                cnt = min(P - p, m - done)
+                for d in (0, 1):  # x, then y: rows of n points (a trailing axis of 2 ran 5x slower)
+                    np.add(base[b, :, d], off[p:p + cnt, d, None], out=buf[done:done + cnt, :, d])  # rounded on store
+                done += cnt
+            yield first, buf[:m]
+            first += m
+
+    def centres(self, idx=None) -> np.ndarray:
+        """Mean points ``(len(idx), 2)`` of hypotheses ``idx`` (every one where ``None``)."""
+        idx = np.arange(len(self)) if idx is None else np.asarray(idx, dtype=np.int64)
+        P = len(self.offsets)
+        return self.base.mean(axis=1)[idx // P] + self.offsets[idx % P]
+
+
 class Detector:
     """The global search; see the module docstring.
 
@@ -173,8 +226,8 @@ class Detector:
             scale = float(np.median(sh.pose_scale_angle(poses)[0]))
         self.scale = float(scale)
 
-    def _grid(self, w: int, h: int, scale: float, centre=None, radius=None) -> np.ndarray:
-        """Finest-level shapes ``(H, n, 2)`` of the grid's hypotheses (mean shape, c = 0)."""
+    def _grid(self, w: int, h: int, scale: float, centre=None, radius=None) -> HypothesisGrid:
+        """The grid's hypotheses (mean shape, c = 0) at the finest level."""
         o = self.opt
         mean = self.model.mean_shape
         ratio = np.sqrt(o.scale_range)
@@ -197,7 +250,7 @@ class Detector:
         base = np.array(base)  # (S*A, n, 2) centred on the box centre
         gx, gy = np.meshgrid(xs, ys)
         offsets = np.stack([gx.ravel(), gy.ravel()], axis=1)  # (P, 2)
-        return (base[:, None] + offsets[None, :, None, :]).reshape(-1, *mean.shape)
+        return HypothesisGrid(base, offsets)
 
     def detect(self, frame, scale: float | None = None, centre=None, radius: float | None = None,
                candidates: int | None = None) -> Detection:
@@ -211,44 +264,47 @@ class Detector:
             raise ValueError("detection needs the frame as an array (an uploaded handle without its source)")
         source = fine.source
         h, w = source.shape[:2]
-        shapes = self._grid(w, h, self.scale if scale is None else float(scale), centre, radius)
+        grid = self._grid(w, h, self.scale if scale is None else float(scale), centre, radius)
         # score at the coarsest level: the frame and the shapes halved once per level
         coarse_frame = source
-        coarse_shapes = shapes
         for _ in range(self.search_level):
             coarse_frame = levels.downsample(coarse_frame)
-            coarse_shapes = levels.to_coarser(coarse_shapes)
         handle = self.backend.as_frame(coarse_frame)
         k = self.search_model.n_modes
-        E = np.empty(len(shapes))
+        n_hyp = len(grid)
+        E = np.empty(n_hyp)
         sigma_s = float(np.sqrt(self.check.e_ref / 2))
-        for i in range(0, len(shapes), self.CHUNK):
-            part = coarse_shapes[i:i + self.CHUNK]
-            res = self.backend.score(self.search_prepared, handle, part.astype(np.float32),
-                                     np.zeros((len(part), k), np.float32), sigma_s)
+        for i, part in grid.chunks(self.CHUNK, self.search_level):
+            res = self.backend.score(self.search_prepared, handle, part, np.zeros((len(part), k), np.float32), sigma_s)
             e = np.asarray(res.E, dtype=np.float64)
             e[(np.asarray(res.n_outside) > self.MAX_OUTSIDE * self.search_model.n_pixels) | ~np.isfinite(e)] = np.inf
             E[i:i + len(part)] = e
-        starts = self._candidates(shapes, E, self.opt.n_candidates if candidates is None else int(candidates))
+        starts = self._candidates(grid, E, self.opt.n_candidates if candidates is None else int(candidates))
         fits = sorted((self.fitter.fit_from_shape(fine, s) for s in starts), key=lambda f: f.error)
         if not fits:  # every hypothesis was off the image
-            fit = self.fitter.fit_from_shape(fine, shapes[len(shapes) // 2])
+            fit = self.fitter.fit_from_shape(fine, grid.shapes([n_hyp // 2])[0])
             fits = [fit]
         best = fits[0]
-        return Detection(best, self.check.fit(best), len(shapes), time.perf_counter() - t0, fits)
+        return Detection(best, self.check.fit(best), n_hyp, time.perf_counter() - t0, fits)
 
-    def _candidates(self, shapes: np.ndarray, E: np.ndarray, n: int) -> list:
-        """The ``n`` best hypotheses, each at least 0.3 object sizes from those before it."""
+    def _candidates(self, grid: HypothesisGrid, E: np.ndarray, n: int) -> list:
+        """The shapes of the ``n`` best hypotheses by ``E`` (finite only), each at least 0.3
+        object sizes from those before it (greedy in order of ``E``: each next one is the best
+        of those far enough from all chosen)."""
         order = np.argsort(E)
-        centres = shapes.mean(axis=1)
-        size = float(sh.shape_size(shapes[0]))
+        order = order[np.isfinite(E[order])]
+        centres = grid.centres(order)
+        size = float(sh.shape_size(grid.base[0]))
+        free = np.ones(len(order), bool)
         chosen: list = []
-        for j in order:
-            if not np.isfinite(E[j]) or len(chosen) >= n:
+        while len(chosen) < n:
+            left = np.flatnonzero(free)
+            if left.size == 0:
                 break
-            if all(np.linalg.norm(centres[j] - centres[c]) > 0.3 * size for c in chosen):
-                chosen.append(j)
-        return [shapes[j] for j in chosen]
+            j = left[0]
+            chosen.append(order[j])
+            free &= np.linalg.norm(centres - centres[j], axis=1) > 0.3 * size
+        return list(grid.shapes(chosen)) if chosen else []
 
 
 def redetection_due(lost_frames: int, after: int, every: int) -> bool:
