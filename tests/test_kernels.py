@@ -480,6 +480,31 @@ def test_search_lm_step_matches_reference(device, n_states, variant):
     assert np.all(np.isfinite(got.r))
 
 
+def test_a_search_history_past_its_steps_is_nan_whatever_the_buffer_held(device, model, sequence):
+    """The records' unwritten history slots hold what the device buffer held before: filled
+    with signalling-NaN bits, the history past each state's last step is NaN and the copy back
+    raises no floating-point warning."""
+    import warnings
+
+    tables = model.backend_tables()
+    be, hdl = backend_for(device, "runs-pairs", tables)
+    frame = be.upload(sequence.frames[9])
+    p, b_s = model.pose_and_shape_from_points(sequence.landmarks[9])
+    P, C = np.repeat(p[None], 5, 0), np.repeat(model.appearance_from(b_s, None)[None], 5, 0)
+    P[:, 2] += np.arange(5)  # different starts, different step counts
+    kw = dict(damping=[1.0, 0.5], tol=1e-3, max_iter=20)
+    be.search(hdl, frame, P, C, **kw)  # makes the record buffer
+    buf = be._bufs["search_records"]
+    cl.enqueue_fill_buffer(be.queue, buf, np.uint32(0x7FA00001), 0, buf.size).wait()  # signalling NaN
+    be.prefill_outputs = False
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = be.search(hdl, frame, P, C, **kw)
+    for i in range(len(P)):
+        last = res.steps[i] + res.lm_steps[i]
+        assert np.all(np.isfinite(res.history[i, :last + 1])) and np.all(np.isnan(res.history[i, last + 1:]))
+
+
 @pytest.mark.parametrize("variant", ["runs-pairs", "group"])
 @pytest.mark.parametrize("lm_steps", [0, 3])
 def test_search_converges_as_the_reference(device, variant, lm_steps, model, sequence):

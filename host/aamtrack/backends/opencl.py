@@ -792,8 +792,10 @@ class OpenCLBackend(Backend):
         r, rec = self._finish("search", ev, outs, q)
         ints = rec[:, 4 + k + 1:n_rec].view(np.int32)  # n_outside, iterations, steps, converged, lm steps
         steps, lm_taken = ints[:, 2].copy(), ints[:, 4].copy()
-        history = rec[:, n_rec:].astype(np.float64)
-        history[np.arange(n_hist)[None, :] > (steps + lm_taken)[:, None]] = np.nan
+        # the slots past a state's last step hold whatever the buffer held (signalling-NaN bit
+        # patterns among it): masked before the cast, which would raise an invalid-value warning
+        written = np.arange(n_hist)[None, :] <= (steps + lm_taken)[:, None]
+        history = np.where(written, rec[:, n_rec:], np.float32(np.nan)).astype(np.float64)
         return SearchResult(rec[:, :4].astype(np.float64), rec[:, 4:4 + k].astype(np.float64), r,
                             rec[:, 4 + k].astype(np.float64), ints[:, 0].copy(), ints[:, 1].copy(), steps,
                             ints[:, 3] != 0, lm_taken, history)
