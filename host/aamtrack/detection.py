@@ -9,7 +9,8 @@
 2. every hypothesis is scored by the backend's fused ``score`` kernel (``E`` of eq. 4 against the
    mean texture) at the model's coarsest pyramid level, on the frame downsampled to it: the same
    kernel that scores the particles, so the OpenCL device makes this one call of a few tens of
-   milliseconds;
+   milliseconds; hierarchically, as the particle filter's cloud, on one in ``SCORE_SUBSET``
+   pixels first and the best ``RESCORE`` fraction on every pixel;
 3. the ``n_candidates`` best hypotheses, at least 0.3 object sizes apart, start a full
    coarse-to-fine AAM search (:meth:`~aamtrack.fitting.Fitter.fit_from_shape`); the fit of lowest
    ``E`` is the detection.
@@ -209,6 +210,11 @@ class Detector:
     CHUNK = 16384
     #: A hypothesis with more than this fraction of its samples off the image is not considered.
     MAX_OUTSIDE = 0.25
+    #: Hierarchical scoring of the grid: every hypothesis on one in this many of the search
+    #: level's pixels (:meth:`aamtrack.backends.ModelTables.subset`), then the best
+    #: :attr:`RESCORE` fraction by that on every pixel (1: every pixel for every hypothesis).
+    SCORE_SUBSET = 4
+    RESCORE = 0.1
 
     def __init__(self, fitter: Fitter, options: DetectionOptions | None = None, check: FitCheck | None = None,
                  scale: float | None = None):
@@ -221,6 +227,11 @@ class Detector:
         self.search_model = levels_[-1]
         self.search_level = len(levels_) - 1
         self.search_prepared = self.backend.prepare(self.search_model.backend_tables())
+        #: the search level's pixel subset for hierarchical scoring, and its pixel count
+        self.search_subset = None
+        if self.SCORE_SUBSET > 1:
+            tables, pixels = self.search_model.backend_tables().subset(self.SCORE_SUBSET)
+            self.search_subset = (self.backend.prepare(tables), len(pixels))
         if scale is None:
             poses = np.asarray(self.model.stats.get("training_poses", [[0.0, 0.0, 0.0, 0.0]]), dtype=np.float64)
             scale = float(np.median(sh.pose_scale_angle(poses)[0]))
@@ -274,11 +285,25 @@ class Detector:
         n_hyp = len(grid)
         E = np.empty(n_hyp)
         sigma_s = float(np.sqrt(self.check.e_ref / 2))
+
+        def scores(prepared, m, shapes):
+            """``E`` of eq. 4 scaled to the whole texture (``inf``: too much off the image)."""
+            res = self.backend.score(prepared, handle, shapes, np.zeros((len(shapes), k), np.float32), sigma_s)
+            e = np.asarray(res.E, dtype=np.float64) * (self.search_model.n_pixels / m)
+            e[(np.asarray(res.n_outside) > self.MAX_OUTSIDE * m) | ~np.isfinite(e)] = np.inf
+            return e
+
+        first_pass = self.search_subset or (self.search_prepared, self.search_model.n_pixels)
         for i, part in grid.chunks(self.CHUNK, self.search_level):
-            res = self.backend.score(self.search_prepared, handle, part, np.zeros((len(part), k), np.float32), sigma_s)
-            e = np.asarray(res.E, dtype=np.float64)
-            e[(np.asarray(res.n_outside) > self.MAX_OUTSIDE * self.search_model.n_pixels) | ~np.isfinite(e)] = np.inf
-            E[i:i + len(part)] = e
+            E[i:i + len(part)] = scores(*first_pass, part)
+        if self.search_subset is not None:
+            # the best fraction on every pixel: the candidates come from among them
+            n_best = min(n_hyp, max(1, int(np.ceil(self.RESCORE * n_hyp))))
+            best = np.argpartition(E, n_best - 1)[:n_best] if n_best < n_hyp else np.arange(n_hyp)
+            for i in range(0, n_best, self.CHUNK):
+                rows = best[i:i + self.CHUNK]
+                E[rows] = scores(self.search_prepared, self.search_model.n_pixels,
+                                 grid.shapes(rows, self.search_level).astype(np.float32))
         starts = self._candidates(grid, E, self.opt.n_candidates if candidates is None else int(candidates))
         fits = sorted((self.fitter.fit_from_shape(fine, s) for s in starts), key=lambda f: f.error)
         if not fits:  # every hypothesis was off the image
