@@ -297,7 +297,8 @@ class Detector:
         for i, part in grid.chunks(self.CHUNK, self.search_level):
             E[i:i + len(part)] = scores(*first_pass, part)
         if self.search_subset is not None:
-            # the best fraction on every pixel: the candidates come from among them
+            # the best fraction by the subset's estimate scored again on every pixel (the exact E
+            # replaces the estimate, as for the particle filter's cloud)
             n_best = min(n_hyp, max(1, int(np.ceil(self.RESCORE * n_hyp))))
             best = np.argpartition(E, n_best - 1)[:n_best] if n_best < n_hyp else np.arange(n_hyp)
             for i in range(0, n_best, self.CHUNK):
