@@ -72,3 +72,35 @@ def test_bad_splines_and_spaces_are_input_errors():
         BSpline(8, 4)
     with pytest.raises(InputError):
         ShapeSpace(np.zeros((4, 2)), "projective")
+
+
+@pytest.mark.parametrize("closed", [True, False])
+def test_knot_and_sample_points_are_the_curve_at_their_parameters(closed):
+    """The bases kept for the knots and for each sampling density give the curve's points there,
+    call after call, for control points of any leading shape."""
+    rng = np.random.default_rng(4)
+    spline = BSpline(9, 3, closed)
+    for lead in [(), (5,), (2, 3)]:
+        Q = rng.normal(0, 20, lead + (9, 2))
+        for _ in range(2):
+            np.testing.assert_array_equal(spline.knot_points(Q), spline.points(Q, np.arange(9)))
+            for per_span in (1, 8):
+                np.testing.assert_array_equal(spline.sample_points(Q, per_span),
+                                              spline.points(Q, spline.sample_parameters(per_span)))
+
+
+def test_unit_normals_turn_tangents_a_quarter_and_keep_zero_ones_zero():
+    from aamtrack.contours import unit_normals
+
+    rng = np.random.default_rng(8)
+    t = rng.normal(0, 5, (7, 11, 2))
+    t[2, 3] = 0.0
+    n = unit_normals(t)
+    assert n.shape == t.shape and n.dtype == np.float64
+    ok = np.ones(t.shape[:2], bool)
+    ok[2, 3] = False
+    np.testing.assert_allclose(np.linalg.norm(n, axis=-1)[ok], 1.0, rtol=1e-12)
+    np.testing.assert_allclose(np.sum(n * t, axis=-1), 0.0, atol=1e-12)  # perpendicular
+    assert np.all(t[..., 0] * n[..., 1] - t[..., 1] * n[..., 0] >= 0)  # +90 degrees: (-ty, tx)
+    np.testing.assert_array_equal(n[2, 3], [0.0, 0.0])
+    np.testing.assert_array_equal(unit_normals(t[0, 0]), n[0, 0])  # one tangent alone

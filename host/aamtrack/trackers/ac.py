@@ -128,7 +128,7 @@ class ACTracker(Tracker):
 
     def curve(self, X: np.ndarray, per_span: int = 8) -> np.ndarray:
         """The smooth contour ``(n_samples, 2)`` of a state, for drawing."""
-        return self.spline.points(self.space.to_control_points(X), self.spline.sample_parameters(per_span))
+        return self.spline.sample_points(self.space.to_control_points(X), per_span)
 
     def measure(self, frame, X):
         """Distances summed per particle ``(N,)``, misses per particle ``(N,)`` and the points."""
