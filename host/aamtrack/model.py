@@ -181,9 +181,9 @@ class AppearanceModel:
         The shape is bilinear in the pose's ``(1 + a, b)`` and ``c``, so it is one matrix product
         of ``f = [(1 + a) c, b c, 1 + a, b, t_x, t_y]`` ``(2k + 4)`` with a constant matrix
         whose columns are the points' x and y interleaved: a search and the particle filter make
-        shapes on every step, and for 10^4 particles of a 14-point model this takes 1.1 ms where
-        the mean shape plus modes, then the pose, in elementwise passes took 7.5 (68 points, 15
-        modes: 4.1 against 29)."""
+        shapes on every step, and for 10^4 particles of a 68-point 14-mode model this takes 4.9
+        ms where the mean shape plus modes, then the pose, in elementwise passes took 31 (a
+        14-point model: 1.2 against 2.3; best of five on a 2-vCPU AMD EPYC)."""
         p = np.asarray(p, dtype=np.float64)
         c = np.asarray(c, dtype=np.float64)
         k, n = self.n_modes, self.n_points
