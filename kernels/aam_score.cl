@@ -431,6 +431,19 @@ inline void aam_make_shape(const aam_real *p, const float *cc, __global const fl
     }
 }
 
+/* A search takes an accepted candidate's state: its pose, appearance and the appearance's
+ * float32 copy (the one the shapes and model textures are made of). */
+inline void aam_take_state(aam_real *p, aam_real *c, float *cc, const aam_real *p_new, const aam_real *c_new,
+                           const float *cc_new)
+{
+    for (int j = 0; j < 4; ++j)
+        p[j] = p_new[j];
+    for (int k = 0; k < N_MODES; ++k) {
+        c[k] = c_new[k];
+        cc[k] = cc_new[k];
+    }
+}
+
 #define AAM_N_PARAMS (4 + N_MODES)
 #define AAM_RECORD (AAM_N_PARAMS + 6)  /* a search record's fields before its history */
 #define AAM_KP ((AAM_N_PARAMS + 3) / 4 * 4)  /* the Jacobian's rows in the scratch: K rounded up to 4 */
@@ -729,12 +742,7 @@ __kernel void aam_search_runs(__global const float *frame, const int w, const in
             if (E_new < E) {
                 found = true;
                 rel = (E - E_new) / (E > 1e-300 ? E : 1e-300);
-                for (int j = 0; j < 4; ++j)
-                    p[j] = q[j];
-                for (int k = 0; k < N_MODES; ++k) {
-                    c[k] = cn[k];
-                    cc[k] = cf[k];
-                }
+                aam_take_state(p, c, cc, q, cn, cf);
                 E = E_new;
                 outside = out_new;
                 __global float *tmp = r_cur;
@@ -829,12 +837,7 @@ __kernel void aam_search_runs(__global const float *frame, const int w, const in
             if (E_new < best_E) {
                 best_E = E_new;
                 best_out = out_new;
-                for (int j = 0; j < 4; ++j)
-                    bp[j] = q[j];
-                for (int k = 0; k < N_MODES; ++k) {
-                    bc[k] = cn[k];
-                    bcf[k] = cf[k];
-                }
+                aam_take_state(bp, bc, bcf, q, cn, cf);
                 __global float *tmp = r_best;
                 r_best = r_new;
                 r_new = tmp;
@@ -842,12 +845,7 @@ __kernel void aam_search_runs(__global const float *frame, const int w, const in
         }
         if (any_nan || !(best_E < E))
             break;
-        for (int j = 0; j < 4; ++j)
-            p[j] = bp[j];
-        for (int k = 0; k < N_MODES; ++k) {
-            c[k] = bc[k];
-            cc[k] = bcf[k];
-        }
+        aam_take_state(p, c, cc, bp, bc, bcf);
         E = best_E;
         outside = best_out;
         __global float *tmp = r_cur;
