@@ -71,15 +71,19 @@ def test_options_are_checked(model):
 def test_partial_occlusion_weights_come_from_the_visible_part(model, sequence):
     """Every particle fits badly by its total error (a threshold no particle passes): under a
     partial occluder the robust error still weighs the particles near the object highest; under
-    a full one they stay close to uniform, and with ``partial_weights`` off they are uniform."""
+    a full one they stay close to uniform, and with ``partial_weights`` off they are uniform.
+    The robust error on every pixel (``score_subset=1``) carries the bar; the default's
+    hierarchical one (the cloud on a pixel subset, its best fifth on every pixel) must give
+    nearly its weights."""
     from aamtrack.shapes import normalised_error
 
     be = get_backend("opencl")
     partial = int(np.flatnonzero((sequence.occluded_fraction > 0.3) & (sequence.occluded_fraction < 0.5))[0])
     full = int(np.flatnonzero(sequence.occluded_fraction > 0.99)[0])
-    for on in (True, False):
+    exact = {}
+    for on, subset in ((True, 1), (True, PFOptions().score_subset), (False, PFOptions().score_subset)):
         pf = AAMParticleFilter(model, be, PFOptions(n_particles=300, seed=1, occlusion_threshold=1e-6,
-                                                    translation_noise=4.0, partial_weights=on))
+                                                    translation_noise=4.0, partial_weights=on, score_subset=subset))
         fit = pf.fitter.fit_from_shape(sequence.frames[partial], sequence.landmarks[partial])
         P, C = pf._around(fit.pose, fit.appearance)
         for t in (partial, full):
@@ -90,29 +94,76 @@ def test_partial_occlusion_weights_come_from_the_visible_part(model, sequence):
             if on and t == partial:
                 err = normalised_error(model.image_shape(P, C), sequence.landmarks[t])
                 assert w.max() > 2.0 / len(w)  # not uniform
-                assert np.sum(w * err) < 0.8 * np.mean(err)  # the weight is on the particles near the object
+                ratio = np.sum(w * err) / np.mean(err)
+                if subset == 1:
+                    assert ratio < 0.8  # the weight is on the particles near the object
+                    exact = {"w": w, "ratio": ratio}
+                else:  # the subset's weights: within 0.1 of the exact ones (L1; uniform ones are 0.57 off)
+                    assert np.abs(w - exact["w"]).sum() < 0.1 and abs(ratio - exact["ratio"]) < 0.02
             elif on:  # wholly hidden: nothing to follow, the weights stay (close to) uniform
                 assert 1.0 / np.sum(w * w) > 0.8 * len(w)
             else:
                 np.testing.assert_allclose(w, 1.0 / len(w))
 
 
+@pytest.mark.parametrize("group", [1, 3, 8])
 @pytest.mark.parametrize("step", [2, 5, 8])
-def test_pixel_subset_is_stratified_by_triangle(model, step):
+def test_pixel_subset_is_whole_groups_shared_by_triangle_size(model, step, group):
+    """One in ``step`` pixels, each triangle's share whole groups of ``group`` (or all its
+    pixels), in proportion to its size and spread over its pixels; the default group is the
+    OpenCL runs kernels' vector width, so a subset fills their vectors."""
+    from aamtrack.backends.base import SUBSET_GROUP, group_by_triangle
+    from aamtrack.backends.opencl import RUNS_VECTOR
+
+    assert SUBSET_GROUP == RUNS_VECTOR
     tables = model.backend_tables()
-    sub, keep = tables.subset(step)
-    assert np.all(np.diff(keep) > 0) and keep[0] >= 0 and keep[-1] < tables.n_pixels
+    m = tables.n_pixels
+    sub, keep = tables.subset(step, group)
+    assert np.all(np.diff(keep) > 0) and keep[0] >= 0 and keep[-1] < m
     np.testing.assert_array_equal(sub.pixel_vertices, tables.pixel_vertices[keep])
     np.testing.assert_array_equal(sub.pixel_weights, tables.pixel_weights[keep])
     np.testing.assert_array_equal(sub.mean_texture, tables.mean_texture[keep])
     np.testing.assert_array_equal(sub.texture_basis, tables.texture_basis[keep])
-    tri_all, count_all = np.unique(tables.pixel_vertices, axis=0, return_counts=True)
-    tri_sub, count_sub = np.unique(sub.pixel_vertices, axis=0, return_counts=True)
-    np.testing.assert_array_equal(tri_all, tri_sub)  # every triangle keeps a pixel
-    np.testing.assert_array_equal(count_sub, np.maximum(1, (count_all + step - 1 - np.minimum(step // 2, count_all - 1)) // step))
-    assert tables.subset(1)[1].tolist() == list(range(tables.n_pixels))
+    n_groups = max(1, round(m / (step * group)))
+    tris, order, counts = group_by_triangle(tables.pixel_vertices)
+    first = np.concatenate([[0], np.cumsum(counts)])
+    kept = np.isin(order, keep)
+    per_pixel = n_groups * group / m  # the kept share of a triangle's pixels, before whole groups
+    short = 0  # pixels the groups of triangles smaller than a group lack
+    for t in range(len(tris)):
+        ranks = np.flatnonzero(kept[first[t]:first[t + 1]])  # places in the triangle's texture order
+        n, c = len(ranks), counts[t]
+        if n == c and n % group:  # a triangle smaller than its one group keeps all its pixels
+            assert c < group
+            short += group - c
+        else:
+            assert n % group == 0 and abs(n - c * per_pixel) < group  # whole groups, in proportion
+        if n > 1:  # spread over the triangle: even gaps between the kept places
+            gaps = np.diff(ranks)
+            assert gaps.min() >= np.floor(c / n) and gaps.max() <= np.ceil(c / n)
+    assert len(keep) + short == n_groups * group and abs(n_groups * group - m / step) <= group / 2
+    assert tables.subset(1)[1].tolist() == list(range(m))
     with pytest.raises(ValueError, match="positive integer"):
         tables.subset(0)
+    with pytest.raises(ValueError, match="positive integer"):
+        tables.subset(4, 0)
+
+
+def test_pixel_subset_fills_the_run_vectors():
+    """A mesh of 68 points (many small triangles, as a face model's): one in 8 pixels in groups of 8 takes about
+    one vector of the runs kernels per 8 pixels, where one in 8 of each triangle's own pixels
+    (``group=1``) left a third of their lanes empty or more."""
+    from test_kernels import random_tables
+    from aamtrack.backends.opencl import RUNS_VECTOR, triangle_runs
+
+    _, tables = random_tables(np.random.default_rng(5), n_points=68, target_pixels=5000)
+    vectors = {}
+    for group in (1, RUNS_VECTOR):
+        sub, keep = tables.subset(8, group)
+        vectors[group] = triangle_runs(sub).n_run_pixels // RUNS_VECTOR
+    small = np.sum(np.unique(tables.pixel_vertices, axis=0, return_counts=True)[1] < RUNS_VECTOR)
+    assert vectors[RUNS_VECTOR] <= np.ceil(len(keep) / RUNS_VECTOR) + small
+    assert vectors[RUNS_VECTOR] < 0.7 * vectors[1]
 
 
 @pytest.mark.parametrize("backend", ["opencl", "numpy"])

@@ -120,6 +120,11 @@ class WarpTables:
         return int(self.pixel_vertices.shape[0])
 
 
+#: Pixels per group of a pixel subset (:meth:`ModelTables.subset`): the OpenCL runs kernels'
+#: vector width (``RUNS_VECTOR``), so that a subset fills their vectors.
+SUBSET_GROUP = 8
+
+
 def group_by_triangle(pixel_vertices: np.ndarray):
     """The texture pixels grouped by their triangle: ``(triangles (T, 3), order (m,), counts
     (T,))``, the distinct vertex triples (sorted), the pixels ordered triangle by triangle (in
@@ -210,20 +215,41 @@ class ModelTables:
         pos = np.einsum("nmkd,mk->nmd", shapes[:, self.pixel_vertices, :], np.asarray(self.pixel_weights, np.float64))
         return np.ascontiguousarray(pos.transpose(2, 0, 1))
 
-    def subset(self, step: int) -> tuple["ModelTables", np.ndarray]:
-        """About one in ``step`` of the texture pixels, stratified by triangle (every ``step``-th
-        pixel of each triangle, in texture order, starting half a step in; a triangle with any
-        pixel keeps at least one): ``(tables, pixels)``, the tables of those pixels and their
-        indices ``(m_sub,) int64``. Scoring on it is the same function on fewer pixels; its
-        ``E`` times ``m / m_sub`` estimates the whole texture's."""
-        step = int(step)
+    def subset(self, step: int, group: int = SUBSET_GROUP) -> tuple["ModelTables", np.ndarray]:
+        """About one in ``step`` of the texture pixels, in whole groups of ``group`` pixels of one
+        triangle: ``(tables, pixels)``, the tables of those pixels and their indices ``(m_sub,)
+        int64`` (ascending). Scoring on it is the same function on fewer pixels; its ``E`` times
+        ``m / m_sub`` estimates the whole texture's.
+
+        The ``G = round(m / (step group))`` groups (at least one) are shared out among the
+        triangles systematically, in proportion to their pixel counts: group ``i`` goes to the
+        triangle holding pixel ``(i + 1/2) m / G`` with the pixels counted triangle by triangle
+        (in :func:`group_by_triangle`'s order). A triangle's share is spread over its pixels in
+        texture order (every ``c / n``-th, half a step in); one with fewer pixels than its share
+        keeps them all. Why groups: a vectorised kernel (the OpenCL runs kernels, ``group`` =
+        their 8-lane vectors) pads each triangle's pixels to whole vectors, and one in ``step``
+        of each triangle's pixels left the vectors of a 68-point model's 112 triangles about half
+        empty (0.53 full at 1 in 8), so the subset cost nearly twice its pixels. ``group=1``: each
+        triangle's share in single pixels, about one in ``step`` of its own. ``step=1``: every
+        pixel."""
+        step, group = int(step), int(group)
         if step < 1:
             raise ValueError(f"step must be a positive integer, got {step}")
-        _, order, counts = group_by_triangle(self.pixel_vertices)
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        rank = np.arange(len(order)) - np.repeat(starts, counts)  # each pixel's place in its triangle
-        offset = np.minimum(step // 2, np.repeat(counts, counts) - 1)
-        keep = np.sort(order[(rank - offset) % step == 0])
+        if group < 1:
+            raise ValueError(f"group must be a positive integer, got {group}")
+        m = self.n_pixels
+        if step == 1 or m == 0:
+            keep = np.arange(m)
+        else:
+            _, order, counts = group_by_triangle(self.pixel_vertices)
+            first = np.concatenate([[0], np.cumsum(counts)])  # triangle t's pixels: order[first[t]:first[t + 1]]
+            n_groups = max(1, int(round(m / (step * group))))
+            tri_of_group = np.searchsorted(first, (np.arange(n_groups) + 0.5) * (m / n_groups), side="right") - 1
+            share = np.minimum(group * np.bincount(tri_of_group, minlength=len(counts)), counts)
+            tri = np.repeat(np.arange(len(counts)), share)
+            rank = np.arange(len(tri)) - np.repeat(np.cumsum(share) - share, share)  # place in the triangle's share
+            at = np.floor((rank + 0.5) * (counts[tri] / share[tri])).astype(np.int64)  # < counts: spread over them
+            keep = np.sort(order[first[tri] + at])
         warp = WarpTables(self.pixel_vertices[keep], self.pixel_weights[keep], self.n_points)
         return ModelTables(warp, self.mean_texture[keep], self.texture_basis[keep]), keep
 
