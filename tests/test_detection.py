@@ -87,14 +87,14 @@ def test_the_grid_makes_each_hypothesis_and_the_candidates_as_the_whole_product_
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_hierarchical_grid_scoring_finds_what_every_pixel_finds(sequence, model, backend):
-    """The grid scored on a quarter of the pixels, then its best tenth on every pixel: the same
+    """The grid scored on one in 8 of the pixels, then its best twentieth on every pixel: the same
     candidates' fits as every hypothesis on every pixel, on frames with the object and without."""
     be = get_backend(backend)
     fitter = Fitter(model, be)
     hier = Detector(fitter)
     full = Detector(fitter)
     full.search_subset = None  # what SCORE_SUBSET = 1 makes
-    assert hier.search_subset is not None and hier.search_subset[1] < model.levels[-1].n_pixels / 3
+    assert hier.search_subset is not None and hier.search_subset[1] < model.levels[-1].n_pixels / 6
     for t in (5, 60, 90):  # the object, the object fully covered, the object moved
         a, b = hier.detect(sequence.frames[t]), full.detect(sequence.frames[t])
         assert a.n_hypotheses == b.n_hypotheses and a.verdict.good == b.verdict.good
