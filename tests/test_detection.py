@@ -70,16 +70,23 @@ def test_the_grid_makes_each_hypothesis_and_the_candidates_as_the_whole_product_
             seen += len(part)
         assert seen == len(grid)
     size = float(shape_size(every[0]))
-    for trial in range(4):
+    centres = every.mean(axis=1)
+    for trial in range(7):
         E = rng.uniform(0, 1, len(grid))
         E[rng.random(len(grid)) < 0.3] = np.inf
         if trial == 3:
             E[:] = np.inf  # nothing on the image
+        if trial >= 4:  # one basin: the best hypotheses crowd together, beyond any short prefix
+            E = np.linalg.norm(centres - centres[rng.integers(len(grid))], axis=1) + 1e-3 * rng.random(len(grid))
+            E[rng.random(len(grid)) < 0.1] = np.inf
+        if trial == 6:
+            E = np.round(E, 1)  # ties: taken in index order
+        det.CANDIDATE_PREFIX = (40, 7, 1000)[trial % 3]
         chosen = []
-        for j in np.argsort(E):
+        for j in np.argsort(E, kind="stable"):
             if not np.isfinite(E[j]) or len(chosen) >= 4:
                 break
-            if all(np.linalg.norm(every[j].mean(axis=0) - every[c].mean(axis=0)) > 0.3 * size for c in chosen):
+            if all(np.linalg.norm(centres[j] - centres[c]) > 0.3 * size for c in chosen):
                 chosen.append(j)
         got = det._candidates(grid, E, 4)
         assert len(got) == len(chosen) and all(np.array_equal(g, every[c]) for g, c in zip(got, chosen))

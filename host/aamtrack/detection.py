@@ -217,6 +217,8 @@ class Detector:
     #: same fits, verdicts and tracks) in 0.8 the time.
     SCORE_SUBSET = 8
     RESCORE = 0.05
+    #: The best hypotheses the candidates are chosen among first (:meth:`_candidates`).
+    CANDIDATE_PREFIX = 4096
 
     def __init__(self, fitter: Fitter, options: DetectionOptions | None = None, check: FitCheck | None = None,
                  scale: float | None = None):
@@ -317,21 +319,38 @@ class Detector:
 
     def _candidates(self, grid: HypothesisGrid, E: np.ndarray, n: int) -> list:
         """The shapes of the ``n`` best hypotheses by ``E`` (finite only), each at least 0.3
-        object sizes from those before it (greedy in order of ``E``: each next one is the best
-        of those far enough from all chosen)."""
-        order = np.argsort(E)
-        order = order[np.isfinite(E[order])]
-        centres = grid.centres(order)
+        object sizes from those before it (greedy in order of ``E``, ties by index: each next one
+        is the best of those far enough from all chosen).
+
+        The greedy choice looks at the hypotheses in order only until it has ``n``, so it runs
+        first on those of ``E`` up to the :attr:`CANDIDATE_PREFIX`-th smallest (a partition:
+        sorting and measuring the distances of all 24,300 of a re-detection took 3.8 of its 43
+        ms), and on all of them only where that prefix holds fewer than ``n`` far enough apart;
+        the choice is the same."""
+        finite = np.flatnonzero(np.isfinite(E))
         size = float(sh.shape_size(grid.base[0]))
-        free = np.ones(len(order), bool)
         chosen: list = []
-        while len(chosen) < n:
-            left = np.flatnonzero(free)
-            if left.size == 0:
+        prefix = self.CANDIDATE_PREFIX
+        while True:
+            if prefix < len(finite):
+                limit = np.partition(E[finite], prefix - 1)[prefix - 1]
+                rows = finite[E[finite] <= limit]  # every tie of the limit: the order below is the full one's start
+            else:
+                rows = finite
+            order = rows[np.argsort(E[rows], kind="stable")]
+            centres = grid.centres(order)
+            free = np.ones(len(order), bool)
+            chosen = []
+            while len(chosen) < n:
+                left = np.flatnonzero(free)
+                if left.size == 0:
+                    break
+                j = left[0]
+                chosen.append(order[j])
+                free &= np.linalg.norm(centres - centres[j], axis=1) > 0.3 * size
+            if len(chosen) == n or len(rows) == len(finite):
                 break
-            j = left[0]
-            chosen.append(order[j])
-            free &= np.linalg.norm(centres - centres[j], axis=1) > 0.3 * size
+            prefix = len(finite)
         return list(grid.shapes(chosen)) if chosen else []
 
 
