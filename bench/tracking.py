@@ -231,7 +231,6 @@ def profile(files, model, seconds, n_frames, n_particles=None):
     the rest; OpenCL, 1000 particles (ac and ac-aam: 500). Of warm passes (as
     :func:`cold_and_warm`: a first pass builds the programs, unprofiled; its extra time is the
     start-up row)."""
-    import aamtrack.trackers.ac as ac_module
     from aamtrack import particles
 
     rows, data = [], []
@@ -242,7 +241,6 @@ def profile(files, model, seconds, n_frames, n_particles=None):
         for obj, method, label in ((be, "score", "score"), (be, "edge_search", "edge search"), (be, "upload", "upload"),
                                    (be, "upload_edges", "upload")):
             prof.wrap(obj, method, label)
-        prof.wrap(ac_module, "edge_map", "edge map")
         prof.wrap(particles, "resample", "weights and resampling")  # the trackers call it through the module
         frames = total = 0
         while total < seconds or frames == 0:
@@ -259,6 +257,8 @@ def profile(files, model, seconds, n_frames, n_particles=None):
                 prof.wrap(pf_tr.fitter, "fit", "refinement / AAM search")
             if ac_tr is not None:
                 prof.wrap(ac_tr, "_result", "estimate")
+                for method in ("edge_map", "oriented_edge_map"):
+                    prof.wrap(ac_tr.edge_mapper, method, "edge map")
             if hasattr(tr, "detector"):  # the re-detection and local searches while occluded (made on first use)
                 prof.wrap(tr.detector, "detect", "re-detection, local search")
             if kind == "ac-aam":

@@ -62,14 +62,29 @@ def test_shape_from_a_partial_open_contour(sequence):
         assert sh.normalised_error(model.contour_points(got), model.contour_points(truth)) < 5e-3
 
 
-@pytest.mark.parametrize("size", [1, 2, 7, 1000, 1001])
+@pytest.mark.parametrize("size", [1, 2, 7, 1000, 1001, 65535, 65536, 172_801, 1_555_200])
 def test_edge_thresholds_median_is_numpys(size):
-    """The edge map's median (one partition) is np.median's value, ties and odd and even sizes."""
+    """The edge map's median (one partition; on large arrays a sample's bracket, the values in
+    it sorted, all of them where it misses) is np.median's value: ties, odd and even sizes,
+    heavy tails, sorted, one-valued, two-valued and mostly zero arrays, and ones whose strided
+    samples lie above the middle or see one value, of a copy or in place."""
     from aamtrack.edgemap import _median
 
     rng = np.random.default_rng(size)
-    for a in (rng.random(size).astype(np.float32), rng.integers(0, 4, size).astype(np.float32)):
-        assert _median(a.reshape(1, -1)) == float(np.median(a))
+    misleading = rng.random(size)
+    one_seen = rng.random(size)
+    for d in (4096, 16384):  # a strided sample of 4096 or 16384 sees values above the middle, or only 50
+        if size // d > 1:
+            misleading[::size // d] += 10.0
+            one_seen[::size // d] = 50.0
+    for a in (rng.random(size), rng.integers(0, 4, size), rng.standard_cauchy(size), np.sort(rng.random(size)),
+              np.full(size, 3.0), np.where(rng.random(size) < 0.5, 0.0, 7.0), misleading, one_seen,
+              np.where(rng.random(size) < 0.8, 0.0, rng.random(size))):
+        a = a.astype(np.float32)
+        want = float(np.median(a))
+        assert _median(a.reshape(1, -1)) == want
+        work = a.copy()
+        assert _median(work, in_place=True) == want
 
 
 def test_oriented_edge_map_codes_only_the_edges(sequence):

@@ -20,49 +20,138 @@ HIGH_MIN, HIGH_MAX = 40.0, 600.0
 BLUR_SIGMA = 1.0
 
 
+class EdgeMapper:
+    """The edge maps of a stream of frames, in work buffers kept from one frame to the next.
+
+    The blurred frame, its two Sobel gradients, their magnitude (sorted in place for the
+    median), the 8-bit Canny input and Canny's output live in buffers made at the first frame
+    of a size and reused while the size stays: on 1440 x 1080 frames the fresh arrays of each
+    frame (6 MB of float32 apiece, every page faulted in anew) cost more than the filters.
+    Results are those of :func:`edge_map` and :func:`oriented_edge_map` (which make a mapper
+    per call); the maps returned are new arrays. One mapper per tracker: it is not for use by
+    two threads at once."""
+
+    def __init__(self):
+        self._shape = None
+
+    def _buffers(self, shape):
+        if shape != self._shape:
+            self._img, self._gx, self._gy, self._mag = (np.empty(shape, np.float32) for _ in range(4))
+            self._img8, self._edges = np.empty(shape, np.uint8), np.empty(shape, np.uint8)
+            self._shape = shape
+
+    def gradients(self, frame: np.ndarray):
+        """The blurred frame and its Sobel gradients, float32 ``(rows, cols)`` each (this
+        mapper's buffers, valid until its next call): one blur and one pair of Sobels serve
+        the thresholds, the Canny input and the direction codes."""
+        src = np.asarray(frame, dtype=np.float32)
+        self._buffers(src.shape)
+        img = cv2.GaussianBlur(src, (0, 0), BLUR_SIGMA, dst=self._img)
+        return (img, cv2.Sobel(img, cv2.CV_32F, 1, 0, dst=self._gx, ksize=3),
+                cv2.Sobel(img, cv2.CV_32F, 0, 1, dst=self._gy, ksize=3))
+
+    def thresholds(self, gx: np.ndarray, gy: np.ndarray) -> tuple[float, float]:
+        """``(low, high)`` from gradients of this mapper's size (its magnitude buffer is
+        partitioned in place for the median)."""
+        mag = cv2.magnitude(gx, gy, magnitude=self._mag)
+        high = float(np.clip(HIGH_OVER_MEDIAN * _median(mag, in_place=True), HIGH_MIN, HIGH_MAX))
+        return 0.5 * high, high
+
+    def canny(self, frame, low=None, high=None):
+        """Canny edges of a grey frame and the blurred frame's gradients ``(edges, gx, gy)``
+        (this mapper's buffers)."""
+        img, gx, gy = self.gradients(frame)
+        if low is None or high is None:
+            lo, hi = self.thresholds(gx, gy)
+            low = lo if low is None else low
+            high = hi if high is None else high
+        # the blurred grey levels rounded to 8 bits (clipped first), through the Canny input's
+        # buffer: np.clip(img + 0.5, 0, 255).astype(np.uint8) with no new array
+        half = np.add(img, np.float32(0.5), out=self._mag)
+        np.clip(half, 0, 255, out=half)
+        np.copyto(self._img8, half, casting="unsafe")
+        return cv2.Canny(self._img8, float(low), float(high), edges=self._edges, L2gradient=True), gx, gy
+
+    def edge_map(self, frame: np.ndarray, low: float | None = None, high: float | None = None) -> np.ndarray:
+        """Canny edges ``(rows, cols) uint8`` (255 on edges) of a grey frame (0..255 grey levels)."""
+        return self.canny(frame, low, high)[0].copy()
+
+    def oriented_edge_map(self, frame: np.ndarray, low: float | None = None, high: float | None = None) -> np.ndarray:
+        """The Canny edges of :meth:`edge_map`, each coded ``1 + direction_bins(gradient)``
+        (``(rows, cols) uint8``, 0 off the edges)."""
+        edges, gx, gy = self.canny(frame, low, high)
+        # the directions of the edge pixels only (a few percent of the frame); nonzero of a bool
+        # mask (0.8 ms at 1440 x 1080) where that of the uint8 map took 5
+        on = np.flatnonzero(edges != 0)
+        out = np.zeros(edges.shape, np.uint8)
+        out.ravel()[on] = direction_bins(gx.ravel()[on], gy.ravel()[on]) + 1
+        return out
+
+
 def _gradients(frame: np.ndarray):
-    """The blurred frame and its Sobel gradients, float32 ``(rows, cols)`` each: one blur and
-    one pair of Sobels serve the thresholds, the Canny input and the direction codes."""
-    img = cv2.GaussianBlur(np.asarray(frame, dtype=np.float32), (0, 0), BLUR_SIGMA)
-    return img, cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)
+    """:meth:`EdgeMapper.gradients` in new arrays."""
+    return EdgeMapper().gradients(frame)
 
 
-def _median(a: np.ndarray) -> float:
-    """``np.median`` of a float32 array, in a quarter of its time: one partition at the upper
-    middle element, the lower one the largest below it (``np.median`` partitions at both)."""
+#: From this many values on, :func:`_median` brackets the middle by a sample and sorts only the
+#: values in the bracket.
+MEDIAN_SAMPLED_FROM = 1 << 16
+
+
+def _median(a: np.ndarray, in_place: bool = False) -> float:
+    """``np.median`` of a finite float32 array.
+
+    Up to :data:`MEDIAN_SAMPLED_FROM` values: one partition at the upper middle element, the
+    lower one the largest below it (``np.median`` partitions at both; ``in_place``: partition
+    ``a`` itself, a contiguous work array). Beyond, a partition is not safe: on the gradient
+    magnitudes of 1440 x 1080 frames (a video upscaled 3x) NumPy's introselect took 120-150 ms
+    on one frame in four where it takes 4 on the others, the same values shuffled 4. So a
+    strided sample's middle quantiles bracket the middle, a count places the bracket, and only
+    the values inside are sorted (a sort has no such worst case); where the bracket misses the
+    middle, all the values are."""
     a = a.ravel()
-    k = a.size // 2
-    part = np.partition(a, k)
-    if a.size % 2:
-        return float(part[k])
-    return float(np.mean(np.array([part[:k].max(), part[k]], dtype=a.dtype)))
-
-
-def _thresholds(gx: np.ndarray, gy: np.ndarray) -> tuple[float, float]:
-    high = float(np.clip(HIGH_OVER_MEDIAN * _median(cv2.magnitude(gx, gy)), HIGH_MIN, HIGH_MAX))
-    return 0.5 * high, high
+    n = a.size
+    k = n // 2
+    if n < MEDIAN_SAMPLED_FROM:
+        if in_place:
+            a.partition(k)
+            part = a
+        else:
+            part = np.partition(a, k)
+        if n % 2:
+            return float(part[k])
+        return float(np.mean(np.array([part[:k].max(), part[k]], dtype=a.dtype)))
+    sample = np.sort(a[::max(1, n // 16384)])
+    # 8 standard errors of the sample's middle rank either side: a miss is rare, and only slower
+    half = int(np.ceil(4 * np.sqrt(len(sample))))
+    lo, hi = sample[max(0, len(sample) // 2 - half)], sample[min(len(sample) - 1, len(sample) // 2 + half)]
+    below = int(np.count_nonzero(a < lo))
+    first, last = (k - 1 - below if n % 2 == 0 else k - below), k - below  # the middle's ranks in the bracket
+    if lo == hi:  # one value fills the bracket (a frame mostly flat): it is the middle where it spans it
+        if 0 <= first and last < int(np.count_nonzero(a == lo)):
+            return float(lo)
+        inside, first, last = np.sort(a), first + below, last + below
+    else:
+        inside = a[np.flatnonzero((a >= lo) & (a <= hi))]
+        if 0 <= first and last < inside.size:
+            inside.sort()
+        else:
+            inside, first, last = np.sort(a), first + below, last + below
+    if n % 2:
+        return float(inside[last])
+    return float(np.mean(np.array([inside[first], inside[last]], dtype=a.dtype)))
 
 
 def canny_thresholds(frame: np.ndarray) -> tuple[float, float]:
     """``(low, high)`` Canny thresholds (Sobel L2 magnitude units) for a grey frame."""
-    _, gx, gy = _gradients(frame)
-    return _thresholds(gx, gy)
-
-
-def _canny(frame, low, high):
-    """Canny edges of a grey frame and the blurred frame's gradients ``(edges, gx, gy)``."""
-    img, gx, gy = _gradients(frame)
-    if low is None or high is None:
-        lo, hi = _thresholds(gx, gy)
-        low = lo if low is None else low
-        high = hi if high is None else high
-    img8 = np.clip(img + 0.5, 0, 255).astype(np.uint8)
-    return cv2.Canny(img8, float(low), float(high), L2gradient=True), gx, gy
+    mapper = EdgeMapper()
+    _, gx, gy = mapper.gradients(frame)
+    return mapper.thresholds(gx, gy)
 
 
 def edge_map(frame: np.ndarray, low: float | None = None, high: float | None = None) -> np.ndarray:
     """Canny edges ``(rows, cols) uint8`` (255 on edges) of a grey frame (0..255 grey levels)."""
-    return _canny(frame, low, high)[0]
+    return EdgeMapper().edge_map(frame, low, high)
 
 
 #: Direction bins of an oriented edge map (the edge search's masks have one bit per bin).
@@ -78,11 +167,7 @@ def direction_bins(vx: np.ndarray, vy: np.ndarray) -> np.ndarray:
 def oriented_edge_map(frame: np.ndarray, low: float | None = None, high: float | None = None) -> np.ndarray:
     """The Canny edges of :func:`edge_map`, each coded ``1 + direction_bins(gradient)``
     (``(rows, cols) uint8``, 0 off the edges)."""
-    edges, gx, gy = _canny(frame, low, high)
-    on = edges != 0  # the directions of the edge pixels only (a few percent of the frame)
-    out = np.zeros(edges.shape, np.uint8)
-    out[on] = direction_bins(gx[on], gy[on]) + 1
-    return out
+    return EdgeMapper().oriented_edge_map(frame, low, high)
 
 
 def direction_masks(normals: np.ndarray, polarity: np.ndarray, spread: int = 1) -> np.ndarray:

@@ -21,7 +21,7 @@ from .. import shapes as sh
 from ..backends import Backend, NumpyBackend
 from ..checks import check_memory
 from ..contours import BSpline, ShapeSpace, unit_normals
-from ..edgemap import direction_masks, edge_map, oriented_edge_map
+from ..edgemap import EdgeMapper, direction_masks
 from ..model import AppearanceModel
 from ..options import COUNT, FRACTION, NON_NEGATIVE, POSITIVE, check_fields, option, with_overrides
 from .base import (FrameResult, Tracker, particles_option, resampler_option, rotation_noise_option, scale_noise_option,
@@ -87,6 +87,8 @@ class ACTracker(Tracker):
         self.dB = self.spline.basis_derivative(self.params)
         self.rng = np.random.default_rng(opt.seed)
         self.index = -1
+        #: the edge maps' work buffers, kept from frame to frame
+        self.edge_mapper = EdgeMapper()
         # each measurement point takes the polarity of its nearest contour landmark (0: either
         # side, for a model trained before polarities were kept)
         n_c = len(model.contour.indices)
@@ -138,10 +140,10 @@ class ACTracker(Tracker):
         pts = np.stack([pv[:, :M], pv[:, M:]], axis=-1)
         nrm = unit_normals(np.stack([tv[:, :M], tv[:, M:]], axis=-1))
         if self.opt.edges == "oriented":
-            edges = oriented_edge_map(frame, self.opt.canny_low, self.opt.canny_high)
+            edges = self.edge_mapper.oriented_edge_map(frame, self.opt.canny_low, self.opt.canny_high)
             accept = direction_masks(nrm, self.point_polarity[None, :])
         else:
-            edges, accept = edge_map(frame, self.opt.canny_low, self.opt.canny_high), None
+            edges, accept = self.edge_mapper.edge_map(frame, self.opt.canny_low, self.opt.canny_high), None
         res = self.backend.edge_search(edges, pts, nrm, self.length, accept)
         return res.dist.sum(axis=1, dtype=np.float64), (~res.found).sum(axis=1)
 
