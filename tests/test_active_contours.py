@@ -62,7 +62,7 @@ def test_shape_from_a_partial_open_contour(sequence):
         assert sh.normalised_error(model.contour_points(got), model.contour_points(truth)) < 5e-3
 
 
-@pytest.mark.parametrize("size", [1, 2, 7, 1000, 1001, 65535, 65536, 172_801, 1_555_200])
+@pytest.mark.parametrize("size", [1, 2, 7, 1000, 1001, 172_801, 262_143, 262_144, 1_555_200])
 def test_edge_thresholds_median_is_numpys(size):
     """The edge map's median (one partition; on large arrays a sample's bracket, the values in
     it sorted, all of them where it misses) is np.median's value: ties, odd and even sizes,

@@ -93,9 +93,9 @@ def _gradients(frame: np.ndarray):
     return EdgeMapper().gradients(frame)
 
 
-#: From this many values on, :func:`_median` brackets the middle by a sample and sorts only the
+#: From this many values on (512 x 512), :func:`_median` brackets the middle by a sample and sorts only the
 #: values in the bracket.
-MEDIAN_SAMPLED_FROM = 1 << 16
+MEDIAN_SAMPLED_FROM = 1 << 18
 
 
 def _median(a: np.ndarray, in_place: bool = False) -> float:
