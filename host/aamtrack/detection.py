@@ -329,7 +329,6 @@ class Detector:
         the choice is the same."""
         finite = np.flatnonzero(np.isfinite(E))
         size = float(sh.shape_size(grid.base[0]))
-        chosen: list = []
         prefix = self.CANDIDATE_PREFIX
         while True:
             if prefix < len(finite):

@@ -23,8 +23,8 @@ BLUR_SIGMA = 1.0
 class EdgeMapper:
     """The edge maps of a stream of frames, in work buffers kept from one frame to the next.
 
-    The blurred frame, its two Sobel gradients, their magnitude (sorted in place for the
-    median), the 8-bit Canny input and Canny's output live in buffers made at the first frame
+    The blurred frame, its two Sobel gradients, their magnitude (the median's work array), the
+    8-bit Canny input and Canny's output live in buffers made at the first frame
     of a size and reused while the size stays: on 1440 x 1080 frames the fresh arrays of each
     frame (6 MB of float32 apiece, every page faulted in anew) cost more than the filters.
     Results are those of :func:`edge_map` and :func:`oriented_edge_map` (which make a mapper
@@ -93,8 +93,8 @@ def _gradients(frame: np.ndarray):
     return EdgeMapper().gradients(frame)
 
 
-#: From this many values on (512 x 512), :func:`_median` brackets the middle by a sample and sorts only the
-#: values in the bracket.
+#: From this many values on (512 x 512), :func:`_median` brackets the middle by a sample and
+#: sorts only the values in the bracket.
 MEDIAN_SAMPLED_FROM = 1 << 18
 
 

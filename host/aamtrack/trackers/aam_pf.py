@@ -100,8 +100,8 @@ class PFOptions:
                                    default_text="from the training residuals")
     sigma: float = option(0.2, "weight temperature sigma of eq. 17", POSITIVE)
     score_subset: int = option(8, "hierarchical scoring: score every particle on one in N texture pixels (groups of "
-                               "8 shared out by triangle size) first, then the best --rescore fraction on every pixel (1: every pixel "
-                               "for every particle, the paper's)", COUNT, metavar="N")
+                               "8 shared out by triangle size) first, then the best --rescore fraction on every "
+                               "pixel (1: every pixel for every particle, the paper's)", COUNT, metavar="N")
     rescore: float = option(0.2, "with --score-subset, the fraction of the particles (the best by the subset's score) "
                             "scored again on every pixel", FRACTION)
     occlusion_threshold: float | None = option(None, "rho above which a particle fits badly; occlusion when more "
