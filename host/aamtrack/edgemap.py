@@ -51,8 +51,8 @@ class EdgeMapper:
                 cv2.Sobel(img, cv2.CV_32F, 0, 1, dst=self._gy, ksize=3))
 
     def thresholds(self, gx: np.ndarray, gy: np.ndarray) -> tuple[float, float]:
-        """``(low, high)`` from gradients of this mapper's size (its magnitude buffer is
-        partitioned in place for the median)."""
+        """``(low, high)`` from gradients of this mapper's size (the median is taken in its
+        magnitude buffer, which it may reorder)."""
         mag = cv2.magnitude(gx, gy, magnitude=self._mag)
         high = float(np.clip(HIGH_OVER_MEDIAN * _median(mag, in_place=True), HIGH_MIN, HIGH_MAX))
         return 0.5 * high, high
@@ -127,16 +127,12 @@ def _median(a: np.ndarray, in_place: bool = False) -> float:
     lo, hi = sample[max(0, len(sample) // 2 - half)], sample[min(len(sample) - 1, len(sample) // 2 + half)]
     below = int(np.count_nonzero(a < lo))
     first, last = (k - 1 - below if n % 2 == 0 else k - below), k - below  # the middle's ranks in the bracket
-    if lo == hi:  # one value fills the bracket (a frame mostly flat): it is the middle where it spans it
-        if 0 <= first and last < int(np.count_nonzero(a == lo)):
-            return float(lo)
-        inside, first, last = np.sort(a), first + below, last + below
-    else:
-        inside = a[np.flatnonzero((a >= lo) & (a <= hi))]
-        if 0 <= first and last < inside.size:
-            inside.sort()
-        else:
-            inside, first, last = np.sort(a), first + below, last + below
+    if lo == hi and 0 <= first and last < int(np.count_nonzero(a == lo)):
+        return float(lo)  # one value fills the bracket (a frame mostly flat) and spans the middle
+    inside = a[np.flatnonzero((a >= lo) & (a <= hi))] if lo < hi else a[:0]
+    if not (0 <= first and last < inside.size):  # the bracket misses the middle: every value
+        inside, first, last = a.copy(), first + below, last + below
+    inside.sort()
     if n % 2:
         return float(inside[last])
     return float(np.mean(np.array([inside[first], inside[last]], dtype=a.dtype)))
