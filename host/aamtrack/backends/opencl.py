@@ -560,6 +560,8 @@ class OpenCLBackend(Backend):
         self._programs: dict = {}  # (source hash, options, devices) -> Program, for this backend's context only
         self._kernels: dict = {}  # (file, options, name) -> DeviceKernel
         self._bufs: dict = {}
+        #: events of the copies not yet waited for (:meth:`_to_device`, :meth:`_finish`)
+        self._in_flight: list = []
         #: Tests set this: outputs are pre-filled with NaN (ints with -1) so an unwritten one shows.
         self.prefill_outputs = False
 
@@ -676,9 +678,14 @@ class OpenCLBackend(Backend):
         return self.small_queue if samples <= limit else self.queue
 
     def _to_device(self, name: str, a, dtype, queue):
+        """``a`` as ``dtype`` in scratch buffer ``name``, copied without waiting: the operation's
+        last copy back (:meth:`_finish`) waits for the whole chain, the queue being in order.
+        On the threaded device each blocking copy is a hand-over to its threads and back (about
+        35 us on a 2-vCPU AMD EPYC, against 3.5 us on the host-thread device)."""
         a = np.ascontiguousarray(a, dtype=dtype)
         buf = self._buffer(name, a.nbytes)
-        self.cl.enqueue_copy(queue, buf, a)
+        # the event holds `a` until the copy is done (pyopencl's NannyEvent)
+        self._in_flight.append(self.cl.enqueue_copy(queue, buf, a, is_blocking=False))
         return buf
 
     def _outputs(self, queue, *specs):
@@ -699,8 +706,13 @@ class OpenCLBackend(Backend):
         (``label=None``: not recorded, as for the variant timings)."""
         if self.profile and label is not None:
             self.events.append((label, event))
-        for host, buf in outputs:
-            self.cl.enqueue_copy(queue, host, buf)
+        # only the last copy blocks: on an in-order queue every command before it is then done
+        for i, (host, buf) in enumerate(outputs):
+            last = i == len(outputs) - 1
+            ev = self.cl.enqueue_copy(queue, host, buf, is_blocking=last)
+            if not last:
+                self._in_flight.append(ev)
+        self._in_flight.clear()
         return [host for host, _ in outputs]
 
     def profile_times(self) -> dict:
