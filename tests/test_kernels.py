@@ -1121,6 +1121,47 @@ def test_both_queues_compute_the_same(device, variant):
         np.testing.assert_array_equal(got_e.dist, exp_e.dist)
 
 
+def test_an_image_buffer_is_reused_only_once_no_handle_holds_it(device):
+    """A frame's (or edge map's) buffer goes back to the backend when its handle is dropped, and
+    the next image of that size is copied into it: what either queue computes there is the new
+    image's, not the old one's, and a buffer whose handle is alive is not handed out again."""
+    from aamtrack.backends.numpy_backend import edge_search
+    be = backend_or_skip(device, "runs-4byte")
+    rng = np.random.default_rng(78)
+    ref_pts, tables = random_tables(rng, target_pixels=1500, n_modes=4)
+    w, h = 97, 83
+    frames = [frame_of(rng, w, h) for _ in range(3)]
+    shapes = random_shapes(rng, ref_pts, 23, w, h, off_fraction=0.3).astype(np.float32)
+    c = rng.normal(size=(len(shapes), tables.n_modes)).astype(np.float32)
+    ref, rh = reference(tables)
+    hd = be.prepare(tables)
+    first = be.upload(frames[0])
+    buf = first.data
+    kept = be.upload(frames[1])
+    assert kept.data is not buf
+    del first
+    third = be.upload(frames[2])
+    assert third.data is buf
+    edge_maps = [rng.uniform(size=(h, w)) < 0.05 for _ in range(2)]
+    pts = rng.uniform([-5, -5], [w + 5, h + 5], size=(9, 17, 2)).astype(np.float32)
+    ang = rng.uniform(0, 2 * np.pi, size=(9, 17))
+    nrm = np.stack([np.cos(ang), np.sin(ang)], axis=-1).astype(np.float32)
+    old_edges = be.upload_edges(edge_maps[0])
+    ebuf = old_edges.data
+    del old_edges
+    edges = be.upload_edges(edge_maps[1])
+    assert edges.data is ebuf
+    exp_e = edge_search(edge_maps[1], pts, nrm, 9)
+    for queue in {be.queue, be.small_queue}:
+        be.queue_for = lambda samples, limit=None, q=queue: q
+        for fh, frame in ((kept, frames[1]), (third, frames[2])):
+            exp = ref.score(rh, frame, shapes.astype(np.float64), c.astype(np.float64), 4.0)
+            check_close(f"E ({queue.device.name})", be.score(hd, fh, shapes, c, 4.0).E, exp.E, E_RTOL)
+        got_e = be.edge_search(edges, pts, nrm, 9)
+        np.testing.assert_array_equal(got_e.found, exp_e.found)
+        np.testing.assert_array_equal(got_e.dist, exp_e.dist)
+
+
 def test_small_launches_take_the_host_thread_queue(device):
     be = OpenCLBackend(device=device)
     if be.small_queue is be.queue:

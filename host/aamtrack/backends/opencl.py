@@ -21,6 +21,7 @@ import logging
 import os
 import re
 import time
+import weakref
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -71,6 +72,10 @@ SMALL_EDGE_SAMPLES = 20_000
 
 #: Work-items per work-group of the edge search (one point each).
 EDGE_LOCAL_SIZE = 64
+
+#: Image buffers kept for reuse, at most this many of one size: a tracker holds a frame, its
+#: coarser level and an edge map at a time.
+IMAGE_POOL_PER_SIZE = 4
 
 #: OpenCL C scalar types of kernel arguments and the NumPy types pyopencl packs them as.
 SCALAR_TYPES = {"int": np.int32, "uint": np.uint32, "float": np.float32}
@@ -560,6 +565,8 @@ class OpenCLBackend(Backend):
         self._programs: dict = {}  # (source hash, options, devices) -> Program, for this backend's context only
         self._kernels: dict = {}  # (file, options, name) -> DeviceKernel
         self._bufs: dict = {}
+        #: image buffers no handle holds, by size in bytes (:meth:`_image_buffer`)
+        self._free_images: dict = {}
         #: events of the copies not yet waited for (:meth:`_to_device`, :meth:`_finish`)
         self._in_flight: list = []
         #: Tests set this: outputs are pre-filled with NaN (ints with -1) so an unwritten one shows.
@@ -654,15 +661,45 @@ class OpenCLBackend(Backend):
         handle.by_variant[key] = data
         return data
 
+    def upload(self, frame) -> UploadedImage:
+        return self._pooled(super().upload(frame))
+
+    def upload_edges(self, edges) -> UploadedImage:
+        return self._pooled(super().upload_edges(edges))
+
     def _upload(self, frame):
-        return self._const(frame, np.float32)
+        return self._image_buffer(frame, np.float32)
 
     def _upload_edges(self, edges):
-        return self._const(edges, np.uint8)
+        return self._image_buffer(edges, np.uint8)
+
+    def _image_buffer(self, a, dtype):
+        """A buffer holding image ``a``: one of this size that no handle holds any more, else a
+        new one. A new buffer's memory is paged in as it is filled: a 1440 x 1080 frame took 1.7
+        ms a frame that way in a tracker, against 0.56 ms copied into a kept buffer."""
+        a = np.ascontiguousarray(a, dtype=dtype)
+        free = self._free_images.get(a.nbytes)
+        if not free:
+            return self._const(a, dtype)
+        buf = free.pop()
+        # blocking, so that a launch on either queue reads the frame (3.5 us on the host-thread device)
+        self.cl.enqueue_copy(self.small_queue, buf, a)
+        return buf
+
+    def _pooled(self, image: UploadedImage) -> UploadedImage:
+        """``image``, its buffer handed back for reuse once nothing holds the handle."""
+        weakref.finalize(image, self._release_image, image.data).atexit = False
+        return image
+
+    def _release_image(self, buf) -> None:
+        free = self._free_images.setdefault(buf.size, [])
+        if len(free) < IMAGE_POOL_PER_SIZE:
+            free.append(buf)
 
     # -- scratch and profiling ------------------------------------------------------------------
     def _buffer(self, name: str, nbytes: int):
-        """A grow-only scratch buffer (every copy back is blocking, so one at a time suffices)."""
+        """A grow-only scratch buffer (every operation ends with a blocking copy back, so one at a time
+        suffices)."""
         buf = self._bufs.get(name)
         if buf is None or buf.size < nbytes:
             buf = self.cl.Buffer(self.context, self.cl.mem_flags.READ_WRITE, size=max(nbytes, 4))
