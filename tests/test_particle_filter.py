@@ -205,3 +205,29 @@ def test_hierarchical_scoring_rescores_the_best_on_every_pixel(model, sequence, 
     np.testing.assert_allclose(robust[best_r], full_r[best_r], rtol=1e-6)
     np.testing.assert_allclose(robust[rest_r], model.n_pixels / m_sub * sub_r[rest_r], rtol=1e-6)
     assert not np.allclose(full_r, a.E)  # it is the robust error, not eq. 4's
+
+
+def test_redetection_searches_at_the_scale_last_reported(model, sequence):
+    """While the object is lost the estimate random-walks (and can settle on an occluder of
+    another size); the re-detection's scale range is centred on the last estimate reported as
+    the object, and the search finds it there."""
+    be = get_backend("opencl")
+    pf = AAMParticleFilter(model, be, PFOptions(n_particles=100, seed=0))
+    frames = sequence.frames.astype(np.float32)
+    pf.start(frames[0], sequence.landmarks[0])
+    for t in range(1, 4):
+        r = pf.step(frames[t])
+    assert not r.occluded
+    reported = float(pf.last_scale)
+    np.testing.assert_allclose(reported, pf.p_est[:2] @ [1, 0] + 1, rtol=0.05)
+    # the estimate wandered to 0.6 of that scale (as onto a smaller face)
+    s = 1 + pf.p_est[0]
+    pf.p_est = pf.p_est.copy()
+    pf.p_est[:2] = [0.6 * s - 1, 0.6 * pf.p_est[1]]
+    seen = []
+    detect = pf.detector.detect
+    pf.detector.detect = lambda frame, scale=None, **kw: seen.append(scale) or detect(frame, scale=scale, **kw)
+    res = pf._redetect(be.as_frame(frames[4]), r)
+    assert seen == [reported]
+    assert res.info["redetected"] and not res.occluded
+    assert pf.last_scale == pytest.approx(float(np.hypot(1 + res.pose[0], res.pose[1])))

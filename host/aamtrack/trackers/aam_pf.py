@@ -30,9 +30,10 @@ Beyond the paper (each can be turned off, and ``--paper`` turns them all off):
   the short search ends the occlusion: as an occluder leaves, the cloud lags on its edge and
   only the few recovered particles are on the object;
 - re-detection: after ``redetect_after`` frames reported occluded, every ``redetect_every``-th
-  frame runs the global search of :class:`~aamtrack.detection.Detector` over the whole frame;
-  where its fit passes the check, the filter restarts there (the object came back somewhere
-  the random walk did not reach);
+  frame runs the global search of :class:`~aamtrack.detection.Detector` over the whole frame,
+  at scales around that of the last estimate reported as the object (not the current one,
+  which may have followed an occluder of another size); where its fit passes the check, the
+  filter restarts there (the object came back somewhere the random walk did not reach);
 - partial-occlusion weights: when every particle fits badly by its total error, but the best of
   them still has under 70% of its pixels as outliers by the robust error (a partial occluder),
   the particles are weighed by the robust error instead of uniformly (scored hierarchically
@@ -236,6 +237,9 @@ class AAMParticleFilter(Tracker):
         self._detector: Detector | None = None
         #: frames in a row reported occluded (re-detection starts after ``redetect_after``)
         self.lost_frames = 0
+        #: the pose scale of the last estimate reported as the object: a re-detection searches
+        #: around it (the estimate itself may have wandered onto an occluder meanwhile)
+        self.last_scale: float | None = None
         #: frames in a row, since the last good estimate, on which nothing of the object was
         #: seen (the partial-occlusion weights stop at ``UNSEEN_LIMIT``)
         self.unseen = 0
@@ -469,6 +473,8 @@ class AAMParticleFilter(Tracker):
         self.lost_frames = self.lost_frames + 1 if reported else 0
         if not self.occluded and not reported:
             self.unseen = 0  # a good estimate: a partial occlusion from here is followed
+        if not reported:
+            self.last_scale = float(sh.pose_scale_angle(p_est)[0])
         return FrameResult(self.index, self.model.image_shape(p_est, c_est), reported, error, p_est, c_est, info)
 
     def _restart(self, fit) -> None:
@@ -478,6 +484,7 @@ class AAMParticleFilter(Tracker):
         self.P, self.C = self._around(fit.pose, fit.appearance)
         self.occluded, self.occluded_frames, self.estimate_fits, self.lost_frames = False, 0, True, 0
         self.unseen = 0
+        self.last_scale = float(sh.pose_scale_angle(fit.pose)[0])
 
     def _error_of(self, frame, p, c) -> float:
         return float(self.fitter.residuals(frame, p[None], c[None]).E[0])
@@ -492,7 +499,8 @@ class AAMParticleFilter(Tracker):
 
     def _redetect(self, frame, res: FrameResult) -> FrameResult:
         """Search the whole frame; where the object is found, restart the filter on it."""
-        det = self.detector.detect(frame, scale=float(sh.pose_scale_angle(self.p_est)[0]))
+        scale = self.last_scale if self.last_scale is not None else float(sh.pose_scale_angle(self.p_est)[0])
+        det = self.detector.detect(frame, scale=scale)
         res.info.update(redetected=bool(det.verdict.good), detection_ms=1e3 * det.seconds)
         if not det.verdict.good:
             return res
