@@ -231,3 +231,27 @@ def test_redetection_searches_at_the_scale_last_reported(model, sequence):
     assert seen == [reported]
     assert res.info["redetected"] and not res.occluded
     assert pf.last_scale == pytest.approx(float(np.hypot(1 + res.pose[0], res.pose[1])))
+
+
+@pytest.mark.parametrize("limit, rescored", [(20, 20), (0, 100), (500, 100)])
+def test_hierarchical_scoring_rescores_at_most_the_limit(model, sequence, limit, rescored):
+    """``rescore_limit`` caps how many of the best by the subset's score are scored again on
+    every pixel (0: no cap); the others keep the subset's score scaled. The default cap is
+    2000, which 0.2 of 10,000 particles reaches and no default cloud below it."""
+    be = get_backend("opencl")
+    assert PFOptions().rescore_limit == 2000
+    pf = AAMParticleFilter(model, be, PFOptions(n_particles=200, seed=3, rescore=0.5, rescore_limit=limit))
+    frame = be.upload(sequence.frames[5].astype(np.float32))
+    fit = pf.fitter.fit_from_shape(sequence.frames[5], sequence.landmarks[5])
+    P, C = pf._around(fit.pose, fit.appearance)
+    C = model.clip_appearance(C)
+    shapes = model.image_shape(P, C)
+    E = np.asarray(pf._hierarchical_scores(frame, shapes, C, None)[0])
+    handle, m_sub = pf.subset
+    sub = be.score(handle, frame, shapes, C, pf.opt.sigma_s)
+    full = np.asarray(be.score(pf.prepared, frame, shapes, C, pf.opt.sigma_s).E, np.float64)
+    best = np.argsort(np.asarray(sub.rho, np.float64), kind="stable")[:rescored]
+    rest = np.setdiff1d(np.arange(200), best)
+    np.testing.assert_allclose(E[best], full[best], rtol=1e-6)
+    np.testing.assert_allclose(E[rest], model.n_pixels / m_sub * np.asarray(sub.E, np.float64)[rest], rtol=1e-6)
+    assert not np.allclose(E[rest], full[rest], rtol=1e-3)  # the subset's estimate is not the full score

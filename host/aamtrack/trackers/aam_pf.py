@@ -81,8 +81,11 @@ class PFOptions:
     ``rescore``: 1 in 8 pixels, then the best fifth on every pixel, tracked bench/real.py's
     sequences as every pixel did (every row and seed the same but face-distractor's, one false
     alarm fewer on two seeds), the synthetic ones within seed noise and the demo the same; with
-    the best tenth the demo had one false alarm more. Each field's help says the rest; values
-    are checked when the options are made.
+    the best tenth the demo had one false alarm more. ``rescore_limit``: the best fifth is 2000
+    particles at 10,000 and none fewer below; at 100,000 the best 2000 (a fiftieth) tracked
+    bench/real.py's six sequences as the best fifth did (every column the same) and the
+    synthetic ones within 0.0001 of median error, at 1.6-1.7x the frame rate. Each field's help
+    says the rest; values are checked when the options are made.
     """
 
     n_particles: int = particles_option(1000)
@@ -105,6 +108,8 @@ class PFOptions:
                                "pixel (1: every pixel for every particle, the paper's)", COUNT, metavar="N")
     rescore: float = option(0.2, "with --score-subset, the fraction of the particles (the best by the subset's score) "
                             "scored again on every pixel", FRACTION)
+    rescore_limit: int = option(2000, "with --score-subset, at most this many particles scored again on every pixel "
+                                "(0: no limit)", ITERATIONS, metavar="N")
     occlusion_threshold: float | None = option(None, "rho above which a particle fits badly; occlusion when more "
                                                "than half do", POSITIVE, metavar="RHO", default_text="rho at E = 0.8 m")
     estimate: str = option("mean", "the estimate: the weighted mean or the best particle", choices=("mean", "best"))
@@ -302,7 +307,7 @@ class AAMParticleFilter(Tracker):
         """``E``, ``rho`` (float64) and ``n_outside`` (int32) of every particle: on the pixel
         subset, scaled to the whole texture (``E`` and the outside count by ``m / m_sub``; ``rho``
         with ``sigma_s`` scaled by ``sqrt(m_sub / m)``, which is the same), then the best
-        ``rescore`` fraction by that on every pixel. ``robust``: the robust error's
+        ``rescore`` fraction by that (at most ``rescore_limit`` of them) on every pixel. ``robust``: the robust error's
         ``sigma_p`` (its ``E`` then), or ``None`` for eq. 4's."""
         m = self.model.n_pixels
         handle, m_sub = self.subset
@@ -312,6 +317,8 @@ class AAMParticleFilter(Tracker):
         rho = np.asarray(sub.rho, dtype=np.float64)
         n_outside = np.rint(ratio * np.asarray(sub.n_outside)).astype(np.int32)
         k = max(1, int(np.ceil(self.opt.rescore * len(shapes))))
+        if self.opt.rescore_limit > 0:
+            k = min(k, self.opt.rescore_limit)
         key = np.where(np.isfinite(rho), rho, np.inf)
         # the k best (a partition: a full sort of 10^5 particles costs more than their weights)
         best = np.argpartition(key, k - 1)[:k] if k < len(key) else np.arange(len(key))
