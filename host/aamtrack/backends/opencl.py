@@ -675,8 +675,8 @@ class OpenCLBackend(Backend):
 
     def _image_buffer(self, a, dtype):
         """A buffer holding image ``a``: one of this size that no handle holds any more, else a
-        new one. A new buffer's memory is paged in as it is filled: a 1440 x 1080 frame took 1.7
-        ms a frame that way in a tracker, against 0.56 ms copied into a kept buffer."""
+        new one. A kept buffer is only copied into, where a new one is allocated and paged in
+        as it is filled (the whole command on a 1440 x 1080 video: aam-pf 1.03x as fast)."""
         a = np.ascontiguousarray(a, dtype=dtype)
         free = self._free_images.get(a.nbytes)
         if not free:
