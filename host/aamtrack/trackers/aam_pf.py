@@ -242,8 +242,9 @@ class AAMParticleFilter(Tracker):
         self._detector: Detector | None = None
         #: frames in a row reported occluded (re-detection starts after ``redetect_after``)
         self.lost_frames = 0
-        #: the pose scale of the last estimate reported as the object: a re-detection searches
-        #: around it (the estimate itself may have wandered onto an occluder meanwhile)
+        #: the pose scale of the last estimate reported as the object (set by :meth:`start`): a
+        #: re-detection searches around it (the estimate itself may have wandered onto an
+        #: occluder meanwhile)
         self.last_scale: float | None = None
         #: frames in a row, since the last good estimate, on which nothing of the object was
         #: seen (the partial-occlusion weights stop at ``UNSEEN_LIMIT``)
@@ -506,8 +507,7 @@ class AAMParticleFilter(Tracker):
 
     def _redetect(self, frame, res: FrameResult) -> FrameResult:
         """Search the whole frame; where the object is found, restart the filter on it."""
-        scale = self.last_scale if self.last_scale is not None else float(sh.pose_scale_angle(self.p_est)[0])
-        det = self.detector.detect(frame, scale=scale)
+        det = self.detector.detect(frame, scale=self.last_scale)
         res.info.update(redetected=bool(det.verdict.good), detection_ms=1e3 * det.seconds)
         if not det.verdict.good:
             return res
