@@ -255,3 +255,18 @@ def test_hierarchical_scoring_rescores_at_most_the_limit(model, sequence, limit,
     np.testing.assert_allclose(E[best], full[best], rtol=1e-6)
     np.testing.assert_allclose(E[rest], model.n_pixels / m_sub * np.asarray(sub.E, np.float64)[rest], rtol=1e-6)
     assert not np.allclose(E[rest], full[rest], rtol=1e-3)  # the subset's estimate is not the full score
+
+
+def test_the_frame_median_is_numpys():
+    from aamtrack.trackers.aam_pf import median
+
+    rng = np.random.default_rng()
+    for n in (1, 2, 3, 100, 101, 1000):
+        x = rng.normal(size=n)
+        assert median(x) == float(np.median(x))
+        ints = rng.integers(0, 50, n).astype(np.int32)
+        assert median(ints) == float(np.median(ints))
+        x[rng.integers(n)] = np.nan
+        assert np.isnan(median(x)) and np.isnan(np.median(x))
+        x[:] = np.inf
+        assert median(x) == np.inf

@@ -28,6 +28,7 @@ object stay below 0.12 of ``E_ref`` and about 1.6 sd, fits on occluders reach 2.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -96,8 +97,11 @@ class FitCheck:
         self.e_ref = float(model.stats.get("E_small_perturbation_median", 0.4 * m)) or 0.4 * m
 
     def __call__(self, error: float, appearance: np.ndarray) -> Verdict:
-        good, ratio, app = self._check(np.array([error]), np.asarray(appearance)[None])
-        return Verdict(bool(good[0]), float(ratio[0]), float(app[0]))
+        # :meth:`_check` of one fit, in scalars (a tracker checks a fit every frame)
+        ratio = float(error) / self.e_ref
+        app = float(np.sqrt(np.mean((np.asarray(appearance, dtype=np.float64) / self.model.appearance_sd) ** 2)))
+        good = math.isfinite(ratio) and ratio < self.opt.accept_error and app <= self.opt.accept_appearance
+        return Verdict(bool(good), ratio, app)
 
     def passes(self, E: np.ndarray, C: np.ndarray) -> np.ndarray:
         """The check of many fits at once: ``E (K,)``, ``C (K, k)`` -> ``(K,) bool``."""

@@ -114,6 +114,7 @@ class TrackWriter:
         self.n_points = int(n_points)
         self.fh = open(self.file.tmp, "w", newline="\n")
         cols = ",".join(f"x{i},y{i}" for i in range(self.n_points))
+        self._row_format = ",".join(["%.3f"] * (2 * self.n_points))  # x0,y0,x1,... at three decimals
         self.rows = 0
         self._write(f"frame,occluded,{cols}\n")
 
@@ -131,7 +132,8 @@ class TrackWriter:
             if s.shape != (self.n_points, 2) or not np.all(np.isfinite(s)):
                 coords = "," * (2 * self.n_points - 1)
             else:
-                coords = ",".join(f"{v:.3f}" for v in s.ravel())
+                # one %-format of Python floats: a third of the time of a format per NumPy scalar
+                coords = self._row_format % tuple(s.ravel().tolist())
         self._write(f"{index},{int(bool(occluded))},{coords}\n")
         self.rows += 1
 

@@ -25,6 +25,7 @@ float32); the NumPy reference returns float64. Counts are int32, ``found`` is bo
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -399,7 +400,7 @@ class Backend(ABC):
         The model's tables need :class:`SearchTables`."""
         model, f, P, C = self._states(model, frame, P, C, "search")
         damping = np.asarray(damping, dtype=np.float64).ravel()
-        if damping.size == 0 or not np.all(np.isfinite(damping) & (damping > 0)):
+        if not _positive_finite(damping):
             raise ValueError(f"damping must be positive factors, got {damping}")
         tol = float(tol)
         if not (np.isfinite(tol) and tol >= 0):
@@ -408,7 +409,7 @@ class Backend(ABC):
             if int(v) != v or v < 0:
                 raise ValueError(f"{name} must be a non-negative whole number, got {v}")
         lm_damping = np.asarray(lm_damping, dtype=np.float64).ravel()
-        if lm_damping.size == 0 or not np.all(np.isfinite(lm_damping) & (lm_damping > 0)):
+        if not _positive_finite(lm_damping):
             raise ValueError(f"lm_damping must be positive numbers, got {lm_damping}")
         gradient_step = float(gradient_step)
         if not (np.isfinite(gradient_step) and gradient_step > 0):
@@ -667,6 +668,14 @@ def lm_solutions(JtJ: np.ndarray, g: np.ndarray, lm_damping: np.ndarray) -> np.n
             except np.linalg.LinAlgError:
                 continue
         return np.array(x).reshape(len(x), len(g))
+
+
+def _positive_finite(values: np.ndarray) -> bool:
+    """Whether a short 1-D array (a search's damping factors) is non-empty, finite and positive;
+    in Python floats: a search is called several times a frame, and the array reductions took
+    four times as long."""
+    v = values.tolist()
+    return bool(v) and all(math.isfinite(x) and x > 0 for x in v)
 
 
 def _check_shapes(shapes, n_points: int) -> np.ndarray:

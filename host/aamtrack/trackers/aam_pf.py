@@ -186,6 +186,19 @@ class Measurement:
         return Measurement(*(getattr(self, name)[rows] for name in ("P", "C", "E", "rho", "logw", "bad", "n_outside")))
 
 
+def median(a: np.ndarray) -> float:
+    """``float(np.median(a))`` of a 1-D array (NaN where it holds one), by one partition: for a
+    frame's hundred particles 3 us where ``np.median``'s general path takes 19."""
+    a = np.asarray(a)
+    n = a.size
+    mid = [n // 2] if n % 2 else [n // 2 - 1, n // 2]
+    inexact = np.issubdtype(a.dtype, np.inexact)
+    part = np.partition(a, mid + [-1] if inexact else mid)  # a NaN sorts last
+    if inexact and np.isnan(part[-1]):
+        return float("nan")
+    return float(part[mid[0]]) if n % 2 else (float(part[mid[0]]) + float(part[mid[1]])) / 2
+
+
 def bytes_per_particle(model: AppearanceModel) -> int:
     """Host memory a particle costs per frame (its state and noise in a few float64 copies, its
     shape in float64 and float32, its scores), for the check before a run."""
@@ -251,28 +264,34 @@ class AAMParticleFilter(Tracker):
         self.unseen = 0
 
     # -- prediction -------------------------------------------------------------------------------
-    def _noise(self, n: int, pose_scale: np.ndarray, factor: float = 1.0):
-        """Reference-frame pose steps ``(n, 4)`` and appearance steps ``(n, k)``.
+    def _noise(self, n: int, pose_scale: np.ndarray, factor: float = 1.0) -> np.ndarray:
+        """State steps ``(n, 4 + k)``: reference-frame pose steps, then appearance steps.
 
         ``pose_scale`` (scalar or ``(n,)``): the scale of the poses the steps are composed with,
-        which converts a translation in image pixels into reference-frame units."""
+        which converts a translation in image pixels into reference-frame units. Written into
+        one array (no stacking of the parts: at 10^4 particles the stacks cost a quarter as much
+        as drawing the numbers)."""
         o = self.opt
-        u = self.rng.standard_normal((n, 4 + self.model.n_modes)) * factor
+        k = self.model.n_modes
+        u = self.rng.standard_normal((n, 4 + k)) * factor
         ds = 1 + o.scale_noise * u[:, 0]
         da = o.rotation_noise * u[:, 1]
         if o.translation_noise is None:
             t = 0.02 * self.model.reference_size  # 2% of the object's size, whatever its scale
         else:
             t = o.translation_noise / np.maximum(pose_scale, 1e-6)
-        dp = np.stack([ds * np.cos(da) - 1, ds * np.sin(da), t * u[:, 2], t * u[:, 3]], axis=1)
-        dc = o.appearance_noise * self.model.appearance_sd * u[:, 4:]
-        return dp, dc
+        step = np.empty((n, 4 + k))
+        step[:, 0] = ds * np.cos(da) - 1
+        step[:, 1] = ds * np.sin(da)
+        step[:, 2] = t * u[:, 2]
+        step[:, 3] = t * u[:, 3]
+        np.multiply(o.appearance_noise * self.model.appearance_sd, u[:, 4:], out=step[:, 4:])
+        return step
 
     def _around(self, p: np.ndarray, c: np.ndarray, factor: float = 1.0):
-        """``N`` particles: the state ``p (4,)``, ``c (k,)`` plus process noise."""
-        n = self.opt.n_particles
-        dp, dc = self._noise(n, sh.pose_scale_angle(p)[0], factor)
-        return apply_update(np.broadcast_to(p, (n, 4)), np.broadcast_to(c, (n, self.model.n_modes)), np.hstack([dp, dc]))
+        """``N`` particles: the state ``p (4,)``, ``c (k,)`` plus process noise (the state
+        broadcasts against the steps)."""
+        return apply_update(p, c, self._noise(self.opt.n_particles, sh.pose_scale_angle(p)[0], factor))
 
     def _predict(self, frame):
         if self.estimate_fits:
@@ -281,8 +300,7 @@ class AAMParticleFilter(Tracker):
             return self._around(step.P[0], step.C[0])
         # eq. 15: a random walk of every particle, its spread growing while the object is hidden
         factor = min(1.0 + self.opt.occlusion_spread * self.occluded_frames, self.opt.max_spread)
-        dp, dc = self._noise(self.opt.n_particles, sh.pose_scale_angle(self.P)[0], factor)
-        return apply_update(self.P, self.C, np.hstack([dp, dc]))
+        return apply_update(self.P, self.C, self._noise(self.opt.n_particles, sh.pose_scale_angle(self.P)[0], factor))
 
     # -- measurement ------------------------------------------------------------------------------
     def _measure(self, frame, P, C, cloud: bool = False) -> Measurement:
@@ -402,7 +420,7 @@ class AAMParticleFilter(Tracker):
         return np.log1p(E / (0.5 * m.n_pixels * sp2))
 
     def _update_occlusion(self, meas: Measurement) -> None:
-        n_bad = int(np.sum(meas.bad))
+        n_bad = int(np.count_nonzero(meas.bad))
         self.occluded = n_bad > len(meas.bad) / 2
         # The spread grows while nothing fits; once a particle fits again it restarts, so the
         # cloud gathers around the object and the next frame can end the occlusion.
@@ -459,9 +477,9 @@ class AAMParticleFilter(Tracker):
         p_est, c_est, error = self._estimate(frame, meas, weights.w)
         self.estimate_fits = self._estimate_fits(frame, p_est, c_est)
         reported = self.occluded
-        info = {"n_bad": int(np.sum(meas.bad)), "ess": weights.ess, "degenerate": weights.degenerate,
-                "min_rho": float(np.min(meas.rho)), "median_rho": float(np.median(meas.rho)),
-                "n_outside_median": int(np.median(meas.n_outside))}
+        info = {"n_bad": int(np.count_nonzero(meas.bad)), "ess": weights.ess, "degenerate": weights.degenerate,
+                "min_rho": float(meas.rho.min()), "median_rho": median(meas.rho),
+                "n_outside_median": int(median(meas.n_outside))}
         found = self._found_while_occluded(frame, meas, p_est, c_est) if self.opt.verify and self.occluded else None
         if found is not None:
             # the object as trained is seen again: the occlusion is over
