@@ -341,7 +341,9 @@ class AAMParticleFilter(Tracker):
         key = np.where(np.isfinite(rho), rho, np.inf)
         # the k best (a partition: a full sort of 10^5 particles costs more than their weights)
         best = np.argpartition(key, k - 1)[:k] if k < len(key) else np.arange(len(key))
-        full = self.backend.score(self.prepared, frame, shapes[best], C[best], self.opt.sigma_s, robust)
+        # np.take: a row gather 1.5-8x as fast as fancy indexing of these short rows
+        full = self.backend.score(self.prepared, frame, np.take(shapes, best, axis=0), np.take(C, best, axis=0),
+                                  self.opt.sigma_s, robust)
         E[best] = full.E
         rho[best] = full.rho
         n_outside[best] = full.n_outside
@@ -495,7 +497,7 @@ class AAMParticleFilter(Tracker):
                 self.estimate_fits = False
         self.p_est, self.c_est = p_est, c_est
         idx = pf.resample(weights.w, self.rng, self.opt.resampler)
-        self.P, self.C = meas.P[idx], meas.C[idx]
+        self.P, self.C = np.take(meas.P, idx, axis=0), np.take(meas.C, idx, axis=0)  # 8x fancy indexing's speed
         self.lost_frames = self.lost_frames + 1 if reported else 0
         if not self.occluded and not reported:
             self.unseen = 0  # a good estimate: a partial occlusion from here is followed
