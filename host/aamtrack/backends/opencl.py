@@ -839,15 +839,15 @@ class OpenCLBackend(Backend):
                              np.float32(tol), np.int32(max_iter), np.int32(lm_steps), lm_buf, np.int32(len(lm_damping)),
                              np.float32(gradient_step), shape_scratch, r_scratch, jac_scratch, *(buf for _, buf in outs))
         r, rec = self._finish("search", ev, outs, q)
-        ints = rec[:, 4 + k + 1:n_rec].view(np.int32)  # n_outside, iterations, steps, converged, lm steps
-        steps, lm_taken = ints[:, 2].copy(), ints[:, 4].copy()
+        # n_outside, iterations, steps, converged, lm steps: one copy, its columns taken apart
+        ints = rec[:, 4 + k + 1:n_rec].view(np.int32).T.copy()
         # the slots past a state's last step hold whatever the buffer held (signalling-NaN bit
         # patterns among it): masked before the cast, which would raise an invalid-value warning
-        written = np.arange(n_hist)[None, :] <= (steps + lm_taken)[:, None]
-        history = np.where(written, rec[:, n_rec:], np.float32(np.nan)).astype(np.float64)
-        return SearchResult(rec[:, :4].astype(np.float64), rec[:, 4:4 + k].astype(np.float64), r,
-                            rec[:, 4 + k].astype(np.float64), ints[:, 0].copy(), ints[:, 1].copy(), steps,
-                            ints[:, 3] != 0, lm_taken, history)
+        hist = rec[:, n_rec:]
+        hist[np.arange(n_hist)[None, :] > (ints[2] + ints[4])[:, None]] = np.nan
+        state = rec[:, :4 + k + 1].astype(np.float64)  # p, c and E in one cast
+        return SearchResult(state[:, :4], state[:, 4:4 + k], r, state[:, 4 + k], ints[0], ints[1], ints[2],
+                            ints[3] != 0, ints[4], hist.astype(np.float64))
 
     def _search_scratch(self, d, n: int, k: int, n_points: int):
         """The search and Jacobian kernels' work space for ``n`` states: two shapes each (image and
