@@ -122,3 +122,17 @@ def test_fit_check_limits(model):
         CheckOptions(accept_error=0)
     with pytest.raises(InputError):
         DetectionOptions(n_scales=0)
+
+
+def test_the_check_of_one_fit_is_the_check_of_many(model):
+    check = FitCheck(model)
+    rng = np.random.default_rng()
+    E = check.e_ref * np.concatenate([rng.uniform(0, 4, 40), [np.nan, np.inf, 0.0]])
+    C = rng.normal(size=(len(E), model.n_modes)) * model.appearance_sd * rng.uniform(0, 3, (len(E), 1))
+    C[-1] = 0.0  # the last fit is the mean appearance with no error: it passes; the NaN one does not
+    good, ratio, app = check._check(E, C)
+    assert good[-1] and not good[-3]
+    for i in range(len(E)):
+        v = check(E[i], C[i])
+        assert v.good == good[i] and v.appearance_sd == app[i]
+        assert v.error_ratio == ratio[i] or (np.isnan(v.error_ratio) and np.isnan(ratio[i]))
