@@ -192,8 +192,12 @@ class AppearanceModel:
             lead = np.broadcast_shapes(lead, c.shape[:-1])
             p, c = np.broadcast_to(p, lead + (4,)), np.broadcast_to(c, lead + (k,))
         P, C = p.reshape(-1, 4), c.reshape(-1, k)
-        sb = P[:, :2] + [1.0, 0.0]  # (1 + a, b)
-        f = np.concatenate([sb[:, :1] * C, sb[:, 1:] * C, sb, P[:, 2:]], axis=1)
+        # f written in place (the products and a concatenation took 5 of 13 ms at 10^5 states)
+        f = np.empty((len(P), 2 * k + 4))
+        np.add(P[:, 0:1], 1.0, out=f[:, 2 * k:2 * k + 1])  # 1 + a
+        f[:, 2 * k + 1:] = P[:, 1:]  # b, t_x, t_y
+        np.multiply(f[:, 2 * k:2 * k + 1], C, out=f[:, :k])
+        np.multiply(P[:, 1:2], C, out=f[:, k:2 * k])
         return (f @ self._pose_shape_matrix()).reshape(lead + (n, 2))
 
     def _pose_shape_matrix(self) -> np.ndarray:

@@ -80,6 +80,12 @@ def pose_from_similarity(scale: float, angle: float, tx: float, ty: float) -> np
     return np.array([scale * np.cos(angle) - 1, scale * np.sin(angle), tx, ty])
 
 
+def pose_scale(pose: np.ndarray) -> np.ndarray:
+    """Scale factor of ``(..., 4)`` poses (:func:`pose_scale_angle`'s first, without the angle)."""
+    pose = np.asarray(pose, dtype=np.float64)
+    return np.hypot(1 + pose[..., 0], pose[..., 1])
+
+
 def pose_scale_angle(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Scale factor and rotation angle (radians) of ``(..., 4)`` poses."""
     pose = np.asarray(pose, dtype=np.float64)

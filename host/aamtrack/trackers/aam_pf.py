@@ -264,22 +264,25 @@ class AAMParticleFilter(Tracker):
         self.unseen = 0
 
     # -- prediction -------------------------------------------------------------------------------
-    def _noise(self, n: int, pose_scale: np.ndarray, factor: float = 1.0) -> np.ndarray:
+    def _noise(self, n: int, poses: np.ndarray, factor: float = 1.0) -> np.ndarray:
         """State steps ``(n, 4 + k)``: reference-frame pose steps, then appearance steps.
 
-        ``pose_scale`` (scalar or ``(n,)``): the scale of the poses the steps are composed with,
-        which converts a translation in image pixels into reference-frame units. Written into
-        one array (no stacking of the parts: at 10^4 particles the stacks cost a quarter as much
-        as drawing the numbers)."""
+        ``poses`` (``(4,)`` or ``(n, 4)``): the poses the steps are composed with; a translation
+        noise given in image pixels is converted into reference-frame units by their scale (the
+        default, a share of the object's size, needs none). Written into one array (no stacking
+        of the parts: at 10^4 particles the stacks cost a quarter as much as drawing the
+        numbers)."""
         o = self.opt
         k = self.model.n_modes
-        u = self.rng.standard_normal((n, 4 + k)) * factor
+        u = self.rng.standard_normal((n, 4 + k))
+        if factor != 1.0:
+            u *= factor
         ds = 1 + o.scale_noise * u[:, 0]
         da = o.rotation_noise * u[:, 1]
         if o.translation_noise is None:
             t = 0.02 * self.model.reference_size  # 2% of the object's size, whatever its scale
         else:
-            t = o.translation_noise / np.maximum(pose_scale, 1e-6)
+            t = o.translation_noise / np.maximum(sh.pose_scale(poses), 1e-6)
         step = np.empty((n, 4 + k))
         step[:, 0] = ds * np.cos(da) - 1
         step[:, 1] = ds * np.sin(da)
@@ -291,7 +294,7 @@ class AAMParticleFilter(Tracker):
     def _around(self, p: np.ndarray, c: np.ndarray, factor: float = 1.0):
         """``N`` particles: the state ``p (4,)``, ``c (k,)`` plus process noise (the state
         broadcasts against the steps)."""
-        return apply_update(p, c, self._noise(self.opt.n_particles, sh.pose_scale_angle(p)[0], factor))
+        return apply_update(p, c, self._noise(self.opt.n_particles, p, factor))
 
     def _predict(self, frame):
         if self.estimate_fits:
@@ -300,7 +303,7 @@ class AAMParticleFilter(Tracker):
             return self._around(step.P[0], step.C[0])
         # eq. 15: a random walk of every particle, its spread growing while the object is hidden
         factor = min(1.0 + self.opt.occlusion_spread * self.occluded_frames, self.opt.max_spread)
-        return apply_update(self.P, self.C, self._noise(self.opt.n_particles, sh.pose_scale_angle(self.P)[0], factor))
+        return apply_update(self.P, self.C, self._noise(self.opt.n_particles, self.P, factor))
 
     # -- measurement ------------------------------------------------------------------------------
     def _measure(self, frame, P, C, cloud: bool = False) -> Measurement:
