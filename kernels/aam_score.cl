@@ -106,9 +106,6 @@ inline aam_floatv aam_run_robust(__global const float *frame, const int w, const
 }
 
 
-#ifndef AAM_EST_RUNS
-#define AAM_EST_RUNS 16  /* runs whose middle vector estimates a particle's mean and sd */
-#endif
 
 
 /*
@@ -140,6 +137,8 @@ inline aam_floatv aam_run_robust(__global const float *frame, const int w, const
  *   E, rho    [n] float, out;  n_outside [n] int, out
  * run_ab and run_model are read as float8: they must be 32-byte aligned.
  * inv_two_s2 = 1 / (2 sigma_s^2); inv_sp2 = 1 / sigma_p^2 (read only by aam_score_runs_robust).
+ * est_runs: the runs (every ceil(n_tris / est_runs)-th) whose middle vector estimates a particle's
+ * mean and sd for eq. 4's error, at least 1 (the robust error's pass 1 is exact and reads none).
  * Particle pid's work, robust: the robust error (a constant where it is inlined).
  */
 __attribute__((always_inline))
@@ -148,7 +147,7 @@ inline void aam_score_runs_one(__global const float *frame, const int w, const i
                                const int n_points, const int n_pixels, const int n_tris, const int run_vectors,
                                __global const int *tri_vert, __global const int *tri_run,
                                __global const float *run_ab, __global const float *run_model,
-                               const float inv_two_s2, const float inv_sp2,
+                               const float inv_two_s2, const float inv_sp2, const int est_runs,
                                __global float *E_out, __global float *rho_out, __global int *n_outside,
                                const int pid, const bool robust)
 {
@@ -202,14 +201,14 @@ inline void aam_score_runs_one(__global const float *frame, const int w, const i
         n_outside[pid] = -aam_hsumi(minus_outside);
         return;
     }
-    /* Pass 1: the texture's mean and sd estimated from one vector of up to AAM_EST_RUNS runs
+    /* Pass 1: the texture's mean and sd estimated from one vector of up to est_runs runs
      * (samples shifted by one of them against cancellation). */
     int ignored = 0;
     const float shift = aam_bilinear(frame, w, h, shape[2 * tri_vert[0]], shape[2 * tri_vert[0] + 1], &ignored);
     aam_floatv e1 = 0.0f, e2 = 0.0f;
     aam_intv no_count = 0;
     int n_est = 0;
-    const int est_stride = (n_tris + AAM_EST_RUNS - 1) / AAM_EST_RUNS;
+    const int est_stride = (n_tris + est_runs - 1) / est_runs;
     for (int t = 0; t < n_tris; t += est_stride) {
         const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, &ox, &oy, &ux, &uy, &vx, &vy);
         /* the run's middle vector: nearer the triangle's centre than its first */
@@ -269,13 +268,13 @@ __kernel void aam_score_runs(__global const float *frame, const int w, const int
                              const int n_points, const int n_pixels, const int n_tris, const int run_vectors,
                              __global const int *tri_vert, __global const int *tri_run,
                              __global const float *run_ab, __global const float *run_model,
-                             const float inv_two_s2, const float inv_sp2,
+                             const float inv_two_s2, const float inv_sp2, const int est_runs,
                              __global float *E_out, __global float *rho_out, __global int *n_outside)
 {
     const int pid = get_global_id(0);
     if (pid < n)
         aam_score_runs_one(frame, w, h, shapes, c, n, n_points, n_pixels, n_tris, run_vectors, tri_vert, tri_run, run_ab,
-                           run_model, inv_two_s2, inv_sp2, E_out, rho_out, n_outside, pid, false);
+                           run_model, inv_two_s2, inv_sp2, est_runs, E_out, rho_out, n_outside, pid, false);
 }
 
 __kernel void aam_score_runs_robust(__global const float *frame, const int w, const int h,
@@ -283,13 +282,13 @@ __kernel void aam_score_runs_robust(__global const float *frame, const int w, co
                                     const int n_points, const int n_pixels, const int n_tris, const int run_vectors,
                                     __global const int *tri_vert, __global const int *tri_run,
                                     __global const float *run_ab, __global const float *run_model,
-                                    const float inv_two_s2, const float inv_sp2,
+                                    const float inv_two_s2, const float inv_sp2, const int est_runs,
                                     __global float *E_out, __global float *rho_out, __global int *n_outside)
 {
     const int pid = get_global_id(0);
     if (pid < n)
         aam_score_runs_one(frame, w, h, shapes, c, n, n_points, n_pixels, n_tris, run_vectors, tri_vert, tri_run, run_ab,
-                           run_model, inv_two_s2, inv_sp2, E_out, rho_out, n_outside, pid, true);
+                           run_model, inv_two_s2, inv_sp2, est_runs, E_out, rho_out, n_outside, pid, true);
 }
 /*
  * \brief A search's residuals of every shape, in triangle runs (CPU devices):

@@ -20,7 +20,8 @@ from tolerances import (E_RTOL, JACOBIAN_RTOL, OUTSIDE_ATOL, RESIDUAL_ATOL, RHO_
 
 cl = pytest.importorskip("pyopencl")
 from aamtrack.backends.opencl import (  # noqa: E402
-    KERNEL_FILES, OpenCLBackend, build_options, choose_variant, kernel_dir, list_devices, triangle_runs)
+    ESTIMATE_RUNS, KERNEL_FILES, OpenCLBackend, build_options, choose_variant, estimate_runs, kernel_dir, list_devices,
+    triangle_runs)
 
 # Listed at collection, without failing it: with no OpenCL platform the device tests skip.
 DEVICES = opencl_devices()
@@ -216,9 +217,12 @@ def test_robust_error_is_the_total_error_for_a_loose_scale():
     assert np.all(robust_error(r, 0.1) <= 500 * 0.01)
 
 
+@pytest.mark.parametrize("subset", [1, 8])
 @pytest.mark.parametrize("seed", [7, 8, 9, 13])
-def test_score_on_good_fits_and_flat_textures(device, seed):
-    """Near-perfect fits (E much smaller than 2m: the cancelling case) and flat textures."""
+def test_score_on_good_fits_and_flat_textures(device, seed, subset):
+    """Near-perfect fits (E much smaller than 2m: the cancelling case) and flat textures; on a
+    pixel subset too, whose runs kernel estimates the mean and sd from fewer runs
+    (:func:`aamtrack.backends.opencl.estimate_runs`)."""
     rng = np.random.default_rng(seed)
     ref_pts, tables = random_tables(rng, target_pixels=3001, n_modes=4)
     w, h = 90, 70
@@ -227,6 +231,9 @@ def test_score_on_good_fits_and_flat_textures(device, seed):
     shapes = random_shapes(rng, ref_pts, 20, w, h, off_fraction=0.0)
     tex = ref.sample(ref.prepare_warp(tables.warp), frame, shapes).textures
     good = ModelTables(tables.warp, standardise(tex[0]) + rng.normal(0, 0.02, tables.n_pixels), tables.texture_basis * 1e-3)
+    if subset > 1:
+        good = good.subset(subset)[0]
+        assert estimate_runs(triangle_runs(good, 8)) < ESTIMATE_RUNS
     for variant in ("runs-pairs", "runs-4byte", "group"):
         be, gh = backend_for(device, variant, good)
         rh = ref.prepare(good)
@@ -822,6 +829,17 @@ def test_triangle_runs_layout(seed):
     assert warp_runs.run_mean is None and warp_runs.run_basis is None
     np.testing.assert_array_equal(warp_runs.run_ab, runs.run_ab)
     np.testing.assert_array_equal(warp_runs.run_dst, runs.run_dst)
+
+
+def test_the_estimate_of_mean_and_sd_takes_at_most_an_eighth_of_the_vectors():
+    rng = np.random.default_rng(11)
+    for target, expect in ((5000, ESTIMATE_RUNS), (400, None), (40, 4)):
+        _, tables = random_tables(rng, target_pixels=target)
+        runs = triangle_runs(tables, 8)
+        vectors = runs.n_run_pixels // 8
+        got = estimate_runs(runs)
+        assert 4 <= got <= ESTIMATE_RUNS and (got == 4 or got <= vectors // 8)
+        assert expect is None or got == expect
 
 
 @pytest.mark.parametrize("n_points,n_pixels", [(3, 1), (5, 7), (68, 5000), (300, 20000)])

@@ -450,6 +450,21 @@ def triangle_runs(tables: ModelTables | WarpTables, vec: int = RUNS_VECTOR) -> T
                         run_basis, order, run_dst)
 
 
+#: The most runs whose middle vector estimates a particle's mean and sd in ``aam_score_runs``
+#: (its pass 1, a shift and scale that keep the float32 sums of a good fit small): sixteen
+#: vectors where the texture has 128 or more, down to four for a small one, so that the estimate
+#: costs at most an eighth of the pass over the texture. A pixel subset's pass (78 vectors of a
+#: 68-point model at 1 in 8, 20 at its coarse level) spent 14 and 10 vectors on it with sixteen.
+ESTIMATE_RUNS = 16
+
+
+def estimate_runs(runs: TriangleRuns) -> int:
+    """The runs of pass 1 of ``aam_score_runs`` for a table of ``runs``: :data:`ESTIMATE_RUNS`,
+    but at most an eighth of its vectors (at least 4)."""
+    vectors = runs.n_run_pixels // RUNS_VECTOR
+    return int(min(ESTIMATE_RUNS, max(4, vectors // 8)))
+
+
 def runs_sizes(runs: TriangleRuns) -> tuple:
     """The runs kernels' size arguments: ``(n_tris, run_vectors)``, the triangles with a run and
     the run pixels over :data:`RUNS_VECTOR`, as ``int32``."""
@@ -651,6 +666,7 @@ class OpenCLBackend(Backend):
                        robust_kernel=self.kernel("aam_score.cl", opts, name + "_robust"))
         if runs is not None:
             data = SimpleNamespace(**kernels, runs=runs, run_sizes=runs_sizes(runs), search_kernel=None, damping={},
+                                   est_runs=np.int32(estimate_runs(runs)),
                                    residual_kernel=self.kernel("aam_score.cl", opts, "aam_residuals_runs"),
                                    tri_vert=self._const(runs.tri_vert, np.int32), tri_run=self._const(runs.tri_run, np.int32),
                                    run_ab=self._const(runs.run_ab, np.float32), run_model=self._const(runs.run_model(), np.float32))
@@ -922,16 +938,16 @@ class OpenCLBackend(Backend):
         inv_sp2 = np.float32(0.0 if robust_scale is None else 1.0 / robust_scale**2)
         w = handle.warp.data
         head = (frame.data, np.int32(frame.width), np.int32(frame.height), sbuf, cbuf, np.int32(n), *w.sizes)
-        tail = (inv, inv_sp2, *(buf for _, buf in outs))
+        out_bufs = tuple(buf for _, buf in outs)
         d = self._variant_data(handle, variant)
         knl = d.kernel if robust_scale is None else d.robust_kernel  # the robust error: a kernel of the same program
         if variant.kernel == "runs":
             gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
             ev = knl(q, (gs,), (RUNS_LOCAL_SIZE,), *head, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab, d.run_model,
-                     *tail)
+                     inv, inv_sp2, d.est_runs, *out_bufs)
         else:
             ev = knl(q, (self.local_size, n), (self.local_size, 1), *head, w.pix_vert, w.pix_w, d.mean_tex, d.basis,
-                     *tail)
+                     inv, inv_sp2, *out_bufs)
         return ScoreResult(*self._finish("score" if record else None, ev, outs, q))
 
     def _tune(self, handle, frame: UploadedImage, shapes, c, sigma_s) -> None:
