@@ -106,8 +106,6 @@ inline aam_floatv aam_run_robust(__global const float *frame, const int w, const
 }
 
 
-
-
 /*
  * \brief Score, one work-item per particle, pixels in triangle runs (CPU devices).
  *
