@@ -176,12 +176,18 @@ class HypothesisGrid:
         float32 at pyramid ``level`` (the float64 shapes of :meth:`shapes` rounded once). The
         array is one buffer, refilled for the next chunk: use it before asking for the next
         (a score copies it to the device). Filled base by base with broadcast sums into one
-        buffer: 16384 hypotheses of a 68-point model take about 5 ms, where the gathers and new
-        arrays of :meth:`shapes` took 15."""
+        buffer, each shape a row of ``2n`` values (x, y interleaved) and the offsets tiled to
+        match: 42,780 hypotheses of a 68-point model take 4.7-5.7 ms, where x and y written
+        apart into the trailing axis took 8.3-12.5 (the same values) and the gathers and new
+        arrays of :meth:`shapes` three times that."""
         f = 0.5 ** int(level)
         base, off = self.base * f, self.offsets * f
+        n_base, n = base.shape[:2]
         P, total = len(off), len(self)
+        rows = base.reshape(n_base, 2 * n)
+        off_rows = np.tile(off, (1, n))  # (P, 2n): each offset's x, y once per point
         buf = np.empty((max(min(int(size), total), 0),) + base.shape[1:], np.float32)
+        flat = buf.reshape(len(buf), 2 * n)
         first = 0
         while first < total:
             m = min(int(size), total - first)
@@ -189,8 +195,7 @@ class HypothesisGrid:
             while done < m:
                 b, p = divmod(first + done, P)
                 cnt = min(P - p, m - done)
-                for d in (0, 1):  # x, then y: rows of n points (a trailing axis of 2 ran 5x slower)
-                    np.add(base[b, :, d], off[p:p + cnt, d, None], out=buf[done:done + cnt, :, d])  # rounded on store
+                np.add(rows[b], off_rows[p:p + cnt], out=flat[done:done + cnt])  # rounded on store
                 done += cnt
             yield first, buf[:m]
             first += m
