@@ -247,7 +247,7 @@ class Detector:
             self.search_subset = (self.backend.prepare(tables), len(pixels))
         if scale is None:
             poses = np.asarray(self.model.stats.get("training_poses", [[0.0, 0.0, 0.0, 0.0]]), dtype=np.float64)
-            scale = float(np.median(sh.pose_scale_angle(poses)[0]))
+            scale = float(np.median(sh.pose_scale(poses)))
         self.scale = float(scale)
 
     def _grid(self, w: int, h: int, scale: float, centre=None, radius=None) -> HypothesisGrid:

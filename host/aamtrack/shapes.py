@@ -87,10 +87,9 @@ def pose_scale(pose: np.ndarray) -> np.ndarray:
 
 
 def pose_scale_angle(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Scale factor and rotation angle (radians) of ``(..., 4)`` poses."""
+    """Scale factor (:func:`pose_scale`) and rotation angle (radians) of ``(..., 4)`` poses."""
     pose = np.asarray(pose, dtype=np.float64)
-    s = 1 + pose[..., 0]
-    return np.hypot(s, pose[..., 1]), np.arctan2(pose[..., 1], s)
+    return pose_scale(pose), np.arctan2(pose[..., 1], 1 + pose[..., 0])
 
 
 def fit_pose(source: np.ndarray, target: np.ndarray) -> np.ndarray:

@@ -442,7 +442,7 @@ class AAMParticleFilter(Tracker):
         if self.opt.refine_iterations > 0 and not self.occluded:
             fit = self.fitter.fit(frame, p, c, max_iter=self.opt.refine_iterations)
             p, c, error = fit.pose, fit.appearance, fit.error
-        scale, _ = sh.pose_scale_angle(p)
+        scale = sh.pose_scale(p)
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(c)) and scale > 1e-6) and self.p_est is not None:
             # every particle was implausible and the estimate degenerated: keep the last one
             p, c, error = self.p_est, self.c_est, None
@@ -505,7 +505,7 @@ class AAMParticleFilter(Tracker):
         if not self.occluded and not reported:
             self.unseen = 0  # a good estimate: a partial occlusion from here is followed
         if not reported:
-            self.last_scale = float(sh.pose_scale_angle(p_est)[0])
+            self.last_scale = float(sh.pose_scale(p_est))
         return FrameResult(self.index, self.model.image_shape(p_est, c_est), reported, error, p_est, c_est, info)
 
     def _restart(self, fit) -> None:
@@ -515,7 +515,7 @@ class AAMParticleFilter(Tracker):
         self.P, self.C = self._around(fit.pose, fit.appearance)
         self.occluded, self.occluded_frames, self.estimate_fits, self.lost_frames = False, 0, True, 0
         self.unseen = 0
-        self.last_scale = float(sh.pose_scale_angle(fit.pose)[0])
+        self.last_scale = float(sh.pose_scale(fit.pose))
 
     def _error_of(self, frame, p, c) -> float:
         return float(self.fitter.residuals(frame, p[None], c[None]).E[0])

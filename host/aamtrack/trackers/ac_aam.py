@@ -105,7 +105,7 @@ class ACAAMTracker(Tracker):
         self.was_occluded, self.lost_frames = False, 0
         fit = self.fitter.fit_from_shape(frame, init_shape)
         self.ac.reset(fit.shape)
-        self.last_good, self.last_scale = fit.shape, float(sh.pose_scale_angle(fit.pose)[0])
+        self.last_good, self.last_scale = fit.shape, float(sh.pose_scale(fit.pose))
         return FrameResult(0, fit.shape, False, fit.error, fit.pose, fit.appearance,
                            {"contour": self.ac.curve(self.ac.estimate), "iterations": fit.iterations})
 
@@ -148,7 +148,7 @@ class ACAAMTracker(Tracker):
         if not verdict.good:
             return FrameResult(self.index, None, True, None, None, None, info)
         self.lost_frames = 0
-        self.last_good, self.last_scale = fit.shape, float(sh.pose_scale_angle(fit.pose)[0])
+        self.last_good, self.last_scale = fit.shape, float(sh.pose_scale(fit.pose))
         self.ac.reset(fit.shape, keep_template=True)
         return FrameResult(self.index, fit.shape, False, fit.error, fit.pose, fit.appearance, info)
 
