@@ -103,14 +103,30 @@ inline aam_floatv aam_run_samples(__global const float *frame, const int w, cons
     return masked ? (keep ? hv : (aam_floatv)0.0f) : hv;
 }
 
+/* Whether every landmark of a shape lies inside the image, clear of its last row and column
+ * (aam_run_triangle's test, once per shape: then every triangle's vertices pass it, and the
+ * triangles need no test of their own). Bitwise ANDs, no short-circuit: one pass over the
+ * points; NaN fails every compare. */
+__attribute__((always_inline))
+inline bool aam_shape_inside(__global const float *shape, const int n_points, const float wm, const float hm)
+{
+    int inside = 1;
+    for (int q = 0; q < n_points; ++q) {
+        const float px = shape[2 * q], py = shape[2 * q + 1];
+        inside &= (px >= AAM_MARGIN) & (px <= wm - AAM_MARGIN) & (py >= AAM_MARGIN) & (py <= hm - AAM_MARGIN);
+    }
+    return inside != 0;
+}
+
 /* The affine map of triangle t of a shape (first vertex, edge vectors) and whether its three
  * vertices lie inside the image, clear of its last row and column: every position in the
  * triangle is a convex combination of them, so then every sample is inside (the margin covers
- * float32 rounding). */
+ * float32 rounding). shape_inside: aam_shape_inside of the shape, which answers for every
+ * triangle where it holds. */
 __attribute__((always_inline))
 inline bool aam_run_triangle(__global const float *shape, __global const int *tri_vert, const int t,
-                             const float wm, const float hm, float *ox, float *oy, float *ux,
-                             float *uy, float *vx, float *vy)
+                             const float wm, const float hm, const bool shape_inside, float *ox, float *oy,
+                             float *ux, float *uy, float *vx, float *vy)
 {
     const int a = 2 * tri_vert[3 * t], b = 2 * tri_vert[3 * t + 1], d = 2 * tri_vert[3 * t + 2];
     *ox = shape[a];
@@ -119,6 +135,8 @@ inline bool aam_run_triangle(__global const float *shape, __global const int *tr
     *uy = shape[b + 1] - *oy;
     *vx = shape[d] - *ox;
     *vy = shape[d + 1] - *oy;
+    if (shape_inside)
+        return true;
     bool interior = true;
     for (int q = 0; q < 3; ++q) {
         const float px = shape[2 * tri_vert[3 * t + q]], py = shape[2 * tri_vert[3 * t + q] + 1];

@@ -90,10 +90,11 @@ __kernel void aam_sample_runs(__global const float *frame, const int w, const in
     __global const aam_floatv *rb = ra + run_vectors;
     __global const aam_intv *dst = (__global const aam_intv *)run_dst;
     const float wm = (float)(w - 1), hm = (float)(h - 1);
+    const bool inside = aam_shape_inside(shape, n_points, wm, hm);
     float ox, oy, ux, uy, vx, vy;
     aam_intv minus_outside = 0;
     for (int t = 0; t < n_tris; ++t) {
-        const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, &ox, &oy, &ux, &uy, &vx, &vy);
+        const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, inside, &ox, &oy, &ux, &uy, &vx, &vy);
         const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
         for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC) {
             const aam_floatv v = aam_run_samples(frame, w, h, ra, rb, jv, ox, oy, ux, uy, vx, vy, 0.0f, interior, true,

@@ -154,6 +154,8 @@ inline void aam_score_runs_one(__global const float *frame, const int w, const i
     for (int k = 0; k < N_MODES; ++k)
         cc[k] = c[(size_t)pid * N_MODES + k];
     const float wm = (float)(w - 1), hm = (float)(h - 1);
+    /* one test of the shape's landmarks, where most shapes lie inside: no test per run */
+    const bool inside = aam_shape_inside(shape, n_points, wm, hm);
     __global const aam_floatv *ra = (__global const aam_floatv *)run_ab;
     __global const aam_floatv *rb = ra + run_vectors;
     __global const aam_floatv *rmod = (__global const aam_floatv *)run_model;
@@ -166,7 +168,7 @@ inline void aam_score_runs_one(__global const float *frame, const int w, const i
         float S1 = 0.0f, S2 = 0.0f;
         aam_intv no_count = 0;
         for (int t = 0; t < n_tris; ++t) {
-            const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, &ox, &oy, &ux, &uy, &vx, &vy);
+            const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, inside, &ox, &oy, &ux, &uy, &vx, &vy);
             const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
             aam_floatv e1 = 0.0f, e2 = 0.0f;
             for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC) {
@@ -186,7 +188,7 @@ inline void aam_score_runs_one(__global const float *frame, const int w, const i
         float E = 0.0f;
         aam_intv minus_outside = 0;
         for (int t = 0; t < n_tris; ++t) {
-            const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, &ox, &oy, &ux, &uy, &vx, &vy);
+            const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, inside, &ox, &oy, &ux, &uy, &vx, &vy);
             const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
             aam_floatv acc = 0.0f;
             for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC)
@@ -208,7 +210,7 @@ inline void aam_score_runs_one(__global const float *frame, const int w, const i
     int n_est = 0;
     const int est_stride = (n_tris + est_runs - 1) / est_runs;
     for (int t = 0; t < n_tris; t += est_stride) {
-        const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, &ox, &oy, &ux, &uy, &vx, &vy);
+        const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, inside, &ox, &oy, &ux, &uy, &vx, &vy);
         /* the run's middle vector: nearer the triangle's centre than its first */
         const int count = tri_run[2 * t + 1], mid = (count - 1) / AAM_VEC / 2, valid = count - mid * AAM_VEC;
         const aam_floatv hv = aam_run_samples(frame, w, h, ra, rb, tri_run[2 * t] / AAM_VEC + mid, ox, oy, ux, uy, vx,
@@ -226,7 +228,7 @@ inline void aam_score_runs_one(__global const float *frame, const int w, const i
     s.q = s.qq = s.m = s.mm = s.qm = 0.0f;
     s.minus_outside = 0;
     for (int t = 0; t < n_tris; ++t) {
-        const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, &ox, &oy, &ux, &uy, &vx, &vy);
+        const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, inside, &ox, &oy, &ux, &uy, &vx, &vy);
         const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
         const int full_end = first + count / AAM_VEC, rest = count % AAM_VEC;
         aam_sums r;
@@ -328,7 +330,7 @@ inline aam_real aam_shape_residuals(__global const float *frame, const int w, co
     aam_real S1 = 0, S2 = 0;
     aam_intv minus_outside = 0;
     for (int t = 0; t < n_tris; ++t) {
-        const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, &ox, &oy, &ux, &uy, &vx, &vy);
+        const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, false, &ox, &oy, &ux, &uy, &vx, &vy);
         const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
         aam_floatv e1 = 0.0f, e2 = 0.0f;
         for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC) {

@@ -766,7 +766,9 @@ def test_edge_search_finds_a_known_line(device):
 def test_score_interior_and_border_particles(device, variant):
     """Triangles wholly inside the image take the vector kernel's fast path (no clamping or
     counting); triangles that touch the border within the margin, or sit exactly on it, take
-    the general one. Both must agree with the reference."""
+    the general one. Shapes whose every landmark is inside skip the per-triangle test; one
+    landmark at the border puts each triangle back to its own test, and those away from the
+    border still take the fast path. Both must agree with the reference."""
     rng = np.random.default_rng(77)
     ref_pts, tables = random_tables(rng, target_pixels=1501, n_modes=6)
     w, h = 120, 90
