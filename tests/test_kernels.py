@@ -653,6 +653,58 @@ def test_wholly_off_and_nan_shapes_stay_finite(device):
     assert np.max(np.abs(got_s.textures - exp_s.textures)) < SAMPLE_ATOL
 
 
+@pytest.mark.parametrize("variant", ["runs-4byte", "group"])
+def test_inputs_read_in_host_memory_give_what_copied_inputs_give(device, variant, monkeypatch):
+    """On a CPU device, inputs of HOST_PTR_BYTES or more are read where they lie in host memory
+    instead of copied: every operation gives the same outputs bit for bit either way (the
+    threshold moved so that all inputs go one way, then the other), on a cloud above the
+    real threshold too, which also matches the reference."""
+    from aamtrack.backends import opencl as ocl
+    from aamtrack.backends.numpy_backend import edge_search
+    rng = np.random.default_rng(91)
+    ref_pts, tables = random_tables(rng, target_pixels=701, n_modes=4)
+    w, h = 97, 83
+    frame = frame_of(rng, w, h)
+    n_big = -(-ocl.HOST_PTR_BYTES // (8 * len(ref_pts))) + 3  # float32 shapes just over the threshold
+    shapes = random_shapes(rng, ref_pts, n_big, w, h).astype(np.float32)
+    c = rng.normal(size=(n_big, tables.n_modes)).astype(np.float32)
+    edges = rng.uniform(size=(h, w)) < 0.05
+    nrm = np.broadcast_to([[0.6, 0.8]], shapes[:50].shape).astype(np.float32)
+    P = np.zeros((6, 4))
+    P[:, 2:] = rng.uniform([20, 20], [w - 20, h - 20], (6, 2))
+    C = np.zeros((6, tables.n_modes))
+    be, hdl = backend_for(device, variant, tables)
+    if not be.host_memory:
+        pytest.skip("not a CPU device")
+    be.prefill_outputs = True
+
+    def run():
+        fr = be.upload(frame)
+        score = be.score(hdl, fr, shapes, c, 3.0)
+        robust = be.score(hdl, fr, shapes[:200], c[:200], 3.0, 0.5)
+        sample = be.sample(hdl, fr, shapes[:300])
+        res = be.residuals(hdl, fr, shapes[:40], c[:40])
+        edge = be.edge_search(be.upload_edges(edges), shapes[:50], nrm, 6)
+        return [score.E, score.rho, score.n_outside, robust.E, sample.textures, sample.n_outside, res.r, res.E,
+                edge.dist, edge.found]
+
+    monkeypatch.setattr(ocl, "HOST_PTR_BYTES", 0)
+    in_place = run()
+    monkeypatch.setattr(ocl, "HOST_PTR_BYTES", 1 << 62)
+    copied = run()
+    for a, b in zip(in_place, copied):
+        np.testing.assert_array_equal(a, b)
+    monkeypatch.undo()
+    got = be.score(hdl, be.upload(frame), shapes, c, 3.0)
+    np.testing.assert_array_equal(got.E, copied[0])
+    ref, rh = reference(tables)
+    exp = ref.score(rh, frame, shapes.astype(np.float64), c.astype(np.float64), 3.0)
+    check_close("E", got.E, exp.E, E_RTOL)
+    assert np.max(np.abs(got.n_outside - exp.n_outside)) <= OUTSIDE_ATOL
+    exp_e = edge_search(edges, shapes[:50], nrm, 6)
+    np.testing.assert_array_equal(in_place[-1], exp_e.found)
+
+
 def test_collection_without_an_opencl_platform_skips(tmp_path):
     """A machine with pyopencl but no OpenCL platform: the device tests skip, nothing errors."""
     env = dict(os.environ, OCL_ICD_VENDORS=str(tmp_path / "no-such-folder"), PYOPENCL_CTX="")  # the ICD loader finds nothing

@@ -70,6 +70,11 @@ SMALL_SCORE_SAMPLES = 300_000
 #: 500 2.41 against 1.53.
 SMALL_EDGE_SAMPLES = 20_000
 
+#: Inputs of at least this many bytes are read by a CPU device where they lie in host memory
+#: (a buffer of the host pointer) rather than copied into a scratch buffer: 100,000 shapes of
+#: 68 points (54 MB) took 8.3 ms to copy on a 2-vCPU AMD EPYC, before the kernel could start.
+HOST_PTR_BYTES = 1 << 20
+
 #: Work-items per work-group of the edge search (one point each).
 EDGE_LOCAL_SIZE = 64
 
@@ -582,8 +587,12 @@ class OpenCLBackend(Backend):
         self._bufs: dict = {}
         #: image buffers no handle holds, by size in bytes (:meth:`_image_buffer`)
         self._free_images: dict = {}
-        #: events of the copies not yet waited for (:meth:`_to_device`, :meth:`_finish`)
+        #: events of the copies not yet waited for, and host arrays a launch reads in place
+        #: (:meth:`_to_device`, :meth:`_finish`)
         self._in_flight: list = []
+        #: whether the device's memory is the host's (a CPU device): large inputs are then read
+        #: where they are (:data:`HOST_PTR_BYTES`)
+        self.host_memory = bool(self.device.type & cl.device_type.CPU)
         #: Tests set this: outputs are pre-filled with NaN (ints with -1) so an unwritten one shows.
         self.prefill_outputs = False
 
@@ -736,6 +745,11 @@ class OpenCLBackend(Backend):
         On the threaded device each blocking copy is a hand-over to its threads and back (about
         35 us on a 2-vCPU AMD EPYC, against 3.5 us on the host-thread device)."""
         a = np.ascontiguousarray(a, dtype=dtype)
+        if self.host_memory and a.nbytes >= HOST_PTR_BYTES:
+            # the device reads host memory: the array itself, no copy (kept until _finish)
+            buf = self.cl.Buffer(self.context, self.cl.mem_flags.READ_ONLY | self.cl.mem_flags.USE_HOST_PTR, hostbuf=a)
+            self._in_flight.append((buf, a))
+            return buf
         buf = self._buffer(name, a.nbytes)
         # the event holds `a` until the copy is done (pyopencl's NannyEvent)
         self._in_flight.append(self.cl.enqueue_copy(queue, buf, a, is_blocking=False))
