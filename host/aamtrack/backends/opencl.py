@@ -52,6 +52,13 @@ RUNS_VECTOR = 8
 #: one core, so a small one spreads 1000 particles evenly over the cores.
 RUNS_LOCAL_SIZE = 8
 
+#: Searches of at least this many states run on the threaded device, one state per work-group:
+#: a state's search costs tens of microseconds, more than the hand-over. One damped step of a
+#: 5000-pixel model on a 2-vCPU AMD EPYC (medians, in turns with the calling thread's 8 to a
+#: group): 10 states 0.47 against 0.61 ms, 20 0.81 against 1.09, 64 2.37 against 3.71; 6
+#: states 0.35 against 0.31, 5 the same.
+SEARCH_SPREAD_STATES = 8
+
 #: Launches of at most this many bilinear samples (shapes x texture pixels; points x steps of an
 #: edge search) run on the host-thread device where there is one (:func:`host_thread_companion`):
 #: up to about here its one core beats the threaded driver's two, whose hand-over costs more
@@ -852,8 +859,11 @@ class OpenCLBackend(Backend):
             return super()._search(model, frame, P, C, damping, tol, max_iter, lm_steps, lm_damping, gradient_step)
         tables, warp = model.tables, model.warp.data
         n, m, k, n_pts = len(P), tables.n_pixels, tables.n_modes, tables.n_points
-        # the search samples a state's texture at least once an iteration
-        q = self.queue_for(n * m * (max_iter + 1 + 5 * lm_steps))
+        # the search samples a state's texture at least once an iteration; a state's whole
+        # search is one work-item, each in its own work-group, so that a few states spread over
+        # the threaded device's cores (where 8 to a group put 20 states on one core as 16 and 4)
+        q = self.queue_for(n * m * (max_iter + 1 + 5 * lm_steps)) if n < SEARCH_SPREAD_STATES else self.queue
+        local = 1 if q is self.queue else RUNS_LOCAL_SIZE
         sbuf = self._to_device("states", np.hstack([P, C]), np.float32, q)
         dbuf, lm_buf = self._factors(d, damping), self._factors(d, lm_damping)
         shape_scratch, jac_scratch = self._search_scratch(d, n, k, n_pts)
@@ -862,8 +872,8 @@ class OpenCLBackend(Backend):
         n_hist = max_iter + 1 + lm_steps
         # two copies back (residuals, records) where each result in its own buffer took nine
         outs = self._outputs(q, ("residuals", (n, m), np.float32), ("search_records", (n, n_rec + n_hist), np.float32))
-        gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
-        ev = d.search_kernel(q, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height),
+        gs = -(-n // local) * local
+        ev = d.search_kernel(q, (gs,), (local,), frame.data, np.int32(frame.width), np.int32(frame.height),
                              sbuf, np.int32(n), *warp.sizes, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab,
                              d.run_model, warp.run_dst, *d.search_tables, dbuf, np.int32(len(damping)),
                              np.float32(tol), np.int32(max_iter), np.int32(lm_steps), lm_buf, np.int32(len(lm_damping)),
