@@ -145,8 +145,12 @@ def test_recovered_particles_carry_their_own_error(model, sequence):
 
 def test_no_module_level_program_cache():
     """Programs live with their backend's context: no module dict keyed by pointers."""
-    src = (Path(__file__).resolve().parent.parent / "host" / "aamtrack" / "backends" / "opencl.py").read_text()
-    assert "int_ptr" not in src and "_PROGRAMS" not in src
+    folder = Path(__file__).resolve().parent.parent / "host" / "aamtrack" / "backends" / "opencl"
+    sources = sorted(folder.glob("*.py"))
+    assert len(sources) >= 5
+    for f in sources:
+        src = f.read_text()
+        assert "int_ptr" not in src and "_PROGRAMS" not in src, f.name
 
 
 def test_environment_device_choice_is_pyopencls(monkeypatch):

@@ -1055,7 +1055,7 @@ def test_programs_are_cached_per_backend(device):
     ref_pts, tables = random_tables(rng)
     be = OpenCLBackend(device=device, autotune=False)
     handle = be.prepare(tables)
-    assert len(be._programs) == 0
+    assert len(be.programs._programs) == 0
     frame = frame_of(rng, 90, 70)
     shapes = random_shapes(rng, ref_pts, 3, 90, 70)
     c = rng.normal(size=(3, tables.n_modes))
@@ -1065,17 +1065,19 @@ def test_programs_are_cached_per_backend(device):
         be.score(handle, frame, shapes, c, 1.0)
 
     run(be, handle)
-    n = len(be._programs)
+    n = len(be.programs._programs)
     assert n == 2
     run(be, be.prepare(tables))
-    assert len(be._programs) == n
+    assert len(be.programs._programs) == n
     if be.small_queue is not be.queue:  # the same kernels launched on the threaded device
         be.small_queue, saved = be.queue, be.small_queue
         run(be, handle)
-        assert len(be._programs) == 2 * n
+        assert len(be.programs._programs) == 2 * n
         be.small_queue = saved
     del handle  # a handle holds its backend
-    assert not any(isinstance(v, dict) and v for k, v in vars(opencl).items() if k.isupper() and k.startswith("_"))
+    from aamtrack.backends.opencl import backend, device as device_module, programs, runs, variants
+    for module in (opencl, backend, device_module, programs, runs, variants):
+        assert not any(isinstance(v, dict) and v for k, v in vars(module).items() if k.isupper() and k.startswith("_"))
     ctx = weakref.ref(be.context)
     del be
     gc.collect()
@@ -1106,18 +1108,16 @@ def test_one_program_serves_every_table_and_error_of_a_model(device):
             want = ref.score(rh, frame, shapes.astype(np.float64), c.astype(np.float64), 1.0, robust)
             check_close("E", got.E, want.E, E_RTOL if robust is None else ROBUST_E_RTOL)
             assert np.max(np.abs(got.n_outside - want.n_outside)) <= OUTSIDE_ATOL
-    score_programs = [key for key in be._programs if any(o.startswith("-DN_MODES=") for o in key[1])]
+    score_programs = [key for key in be.programs._programs if any(o.startswith("-DN_MODES=") for o in key[1])]
     assert len(score_programs) == 1, score_programs
 
 
 def test_the_variant_is_chosen_by_measurement_and_cached(device, tmp_path, monkeypatch):
-    """The first score of a backend with no variant asked times every variant the device runs
-    on that call's inputs, keeps the fastest (and computes the reference's function with it),
-    and caches the choice: a second backend reads it and builds that variant's program only.
-    A corrupt cache is measured again; autotune off (or $AAMTRACK_AUTOTUNE=0), or a variant
-    asked for, keeps the device rule."""
+    """Tuning decides a prepared model's variant when it is prepared, never later, among the
+    variants that give the same bits as the rule's; the choice is cached, an unreadable cache
+    (or entry) is measured again, and tuning off keeps the rule."""
     from aamtrack.backends import tuning
-    from aamtrack.backends.opencl import applicable_variants
+    from aamtrack.backends.opencl import interchangeable_variants
 
     monkeypatch.setenv("AAMTRACK_CACHE", str(tmp_path / "cache"))
     monkeypatch.delenv("AAMTRACK_AUTOTUNE", raising=False)
@@ -1125,38 +1125,85 @@ def test_the_variant_is_chosen_by_measurement_and_cached(device, tmp_path, monke
     tables, frame, shapes, c = random_score_case(rng, 300)
     ref, rh = reference(tables)
     exp = ref.score(rh, frame, shapes.astype(np.float64), c.astype(np.float64), 5.0)
-    names = applicable_variants(OpenCLBackend(device=device, autotune=False).device)
+    rule = OpenCLBackend(device=device, autotune=False)
+    names = interchangeable_variants(rule.device, rule.variant)
 
     be = OpenCLBackend(device=device)
     assert be.autotune == (len(names) > 1) and be.tuning is None
-    got = be.score(be.prepare(tables), be.upload(frame), shapes, c, 5.0)
-    check_close("E (tuned variant)", got.E, exp.E, E_RTOL)
+    h = be.prepare(tables)
     if len(names) == 1:
-        assert be.tuning is None and be.variant.name == "group"
+        assert be.tuning is None and h.data.variant == be.variant
         return
-    t = be.tuning
+    t = be.tuning  # decided by prepare, before any score
     assert t["source"] == "measured" and set(t["times_ms"]) == set(names)
-    assert t["variant"] == min(t["times_ms"], key=t["times_ms"].get) == be.variant.name
+    assert t["variant"] == min(t["times_ms"], key=t["times_ms"].get) == h.data.variant.name
     assert tuning.read_cache()[t["key"]]["variant"] == t["variant"]
+    chosen = h.data.variant
+    got = be.score(h, be.upload(frame), shapes, c, 5.0)
+    check_close("E (tuned variant)", got.E, exp.E, E_RTOL)
+    assert h.data.variant is chosen and len(h.data.by_variant) == 1  # the score changed nothing
+    # and the same bits as the rule's
+    np.testing.assert_array_equal(got.E, rule.score(rule.prepare(tables), rule.upload(frame), shapes, c, 5.0).E)
 
     be2 = OpenCLBackend(device=device)
     h2 = be2.prepare(tables)
     check_close("E (cached variant)", be2.score(h2, be2.upload(frame), shapes, c, 5.0).E, exp.E, E_RTOL)
-    assert be2.tuning["source"] == "cache" and be2.variant.name == t["variant"]
-    assert len(h2.data.by_variant) == 1  # one program built, not three
+    assert be2.tuning["source"] == "cache" and h2.data.variant.name == t["variant"]
+    assert len(h2.data.by_variant) == 1  # one program built, not two
 
-    tuning.cache_path().write_text("{not json")
-    be3 = OpenCLBackend(device=device)
-    be3.score(be3.prepare(tables), be3.upload(frame), shapes, c, 5.0)
-    assert be3.tuning["source"] == "measured"
+    for bad in ("{not json", '{"%s": "runs-4byte"}' % t["key"],
+                '{"%s": {"variant": "runs-4byte", "times_ms": "fast"}}' % t["key"],
+                '{"%s": {"variant": "group", "times_ms": {"group": 1.0}}}' % t["key"]):
+        tuning.cache_path().write_text(bad)
+        be3 = OpenCLBackend(device=device)
+        be3.prepare(tables)
+        assert be3.tuning["source"] == "measured", bad
 
-    rule = choose_variant(be.device).name
-    for off in (OpenCLBackend(device=device, autotune=False), OpenCLBackend(device=device, variant="group")):
-        off.score(off.prepare(tables), off.upload(frame), shapes, c, 5.0)
-        assert off.tuning is None
-    assert OpenCLBackend(device=device, autotune=False).variant.name == rule
+    for off in (rule, OpenCLBackend(device=device, variant="group")):
+        hd = off.prepare(tables)
+        assert off.tuning is None and hd.data.variant == off.variant
     monkeypatch.setenv("AAMTRACK_AUTOTUNE", "0")
     assert not OpenCLBackend(device=device).autotune
+
+
+@pytest.mark.parametrize("op", ["score", "robust", "sample", "residuals", "search"])
+def test_the_runs_load_variants_give_the_same_bits(device, op):
+    """The runs kernel's two ways of loading the frame (8-byte pairs, 4-byte loads) compute the
+    same bits, so tuning between them never changes a result."""
+    from aamtrack.backends.opencl import applicable_variants
+
+    if "runs-pairs" not in applicable_variants(OpenCLBackend(device=device, autotune=False).device):
+        pytest.skip("the runs kernels do not run on this device")
+    rng = np.random.default_rng(81)
+    ref_pts, tables = random_tables(rng, target_pixels=1700, n_modes=5)
+    tables = ModelTables(tables.warp, tables.mean_texture, tables.texture_basis,
+                         random_search_tables(rng, ref_pts, tables, step_scale=1.0))
+    w, h = 101, 87
+    frame = frame_of(rng, w, h)
+    shapes = random_shapes(rng, ref_pts, 37, w, h, off_fraction=0.3).astype(np.float32)
+    c = rng.normal(size=(len(shapes), tables.n_modes)).astype(np.float32)
+    P = np.tile([0.0, 0.0, w / 2, h / 2], (5, 1)) + rng.normal(0, [0.02, 0.02, 2, 2], (5, 4))
+    out = []
+    for variant in ("runs-pairs", "runs-4byte"):
+        be = OpenCLBackend(device=device, variant=variant)
+        hd, fh = be.prepare(tables), be.upload(frame)
+        if op == "score":
+            r = be.score(hd, fh, shapes, c, 5.0)
+            out.append((r.E, r.rho, r.n_outside))
+        elif op == "robust":
+            r = be.score(hd, fh, shapes, c, 5.0, robust_scale=0.7)
+            out.append((r.E, r.rho, r.n_outside))
+        elif op == "sample":
+            r = be.sample(hd, fh, shapes)
+            out.append((r.textures, r.n_outside))
+        elif op == "residuals":
+            r = be.residuals(hd, fh, shapes, c)
+            out.append((r.r, r.E, r.n_outside))
+        else:
+            r = be.search(hd, fh, P, np.zeros((5, tables.n_modes)), damping=(1.0, 0.5), tol=1e-4, max_iter=5, lm_steps=2)
+            out.append((r.P, r.C, r.E, r.r, r.history))
+    for a, b in zip(*out):
+        np.testing.assert_array_equal(a, b)
 
 
 @pytest.mark.parametrize("variant", ["runs-4byte", "group"])

@@ -517,7 +517,7 @@ def cmd_fit(args) -> int:
     frame = read_image(args.image)
     fitter = Fitter(model, _backend(args), max_iter=args.max_iter)
     if init is None:
-        init = find_object(model, fitter.backend, frame, args.image)
+        init = find_object(fitter.device, frame, args.image)
     res = fitter.fit_from_shape(frame, init)
     write_pts(args.output, res.shape)
     if args.overlay:
@@ -542,55 +542,9 @@ def cmd_demo(args) -> int:
 
 
 def cmd_devices(args) -> int:
-    import os
+    from .backends.opencl import device_report
 
-    from .backends.opencl import (HOST_QUEUE_ENV, PIN_THREADS_ENV, RUNS_VECTOR, SMALL_EDGE_SAMPLES,
-                                  SMALL_LAUNCH_SAMPLES, SMALL_SCORE_SAMPLES, applicable_variants, choose_device,
-                                  choose_variant, host_thread_companion, list_devices, pocl_threads_pinned)
-    from .backends.tuning import autotune_default, cache_path, cached_for
-    from .errors import BackendUnavailable
-
-    try:
-        devices = list_devices()
-    except BackendUnavailable as e:
-        print(f"no OpenCL device: {e}")
-        print("the NumPy reference backend still runs: --backend numpy")
-        return 0
-    chosen = choose_device(args.device)
-    for pi, di, p, d in devices:
-        mark = "*" if d.int_ptr == chosen.int_ptr else " "
-        import pyopencl as cl
-
-        kind = cl.device_type.to_string(d.type)
-        print(f"{mark} {pi}:{di}  {d.name}  [{kind}, {d.max_compute_units} compute units, {d.global_mem_size // 2**20} MiB]")
-        print(f"        platform: {p.name} ({p.version})")
-        v = choose_variant(d)
-        if v.kernel == "runs":
-            loads = "8-byte pixel-pair loads" if v.pair_loads else "4-byte loads"
-            print(f"        kernel: aam_score_runs, variant {v.name} (one work-item per particle, {RUNS_VECTOR}-wide "
-                  f"vectors, {loads}): {v.reason}")
-        else:
-            print(f"        kernel: aam_score_group, variant {v.name}: {v.reason}")
-        companion = host_thread_companion(d)
-        if companion is not None:
-            print(f"        small launches (up to {SMALL_LAUNCH_SAMPLES:,} samples, {SMALL_SCORE_SAMPLES:,} for the "
-                  f"score, {SMALL_EDGE_SAMPLES:,} probes for the edge search) run in the calling thread, on PoCL's "
-                  f"single-threaded device {companion.name!r} ({HOST_QUEUE_ENV}=0 turns this off)")
-        if "Portable Computing Language" in p.name and d.type & cl.device_type.CPU and pocl_threads_pinned():
-            print(f"        PoCL's worker threads are pinned, one to a core (POCL_AFFINITY=1; {PIN_THREADS_ENV}=0 "
-                  f"turns this off)")
-        tuned = cached_for(d)
-        if tuned:
-            for size, entry in sorted(tuned.items()):
-                times = ", ".join(f"{k} {t:.2f} ms" for k, t in sorted(entry.get("times_ms", {}).items(), key=lambda kv: kv[1]))
-                print(f"        measured at {size} ({entry.get('when', '?')}): {entry.get('variant')} is used ({times})")
-        elif len(applicable_variants(d)) > 1:
-            print("        not measured yet: the first score on it times each variant and keeps the fastest "
-                  f"({'on' if autotune_default() else 'off: $AAMTRACK_AUTOTUNE'})")
-    print(f"variant choices cached in {cache_path()}; --kernel-variant NAME overrides them, --no-autotune keeps the rule above")
-    why = ("--device " + args.device) if args.device else ("PYOPENCL_CTX=" + os.environ["PYOPENCL_CTX"]) if os.environ.get("PYOPENCL_CTX") else "the first device found"
-    print(f"* would be used ({why}).")
-    print("choose another with --device P:D or PYOPENCL_CTX=P:D (platform:device as listed), e.g. --device 0:0")
+    print(device_report(args.device))
     return 0
 
 

@@ -305,13 +305,16 @@ class Backend(ABC):
             raise TypeError(f"prepare_warp takes WarpTables, got {type(warp).__name__}")
         return PreparedWarp(self, warp, self._prepare_warp(warp))
 
-    def prepare(self, tables: ModelTables) -> PreparedModel:
+    def prepare(self, tables: ModelTables, variant=None) -> PreparedModel:
         """Take a model's constant tables (uploaded once); the handle serves :meth:`score` and
-        :meth:`sample`."""
+        :meth:`sample`. ``variant``: how a backend with several kernels computes for this model
+        (the OpenCL backend's :meth:`~aamtrack.backends.opencl.OpenCLBackend.decide_variant`),
+        fixed for the handle's life; ``None``: the backend decides. A model's every table (its
+        pyramid levels, pixel subsets) is prepared once by :class:`aamtrack.device_model.DeviceModel`."""
         if not isinstance(tables, ModelTables):
             raise TypeError(f"prepare takes ModelTables, got {type(tables).__name__}")
         warp = self.prepare_warp(tables.warp)
-        return PreparedModel(self, tables, warp, self._prepare_model(tables, warp))
+        return PreparedModel(self, tables, warp, self._prepare_model(tables, warp, variant))
 
     def upload(self, frame) -> UploadedImage:
         """Take one frame: grey ``(rows, cols)`` or colour ``(rows, cols, 3)`` (BGR), any real
@@ -508,7 +511,7 @@ class Backend(ABC):
     def _prepare_warp(self, warp: WarpTables) -> object: ...
 
     @abstractmethod
-    def _prepare_model(self, tables: ModelTables, warp: PreparedWarp) -> object: ...
+    def _prepare_model(self, tables: ModelTables, warp: PreparedWarp, variant=None) -> object: ...
 
     @abstractmethod
     def _upload(self, frame: np.ndarray) -> object:

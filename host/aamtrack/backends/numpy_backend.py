@@ -61,7 +61,7 @@ class NumpyBackend(Backend):
     def _prepare_warp(self, warp: WarpTables):
         return None
 
-    def _prepare_model(self, tables: ModelTables, warp: PreparedWarp):
+    def _prepare_model(self, tables: ModelTables, warp: PreparedWarp, variant=None):
         return None
 
     def _upload(self, frame):

@@ -2,18 +2,18 @@
 
 The rule of :func:`aamtrack.backends.opencl.choose_variant` picks a variant from what the device
 is; it was right on PyPI's PoCL 3.0 and wrong by 2.2x on Debian's PoCL 3.1 on the same CPU. So
-at the first ``score`` of a backend whose variant was not asked for, every variant the device
-can run is timed on that call's own frame and particles (at most :data:`TUNE_PARTICLES` of
-them, for about :data:`TUNE_SECONDS` each after a warm-up call that builds its program), the
-fastest is kept for the backend, and the choice and its times are cached on disk
+when a model is prepared on a backend whose variant was not asked for, the variants that compute
+the same bits as the rule's (the runs kernel's two ways of loading the frame) are timed on a
+synthetic workload of the model's size (:data:`TUNE_PARTICLES` particles, for about
+:data:`TUNE_SECONDS` each after a warm-up call that builds its program), the fastest is kept
+for the prepared model, and the choice and its times are cached on disk
 (:func:`cache_path`; one process measures at a time, :func:`locked`), keyed by the platform, device, driver version, the kernel sources' hash
 and the size (texture pixels to the nearest power of two, modes, particles to the nearest
 power of ten). Later processes read the choice and build one program only.
 
 ``AAMTRACK_AUTOTUNE=0`` (or ``OpenCLBackend(autotune=False)``, the command line's
-``--no-autotune``) turns it off for reproducible runs: the rule decides, as it did before.
-The variants compute the same function to float32 rounding, so only the last bits of a
-track depend on the choice.
+``--no-autotune``) turns it off: the rule decides. Since the tuner only chooses among variants
+that give the same bits, a track is the same with the tuning on or off, the cache empty or warm.
 """
 
 from __future__ import annotations
@@ -87,6 +87,16 @@ def read_cache() -> dict:
         return data if isinstance(data, dict) else {}
     except (OSError, ValueError):
         return {}
+
+
+def valid_entry(entry, names) -> bool:
+    """Whether a cache entry can be used: a table naming one of ``names`` as the variant, with
+    its times in milliseconds (anything else, a string or a list say, is measured again)."""
+    if not isinstance(entry, dict) or entry.get("variant") not in names:
+        return False
+    times = entry.get("times_ms")
+    return isinstance(times, dict) and all(isinstance(k, str) and isinstance(t, (int, float)) and
+                                           not isinstance(t, bool) for k, t in times.items())
 
 
 def write_cache(key: str, entry: dict) -> None:

@@ -1,0 +1,561 @@
+"""The OpenCL backend: uploads, buffer pools and the kernel launches.
+
+Model constants are uploaded by :meth:`OpenCLBackend.prepare`, which returns a handle; nothing
+about a model is kept on the backend itself. The kernel variant of a prepared model is decided
+when it is prepared and never changes (:meth:`OpenCLBackend.decide_variant`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import weakref
+from types import SimpleNamespace
+
+import numpy as np
+
+from ...errors import BackendUnavailable
+from ...texture import residuals as texture_residuals
+from .. import tuning
+from ..base import (Backend, EdgeResult, ModelTables, PreparedModel, PreparedWarp, ResidualResult, SampleResult,
+                    ScoreResult, SearchResult, UploadedImage, WarpTables)
+from .device import NO_PLATFORM_HELP, _cl, choose_device, host_thread_companion, limit_host_blas
+from .programs import DeviceKernel, ProgramCache, build_options, kernel_sources_hash
+from .runs import RUNS_VECTOR, estimate_runs, runs_sizes, triangle_runs
+from .variants import KernelVariant, choose_variant, interchangeable_variants
+
+log = logging.getLogger(__name__)
+
+
+#: Work-items (particles) per work-group of aam_score_runs: on a CPU device a work-group runs on
+#: one core, so a small one spreads 1000 particles evenly over the cores.
+RUNS_LOCAL_SIZE = 8
+
+#: Searches of at least this many states run on the threaded device, one state per work-group:
+#: a state's search costs tens of microseconds, more than the hand-over. One damped step of a
+#: 5000-pixel model on a 2-vCPU AMD EPYC (medians, in turns with the calling thread's 8 to a
+#: group): 10 states 0.47 against 0.61 ms, 20 0.81 against 1.09, 64 2.37 against 3.71; 6
+#: states 0.35 against 0.31, 5 the same.
+SEARCH_SPREAD_STATES = 8
+
+#: Launches of at most this many bilinear samples (shapes x texture pixels; points x steps of an
+#: edge search) run on the host-thread device where there is one (:func:`host_thread_companion`):
+#: up to about here its one core beats the threaded driver's two, whose hand-over costs more
+#: than the work (bench/sample.py measures both).
+SMALL_LAUNCH_SAMPLES = 1_000_000
+#: The same for the fused score, whose samples cost more (a model texture and a Lorentzian
+#: each): from about here its two cores win. On this project's 2-vCPU AMD EPYC, best of three
+#: interleaved: 0.2M samples 0.50 ms in the calling thread against 0.57 ms threaded, 0.5M 1.12
+#: against 0.94 ms, 1M 2.11 against 1.47 ms.
+SMALL_SCORE_SAMPLES = 300_000
+
+#: The same for the edge search, in probes (points x steps): its work-items walk their normals
+#: one by one and stop at an edge, scalar code whose probes cost more than a sample's share of
+#: the hand-over. On a 2-vCPU AMD EPYC, PoCL's threads pinned, 28 points x 8 steps a particle:
+#: 50 particles 0.31 ms in the calling thread against 0.40 ms threaded, 100 0.55 against 0.51,
+#: 500 2.41 against 1.53.
+SMALL_EDGE_SAMPLES = 20_000
+
+#: Inputs of at least this many bytes are read by a CPU device where they lie in host memory
+#: (a buffer of the host pointer) rather than copied into a scratch buffer: 100,000 shapes of
+#: 68 points (54 MB) took 8.3 ms to copy on a 2-vCPU AMD EPYC, before the kernel could start.
+HOST_PTR_BYTES = 1 << 20
+
+#: Work-items per work-group of the edge search (one point each).
+EDGE_LOCAL_SIZE = 64
+
+#: Image buffers kept for reuse, at most this many of one size: a tracker holds a frame, its
+#: coarser level and an edge map at a time.
+IMAGE_POOL_PER_SIZE = 4
+
+
+class OpenCLBackend(Backend):
+    """Backend running the kernels of ``kernels/`` on one OpenCL device (see the module docstring).
+
+    ``variant``: one of :data:`VARIANTS` or ``None`` (:func:`choose_variant`); a variant that
+    cannot run on the device raises :class:`BackendUnavailable`. ``profile``: record kernel
+    events (:meth:`profile_times`). Results are float32. ``blas_threads``: on a CPU device, the
+    host's BLAS is limited to this many threads from here on in the process
+    (:func:`limit_host_blas`; ``None`` leaves it as it is).
+    """
+
+    name = "opencl"
+    result_dtype = np.float32
+
+    def __init__(self, device: str | None = None, profile: bool = False, local_size: int = 64,
+                 variant: str | None = None, autotune: bool | None = None, blas_threads: int | None = 1):
+        cl = _cl()
+        self.cl = cl
+        self.device = choose_device(device)
+        if blas_threads is not None and self.device.type & cl.device_type.CPU:
+            limit_host_blas(blas_threads)
+        props = cl.command_queue_properties.PROFILING_ENABLE if profile else 0
+        #: PoCL's single-threaded device beside a threaded one, for small launches (or None)
+        self.host_thread_device = host_thread_companion(self.device)
+        devices = [self.device] + ([self.host_thread_device] if self.host_thread_device is not None else [])
+        try:
+            self.context = cl.Context(devices)
+            self.queue = cl.CommandQueue(self.context, self.device, properties=props)
+            #: where launches of at most SMALL_LAUNCH_SAMPLES samples run
+            self.small_queue = (cl.CommandQueue(self.context, self.host_thread_device, properties=props)
+                                if self.host_thread_device is not None else self.queue)
+        except cl.Error as e:
+            raise BackendUnavailable(f"cannot open OpenCL device {self.device.name}: {e}; {NO_PLATFORM_HELP}") from None
+        self.profile = profile
+        self.events: list = []
+        if local_size < 1 or local_size & (local_size - 1):
+            raise ValueError(f"local_size must be a power of two, got {local_size}")
+        self.local_size = min(local_size, self.device.max_work_group_size)
+        #: the rule's variant, or the one asked for (:func:`choose_variant`): never changed; a
+        #: prepared model's own is decided when it is prepared (:meth:`decide_variant`)
+        self.variant = choose_variant(self.device, variant)
+        #: the sample kernel's: in triangle runs wherever the score's runs kernel can run (with
+        #: its loads), unless the group kernel was asked for
+        self.sample_variant = self.variant
+        #: time the variants when a model is prepared and keep the fastest (:mod:`..tuning`);
+        #: only where no variant was asked for and the device runs more than one variant that
+        #: computes the same bits as the rule's (:func:`interchangeable_variants`)
+        self.autotune = ((tuning.autotune_default() if autotune is None else bool(autotune)) and variant is None
+                         and len(interchangeable_variants(self.device, self.variant)) > 1)
+        #: the decisions made, by tuning key: ``{"variant", "times_ms", "source": "measured" |
+        #: "cache", "key"}`` (:meth:`decide_variant`)
+        self.tunings: dict = {}
+        self.programs = ProgramCache(cl, self.context)
+        self._bufs: dict = {}
+        #: image buffers no handle holds, by size in bytes (:meth:`_image_buffer`)
+        self._free_images: dict = {}
+        #: events of the copies not yet waited for, and host arrays a launch reads in place
+        #: (:meth:`_to_device`, :meth:`_finish`)
+        self._in_flight: list = []
+        #: whether the device's memory is the host's (a CPU device): large inputs are then read
+        #: where they are (:data:`HOST_PTR_BYTES`)
+        self.host_memory = bool(self.device.type & cl.device_type.CPU)
+        #: Tests set this: outputs are pre-filled with NaN (ints with -1) so an unwritten one shows.
+        self.prefill_outputs = False
+
+    def __repr__(self):
+        return f"OpenCLBackend({self.device.name!r}, {self.device.platform.name!r}, variant={self.variant.name!r})"
+
+    @property
+    def tuning(self) -> dict | None:
+        """The last variant decision made by tuning (measured or read from the cache), or ``None``."""
+        return next(reversed(self.tunings.values()), None)
+
+    # -- programs ------------------------------------------------------------------------------
+    def kernel(self, filename: str, options: list[str], name: str) -> DeviceKernel:
+        """Kernel ``name`` of ``kernels/filename`` built with ``options`` (:class:`ProgramCache`)."""
+        return self.programs.kernel(filename, options, name)
+
+    def program(self, filename: str, options: list[str], devices=None):
+        """``kernels/filename`` built with ``options`` for ``devices`` (:class:`ProgramCache`)."""
+        return self.programs.program(filename, options, devices)
+
+    def _const(self, a, dtype):
+        mf = self.cl.mem_flags
+        return self.cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(a, dtype=dtype))
+
+    # -- handles -------------------------------------------------------------------------------
+    def _prepare_warp(self, warp: WarpTables):
+        handle = SimpleNamespace(runs=None, pix_vert=self._const(warp.pixel_vertices.T, np.int32),  # [3][m]
+                                 pix_w=self._const(warp.pixel_weights.T, np.float32))  # [3][m]
+        if self.sample_variant.kernel == "runs":
+            runs = triangle_runs(warp)
+            opts = build_options(warp, self.sample_variant, local_size=self.local_size)
+            handle.runs = runs
+            handle.kernel = self.kernel("aam_sample.cl", opts, "aam_sample_runs")
+            handle.tri_vert = self._const(runs.tri_vert, np.int32)
+            handle.tri_run = self._const(runs.tri_run, np.int32)
+            handle.run_ab = self._const(runs.run_ab, np.float32)
+            handle.run_dst = self._const(runs.run_dst, np.int32)
+            handle.run_sizes = runs_sizes(runs)
+        else:
+            handle.kernel = self.kernel("aam_sample.cl", build_options(warp, None, local_size=self.local_size), "aam_sample")
+        handle.sizes = (np.int32(warp.n_points), np.int32(warp.n_pixels))
+        return handle
+
+    def _prepare_model(self, tables: ModelTables, warp: PreparedWarp, variant=None):
+        """A prepared model's kernels and tables; its variant is ``variant`` (a
+        :class:`KernelVariant`, as :meth:`decide_variant` gives) or, where ``None``, decided here
+        for these tables, and never changes."""
+        if variant is None:
+            variant = self.decide_variant(tables)
+        elif not isinstance(variant, KernelVariant):
+            raise TypeError(f"variant must be a KernelVariant (OpenCLBackend.decide_variant), got {type(variant).__name__}")
+        handle = SimpleNamespace(tables=tables, warp=warp, by_variant={}, variant=variant)
+        self._variant_data(handle, variant)
+        return handle
+
+    def decide_variant(self, tables: ModelTables) -> KernelVariant:
+        """The score kernel variant of a model of ``tables``' size, decided once per size on this
+        backend: the one asked for, or the rule's (:func:`choose_variant`) where tuning is off;
+        else the cached choice for this device, driver, kernel source and size
+        (:mod:`..tuning`); else the fastest of the variants that compute the same bits
+        (:func:`interchangeable_variants`), timed on a synthetic workload of the tables' size
+        (:meth:`_time_variants`), and cached. A cache entry that cannot be read is measured
+        again, with a warning."""
+        if not self.autotune:
+            return self.variant
+        key = tuning.tuning_key(self.device, kernel_sources_hash(), tables.n_pixels, tables.n_modes,
+                                tuning.TUNE_PARTICLES)
+        entry = self.tunings.get(key)
+        if entry is None:
+            names = interchangeable_variants(self.device, self.variant)
+            with tuning.locked():  # another process measuring the same key: wait for its choice
+                entry = tuning.read_cache().get(key)
+                if tuning.valid_entry(entry, names):
+                    source = "cache"
+                else:
+                    if entry is not None:
+                        log.warning("the kernel variant cache's entry for %s cannot be used (%r); measuring again",
+                                    key, entry)
+                    times = {name: 1e3 * t for name, t in self._time_variants(tables, names).items()}
+                    entry = {"variant": min(times, key=times.get), "times_ms": {k: round(t, 4) for k, t in times.items()},
+                             "particles": tuning.TUNE_PARTICLES, "when": time.strftime("%Y-%m-%d %H:%M:%S")}
+                    tuning.write_cache(key, entry)
+                    source = "measured"
+            entry = self.tunings[key] = {**entry, "source": source, "key": key}
+        best = choose_variant(self.device, entry["variant"])
+        times = ", ".join(f"{k} {t:.2f} ms" for k, t in entry["times_ms"].items())
+        return KernelVariant(best.kernel, best.pair_loads, f"the fastest measured here ({times}; {entry['source']})")
+
+    def _time_variants(self, tables: ModelTables, names) -> dict:
+        """Median seconds of one score of :data:`tuning.TUNE_PARTICLES` particles with each
+        variant of ``names``, in turns (:func:`tuning.time_interleaved`), on a synthetic workload
+        of ``tables``' size: a noise frame, and the search tables' mean shape (random points
+        where the tables have none) jittered by a few pixels."""
+        rng = np.random.default_rng(0)
+        n, k = tuning.TUNE_PARTICLES, tables.n_modes
+        frame = self.upload(rng.uniform(0, 255, (360, 480)).astype(np.float32))
+        if tables.search is not None:
+            ref = np.asarray(tables.search.mean_shape, np.float64)
+            ref = ref - ref.mean(axis=0)
+            ref *= min(1.0, 300.0 / max(float(np.ptp(ref, axis=0).max()), 1e-9))
+        else:
+            ref = rng.uniform(-100, 100, (tables.n_points, 2))
+        shapes = (ref[None] + [240.0, 180.0] + rng.normal(0, 2.0, (n, 1, 2))).astype(np.float32)
+        c = rng.normal(0, 0.1, (n, k)).astype(np.float32)
+        warp = self.prepare_warp(tables.warp)
+        calls = {}
+        for name in names:
+            v = choose_variant(self.device, name)
+            handle = SimpleNamespace(tables=tables, warp=warp, by_variant={}, variant=v)
+            calls[name] = (lambda h=handle, v=v: self._run_score(h, v, frame, shapes, c, 1.0, None, record=False))
+        return tuning.time_interleaved(calls)
+
+    def _variant_data(self, handle, variant: KernelVariant):
+        """The score kernel and tables of one variant for a prepared model (made once)."""
+        key = (variant.kernel, variant.pair_loads)
+        data = handle.by_variant.get(key)
+        if data is not None:
+            return data
+        tables = handle.tables
+        runs = triangle_runs(tables) if variant.kernel == "runs" else None
+        opts = build_options(tables, variant, local_size=self.local_size)
+        name = "aam_score_runs" if runs is not None else "aam_score_group"
+        kernels = dict(options=opts, kernel=self.kernel("aam_score.cl", opts, name),
+                       robust_kernel=self.kernel("aam_score.cl", opts, name + "_robust"))
+        if runs is not None:
+            data = SimpleNamespace(**kernels, runs=runs, run_sizes=runs_sizes(runs), search_kernel=None, damping={},
+                                   est_runs=np.int32(estimate_runs(runs)),
+                                   residual_kernel=self.kernel("aam_score.cl", opts, "aam_residuals_runs"),
+                                   tri_vert=self._const(runs.tri_vert, np.int32), tri_run=self._const(runs.tri_run, np.int32),
+                                   run_ab=self._const(runs.run_ab, np.float32), run_model=self._const(runs.run_model(), np.float32))
+        else:
+            data = SimpleNamespace(**kernels,
+                                   mean_tex=self._const(tables.mean_texture, np.float32),
+                                   basis=self._const(tables.texture_basis.T, np.float32))  # [k][m]
+        handle.by_variant[key] = data
+        return data
+
+    def upload(self, frame) -> UploadedImage:
+        return self._pooled(super().upload(frame))
+
+    def upload_edges(self, edges) -> UploadedImage:
+        return self._pooled(super().upload_edges(edges))
+
+    def _upload(self, frame):
+        return self._image_buffer(frame, np.float32)
+
+    def _upload_edges(self, edges):
+        return self._image_buffer(edges, np.uint8)
+
+    def _image_buffer(self, a, dtype):
+        """A buffer holding image ``a``: one of this size that no handle holds any more, else a
+        new one. A kept buffer is only copied into, where a new one is allocated and paged in
+        as it is filled (the whole command on a 1440 x 1080 video: aam-pf 1.03x as fast)."""
+        a = np.ascontiguousarray(a, dtype=dtype)
+        free = self._free_images.get(a.nbytes)
+        if not free:
+            return self._const(a, dtype)
+        buf = free.pop()
+        # blocking, so that a launch on either queue reads the frame (3.5 us on the host-thread device)
+        self.cl.enqueue_copy(self.small_queue, buf, a)
+        return buf
+
+    def _pooled(self, image: UploadedImage) -> UploadedImage:
+        """``image``, its buffer handed back for reuse once nothing holds the handle."""
+        weakref.finalize(image, self._release_image, image.data).atexit = False
+        return image
+
+    def _release_image(self, buf) -> None:
+        free = self._free_images.setdefault(buf.size, [])
+        if len(free) < IMAGE_POOL_PER_SIZE:
+            free.append(buf)
+
+    # -- scratch and profiling ------------------------------------------------------------------
+    def _buffer(self, name: str, nbytes: int):
+        """A grow-only scratch buffer (every operation ends with a blocking copy back, so one at a time
+        suffices)."""
+        buf = self._bufs.get(name)
+        if buf is None or buf.size < nbytes:
+            buf = self.cl.Buffer(self.context, self.cl.mem_flags.READ_WRITE, size=max(nbytes, 4))
+            self._bufs[name] = buf
+        return buf
+
+    def queue_for(self, samples: int, limit: int = SMALL_LAUNCH_SAMPLES):
+        """The queue of a launch of ``samples`` bilinear samples: the host-thread device's where
+        there is one and the launch is at most ``limit`` (:data:`SMALL_LAUNCH_SAMPLES`; the
+        score's :data:`SMALL_SCORE_SAMPLES`, the edge search's :data:`SMALL_EDGE_SAMPLES`), else
+        the device's. Every operation ends with a
+        blocking copy back, so the two queues never overlap."""
+        return self.small_queue if samples <= limit else self.queue
+
+    def _to_device(self, name: str, a, dtype, queue):
+        """``a`` as ``dtype`` in scratch buffer ``name``, copied without waiting: the operation's
+        last copy back (:meth:`_finish`) waits for the whole chain, the queue being in order.
+        On the threaded device each blocking copy is a hand-over to its threads and back (about
+        35 us on a 2-vCPU AMD EPYC, against 3.5 us on the host-thread device)."""
+        a = np.ascontiguousarray(a, dtype=dtype)
+        if self.host_memory and a.nbytes >= HOST_PTR_BYTES:
+            # the device reads host memory: the array itself, no copy (kept until _finish)
+            buf = self.cl.Buffer(self.context, self.cl.mem_flags.READ_ONLY | self.cl.mem_flags.USE_HOST_PTR, hostbuf=a)
+            self._in_flight.append((buf, a))
+            return buf
+        buf = self._buffer(name, a.nbytes)
+        # the event holds `a` until the copy is done (pyopencl's NannyEvent)
+        self._in_flight.append(self.cl.enqueue_copy(queue, buf, a, is_blocking=False))
+        return buf
+
+    def _outputs(self, queue, *specs):
+        """Host arrays and scratch buffers for outputs ``(name, shape, dtype)``, NaN/-1-prefilled
+        when :attr:`prefill_outputs` is set."""
+        out = []
+        for name, shape, dtype in specs:
+            host = np.empty(shape, dtype=dtype)
+            buf = self._buffer(name, host.nbytes)
+            if self.prefill_outputs:
+                pattern = np.int32(-1) if np.issubdtype(dtype, np.integer) else np.float32(np.nan)
+                self.cl.enqueue_fill_buffer(queue, buf, pattern, 0, host.nbytes)
+            out.append((host, buf))
+        return out
+
+    def _finish(self, label, event, outputs, queue):
+        """Copy the outputs back; the kernel's event is recorded under ``label`` when profiling
+        (``label=None``: not recorded, as for the variant timings)."""
+        if self.profile and label is not None:
+            self.events.append((label, event))
+        # only the last copy blocks: on an in-order queue every command before it is then done
+        for i, (host, buf) in enumerate(outputs):
+            last = i == len(outputs) - 1
+            ev = self.cl.enqueue_copy(queue, host, buf, is_blocking=last)
+            if not last:
+                self._in_flight.append(ev)
+        self._in_flight.clear()
+        return [host for host, _ in outputs]
+
+    def profile_times(self) -> dict:
+        """Seconds per kernel label from the recorded events (profiling must be on)."""
+        out: dict = {}
+        for label, ev in self.events:
+            ev.wait()
+            out.setdefault(label, []).append(1e-9 * (ev.profile.end - ev.profile.start))
+        self.events.clear()
+        return out
+
+    # -- operations ----------------------------------------------------------------------------------
+    def _sample(self, warp: PreparedWarp, frame: UploadedImage, shapes) -> SampleResult:
+        n, m = len(shapes), warp.tables.n_pixels
+        q = self.queue_for(n * m)
+        sbuf = self._to_device("shapes", shapes, np.float32, q)
+        d = warp.data
+        if d.runs is not None:
+            return self._sample_runs(d, frame, sbuf, n, q)
+        outs = self._outputs(q, ("textures", (n, m), np.float32), ("n_outside", n, np.int32))
+        ev = d.kernel(q, (self.local_size, n), (self.local_size, 1), frame.data, np.int32(frame.width),
+                      np.int32(frame.height), sbuf, np.int32(n), *d.sizes, d.pix_vert, d.pix_w, outs[0][1], outs[1][1])
+        return SampleResult(*self._finish("sample", ev, outs, q))
+
+    def _sample_runs(self, d, frame: UploadedImage, sbuf, n: int, q) -> SampleResult:
+        """``aam_sample_runs`` on queue ``q`` (it stores the samples in texture order)."""
+        outs = self._outputs(q, ("textures", (n, d.runs.order.size), np.float32), ("n_outside", n, np.int32))
+        gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
+        ev = d.kernel(q, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height), sbuf,
+                      np.int32(n), *d.sizes, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab, d.run_dst, outs[0][1],
+                      outs[1][1])
+        return SampleResult(*self._finish("sample", ev, outs, q))
+
+    def _residuals(self, model: PreparedModel, frame: UploadedImage, shapes, c) -> ResidualResult:
+        """``aam_residuals_runs`` (a kernel of the score program) where the runs kernels run,
+        else the samples and the host's float32 arithmetic (:func:`aamtrack.texture.residuals`,
+        the model's float32 tables made at the first call)."""
+        handle, warp = model.data, model.warp.data
+        n, m = len(shapes), model.tables.n_pixels
+        variant = handle.variant
+        if variant.kernel != "runs" or warp.runs is None:
+            if getattr(handle, "host_model", None) is None:
+                handle.host_model = (np.asarray(model.tables.mean_texture, np.float32),
+                                     np.ascontiguousarray(model.tables.texture_basis.T, dtype=np.float32))
+            mean, basis_t = handle.host_model
+            res = self._sample(model.warp, frame, shapes)
+            model_tex = np.asarray(c, dtype=np.float32) @ basis_t
+            model_tex += mean
+            r, E = texture_residuals(res.textures, model_tex, np.float32)
+            return ResidualResult(r, E, res.n_outside)
+        d = self._variant_data(handle, variant)
+        q = self.queue_for(n * m)
+        sbuf = self._to_device("shapes", shapes, np.float32, q)
+        cbuf = self._to_device("c", c, np.float32, q)
+        outs = self._outputs(q, ("residuals", (n, m), np.float32), ("E", n, np.float32), ("n_outside", n, np.int32))
+        gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
+        ev = d.residual_kernel(q, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height),
+                               sbuf, cbuf, np.int32(n), *warp.sizes, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab,
+                               d.run_model, warp.run_dst, *(buf for _, buf in outs))
+        r, E, n_outside = self._finish("residuals", ev, outs, q)
+        return ResidualResult(r, E.astype(np.float64), n_outside)
+
+    def _search(self, model: PreparedModel, frame: UploadedImage, P, C, damping, tol, max_iter, lm_steps, lm_damping,
+                gradient_step) -> SearchResult:
+        """``aam_search_runs`` (a kernel of the score program: each state's whole regression
+        phase in one work-item, no host round trip per step) where the runs kernels run, else
+        the reference's host loop over :meth:`_residuals`."""
+        d = self._search_data(model)
+        if d is None:
+            return super()._search(model, frame, P, C, damping, tol, max_iter, lm_steps, lm_damping, gradient_step)
+        tables, warp = model.tables, model.warp.data
+        n, m, k, n_pts = len(P), tables.n_pixels, tables.n_modes, tables.n_points
+        # the search samples a state's texture at least once an iteration; a state's whole
+        # search is one work-item, each in its own work-group, so that a few states spread over
+        # the threaded device's cores (where 8 to a group put 20 states on one core as 16 and 4)
+        q = self.queue_for(n * m * (max_iter + 1 + 5 * lm_steps)) if n < SEARCH_SPREAD_STATES else self.queue
+        local = 1 if q is self.queue else RUNS_LOCAL_SIZE
+        sbuf = self._to_device("states", np.hstack([P, C]), np.float32, q)
+        dbuf, lm_buf = self._factors(d, damping), self._factors(d, lm_damping)
+        shape_scratch, jac_scratch = self._search_scratch(d, n, k, n_pts)
+        r_scratch = self._buffer("search_residuals", 4 * n * 3 * d.runs.n_run_pixels)
+        n_rec = 4 + k + 6  # the kernel's AAM_RECORD: p, c, E and five ints, then the history
+        n_hist = max_iter + 1 + lm_steps
+        # two copies back (residuals, records) where each result in its own buffer took nine
+        outs = self._outputs(q, ("residuals", (n, m), np.float32), ("search_records", (n, n_rec + n_hist), np.float32))
+        gs = -(-n // local) * local
+        ev = d.search_kernel(q, (gs,), (local,), frame.data, np.int32(frame.width), np.int32(frame.height),
+                             sbuf, np.int32(n), *warp.sizes, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab,
+                             d.run_model, warp.run_dst, *d.search_tables, dbuf, np.int32(len(damping)),
+                             np.float32(tol), np.int32(max_iter), np.int32(lm_steps), lm_buf, np.int32(len(lm_damping)),
+                             np.float32(gradient_step), shape_scratch, r_scratch, jac_scratch, *(buf for _, buf in outs))
+        r, rec = self._finish("search", ev, outs, q)
+        # n_outside, iterations, steps, converged, lm steps: one copy, its columns taken apart
+        ints = rec[:, 4 + k + 1:n_rec].view(np.int32).T.copy()
+        # the slots past a state's last step hold whatever the buffer held (signalling-NaN bit
+        # patterns among it): masked before the cast, which would raise an invalid-value warning
+        hist = rec[:, n_rec:]
+        hist[np.arange(n_hist)[None, :] > (ints[2] + ints[4])[:, None]] = np.nan
+        state = rec[:, :4 + k + 1].astype(np.float64)  # p, c and E in one cast
+        return SearchResult(state[:, :4], state[:, 4:4 + k], r, state[:, 4 + k], ints[0], ints[1], ints[2],
+                            ints[3] != 0, ints[4], hist.astype(np.float64))
+
+    def _search_scratch(self, d, n: int, k: int, n_points: int):
+        """The search and Jacobian kernels' work space for ``n`` states: two shapes each (image and
+        reference), and the Jacobian's slots per vector of run pixels (t0, then the rows rounded
+        up to 4: the kernels' ``1 + AAM_KP``)."""
+        kp = -(-(4 + k) // 4) * 4
+        return (self._buffer("search_shapes", 4 * n * 2 * n_points * 2),
+                self._buffer("jacobian_scratch", 4 * n * d.runs.n_run_pixels * (1 + kp)))
+
+    def _factors(self, d, values):
+        """A constant buffer of float32 ``values`` (a fitter's damping factors), one per distinct
+        set and prepared model: no upload per search."""
+        key = tuple(np.asarray(values, np.float32).tolist())
+        buf = d.damping.get(key)
+        if buf is None:
+            buf = d.damping[key] = self._const(np.array(key, np.float32), np.float32)
+        return buf
+
+    def _search_data(self, model: PreparedModel):
+        """The runs variant's data of a prepared model with its search kernels and tables
+        (made at the first search or Jacobian), or ``None`` where the runs kernels do not run."""
+        handle, warp = model.data, model.warp.data
+        variant = handle.variant
+        if variant.kernel != "runs" or warp.runs is None:
+            return None
+        d = self._variant_data(handle, variant)
+        if d.search_kernel is None:
+            s = model.tables.search
+            d.search_kernel = self.kernel("aam_score.cl", d.options, "aam_search_runs")
+            d.jacobian_kernel = self.kernel("aam_score.cl", d.options, "aam_jacobian_runs")
+            d.search_tables = (self._const(s.mean_shape, np.float32), self._const(s.shape_basis, np.float32),
+                               self._const(d.runs.run_columns(s.update_matrix), np.float32),
+                               self._const(s.appearance_limit, np.float32))
+        return d
+
+    def _jacobian(self, model: PreparedModel, frame: UploadedImage, P, C, step) -> np.ndarray:
+        """``aam_jacobian_runs`` (a kernel of the score program: the five textures, the chain
+        rule and the standardisation in one pass and a second) where the runs kernels run, else
+        the reference's samples and host arithmetic in float32."""
+        d = self._search_data(model)
+        if d is None:
+            return super()._jacobian(model, frame, P, C, step)
+        tables, warp = model.tables, model.warp.data
+        n, m, k, n_pts = len(P), tables.n_pixels, tables.n_modes, tables.n_points
+        q = self.queue_for(5 * n * m)
+        sbuf = self._to_device("states", np.hstack([P, C]), np.float32, q)
+        shape_scratch, jac_scratch = self._search_scratch(d, n, k, n_pts)
+        outs = self._outputs(q, ("jacobian", (n, 4 + k, m), np.float32))
+        gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
+        ev = d.jacobian_kernel(q, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height),
+                               sbuf, np.int32(n), *warp.sizes, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab,
+                               d.run_model, warp.run_dst, *d.search_tables[:2], np.float32(step), shape_scratch,
+                               jac_scratch, *(buf for _, buf in outs))
+        return self._finish("jacobian", ev, outs, q)[0]
+
+    def _score(self, model: PreparedModel, frame: UploadedImage, shapes, c, sigma_s, robust_scale=None) -> ScoreResult:
+        handle = model.data
+        return self._run_score(handle, handle.variant, frame, shapes, c, sigma_s, robust_scale)
+
+    def _run_score(self, handle, variant: KernelVariant, frame: UploadedImage, shapes, c, sigma_s, robust_scale,
+                   record: bool = True) -> ScoreResult:
+        n = len(shapes)
+        q = self.queue_for(n * handle.tables.n_pixels, SMALL_SCORE_SAMPLES)
+        sbuf = self._to_device("shapes", shapes, np.float32, q)
+        cbuf = self._to_device("c", c, np.float32, q)
+        outs = self._outputs(q, ("E", n, np.float32), ("rho", n, np.float32), ("n_outside", n, np.int32))
+        inv = np.float32(1.0 / (2.0 * sigma_s**2))
+        inv_sp2 = np.float32(0.0 if robust_scale is None else 1.0 / robust_scale**2)
+        w = handle.warp.data
+        head = (frame.data, np.int32(frame.width), np.int32(frame.height), sbuf, cbuf, np.int32(n), *w.sizes)
+        out_bufs = tuple(buf for _, buf in outs)
+        d = self._variant_data(handle, variant)
+        knl = d.kernel if robust_scale is None else d.robust_kernel  # the robust error: a kernel of the same program
+        if variant.kernel == "runs":
+            gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
+            ev = knl(q, (gs,), (RUNS_LOCAL_SIZE,), *head, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab, d.run_model,
+                     inv, inv_sp2, d.est_runs, *out_bufs)
+        else:
+            ev = knl(q, (self.local_size, n), (self.local_size, 1), *head, w.pix_vert, w.pix_w, d.mean_tex, d.basis,
+                     inv, inv_sp2, *out_bufs)
+        return ScoreResult(*self._finish("score" if record else None, ev, outs, q))
+
+    def _edge_search(self, edges: UploadedImage, points, normals, length, accept=None) -> EdgeResult:
+        knl = self.kernel("aam_edges.cl", build_options(None, None, local_size=EDGE_LOCAL_SIZE), "aam_edge_search")
+        shape = points.shape[:-1]
+        total = int(np.prod(shape))
+        q = self.queue_for(total * int(length), SMALL_EDGE_SAMPLES)
+        pb = self._to_device("edge_points", points, np.float32, q)
+        nb = self._to_device("edge_normals", normals, np.float32, q)
+        ab = self._to_device("edge_accept", np.full(shape, 0xFF) if accept is None else accept, np.uint8, q)
+        outs = self._outputs(q, ("edge_dist", shape, np.float32), ("edge_found", shape, np.int32))
+        gs = -(-total // EDGE_LOCAL_SIZE) * EDGE_LOCAL_SIZE
+        ev = knl(q, (gs,), (EDGE_LOCAL_SIZE,), edges.data, np.int32(edges.width), np.int32(edges.height), pb, nb,
+                 ab, np.int32(total), np.int32(length), *(buf for _, buf in outs))
+        dist, found = self._finish("edge_search", ev, outs, q)
+        return EdgeResult(dist, found.astype(bool))
+
