@@ -100,8 +100,8 @@ def test_hierarchical_grid_scoring_finds_what_every_pixel_finds(sequence, model,
     fitter = Fitter(model, be)
     hier = Detector(fitter)
     full = Detector(fitter)
-    full.search_subset = None  # what SCORE_SUBSET = 1 makes
-    assert hier.search_subset is not None and hier.search_subset[1] < model.levels[-1].n_pixels / 6
+    full.score_subset = 1  # what SCORE_SUBSET = 1 makes
+    assert hier.score_subset == 8 and hier.search_device.subset(8)[1] < model.levels[-1].n_pixels / 6
     for t in (5, 60, 90):  # the object, the object fully covered, the object moved
         a, b = hier.detect(sequence.frames[t]), full.detect(sequence.frames[t])
         assert a.n_hypotheses == b.n_hypotheses and a.verdict.good == b.verdict.good

@@ -231,6 +231,8 @@ def stray_parts(outdir, jobs: list[Job]) -> list[Path]:
 # -- the task, on a worker ------------------------------------------------------------------------------
 _BACKENDS: dict = {}
 _MODELS: dict = {}
+#: a model file on a backend, prepared once per worker: (id(model), id(backend)) -> DeviceModel
+_DEVICE_MODELS: dict = {}
 
 
 def dask_setup(worker) -> None:
@@ -252,6 +254,20 @@ def worker_model(path):
     if key not in _MODELS:
         _MODELS[key] = load_model(path)
     return _MODELS[key]
+
+
+def worker_device_model(path, backend):
+    """The model at ``path`` on ``backend`` (:class:`~aamtrack.device_model.DeviceModel`),
+    prepared once per worker process for every video it tracks with that model (again if the
+    file changes)."""
+    from .device_model import DeviceModel
+
+    model = worker_model(path)
+    key = (id(model), id(backend))
+    got = _DEVICE_MODELS.get(key)
+    if got is None or got.model is not model or got.backend is not backend:
+        got = _DEVICE_MODELS[key] = DeviceModel(model, backend)
+    return got
 
 
 def worker_backend(kind: str = "auto", device: str | None = None, variant: str | None = None,
@@ -347,8 +363,8 @@ def run_job(job: Job, outdir, settings: BatchSettings, stop: str | None = None) 
         flag = _stop_event(stop)
         if flag is not None and flag.is_set():
             raise Cancelled("cancelled before it started")
-        model = worker_model(job.model)
         backend = worker_backend(settings.backend, settings.device, settings.variant, settings.autotune)
+        model = worker_device_model(job.model, backend)
         run = track_video(job.video, model, job.init, job.output(outdir), job.tracker, backend,
                           options=job_options(job, settings), paper=settings.paper, max_iter=settings.max_iter,
                           overlay=job.overlay(outdir) if settings.overlay else None, force=True,

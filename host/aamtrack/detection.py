@@ -37,6 +37,7 @@ import numpy as np
 from . import pyramid as levels
 from . import shapes as sh
 from .backends import Backend
+from .device_model import rescore_rows
 from .fitting import FitResult, Fitter
 from .model import AppearanceModel
 from .options import AT_LEAST_ONE, COUNT, ITERATIONS, NON_NEGATIVE, ON_OFF, POSITIVE, check_fields, option
@@ -93,8 +94,7 @@ class FitCheck:
     def __init__(self, model: AppearanceModel, options: CheckOptions | None = None):
         self.model = model
         self.opt = options or CheckOptions()
-        m = model.n_pixels
-        self.e_ref = float(model.stats.get("E_small_perturbation_median", 0.4 * m)) or 0.4 * m
+        self.e_ref = model.reference_error
 
     def __call__(self, error: float, appearance: np.ndarray) -> Verdict:
         # :meth:`_check` of one fit, in scalars (a tracker checks a fit every frame)
@@ -236,15 +236,13 @@ class Detector:
         self.backend: Backend = fitter.backend
         self.opt = options or DetectionOptions()
         self.check = check or FitCheck(self.model)
-        levels_ = self.model.levels
-        self.search_model = levels_[-1]
+        levels_ = fitter.device.levels
+        #: the coarsest level on the backend (the fitter's own: nothing is prepared here)
+        self.search_device = levels_[-1]
+        self.search_model = self.search_device.model
         self.search_level = len(levels_) - 1
-        self.search_prepared = self.backend.prepare(self.search_model.backend_tables())
-        #: the search level's pixel subset for hierarchical scoring, and its pixel count
-        self.search_subset = None
-        if self.SCORE_SUBSET > 1:
-            tables, pixels = self.search_model.backend_tables().subset(self.SCORE_SUBSET)
-            self.search_subset = (self.backend.prepare(tables), len(pixels))
+        #: hierarchical scoring's pixel step at the search level (1: every pixel)
+        self.score_subset = self.SCORE_SUBSET
         if scale is None:
             poses = np.asarray(self.model.stats.get("training_poses", [[0.0, 0.0, 0.0, 0.0]]), dtype=np.float64)
             scale = float(np.median(sh.pose_scale(poses)))
@@ -299,25 +297,30 @@ class Detector:
         E = np.empty(n_hyp)
         sigma_s = float(np.sqrt(self.check.e_ref / 2))
 
-        def scores(prepared, m, shapes):
-            """``E`` of eq. 4 scaled to the whole texture (``inf``: too much off the image)."""
-            res = self.backend.score(prepared, handle, shapes, np.zeros((len(shapes), k), np.float32), sigma_s)
-            e = np.asarray(res.E, dtype=np.float64) * (self.search_model.n_pixels / m)
-            e[(np.asarray(res.n_outside) > self.MAX_OUTSIDE * m) | ~np.isfinite(e)] = np.inf
-            return e
+        dev = self.search_device
+        c0 = np.zeros((min(n_hyp, self.CHUNK), k), np.float32)
+        m_sub = dev.subset(self.score_subset)[1] if self.score_subset > 1 else dev.n_pixels
 
-        first_pass = self.search_subset or (self.search_prepared, self.search_model.n_pixels)
+        def whole(E, n_outside, m):
+            """``E`` scaled to the whole texture, ``inf`` where too much is off the image."""
+            E[(np.asarray(n_outside) > self.MAX_OUTSIDE * m) | ~np.isfinite(E)] = np.inf
+            return E
+
         for i, part in grid.chunks(self.CHUNK, self.search_level):
-            E[i:i + len(part)] = scores(*first_pass, part)
-        if self.search_subset is not None:
+            if self.score_subset > 1:
+                sub = dev.subset_score(handle, part, c0[:len(part)], sigma_s, None, self.score_subset)
+                E[i:i + len(part)] = whole(sub.E, sub.n_outside, m_sub)
+            else:
+                res = dev.score(handle, part, c0[:len(part)], sigma_s)
+                E[i:i + len(part)] = whole(np.asarray(res.E, dtype=np.float64), res.n_outside, dev.n_pixels)
+        if self.score_subset > 1:
             # the best fraction by the subset's estimate scored again on every pixel (the exact E
             # replaces the estimate, as for the particle filter's cloud)
-            n_best = min(n_hyp, max(1, int(np.ceil(self.RESCORE * n_hyp))))
-            best = np.argpartition(E, n_best - 1)[:n_best] if n_best < n_hyp else np.arange(n_hyp)
-            for i in range(0, n_best, self.CHUNK):
+            best = rescore_rows(E, self.RESCORE)
+            for i in range(0, len(best), self.CHUNK):
                 rows = best[i:i + self.CHUNK]
-                E[rows] = scores(self.search_prepared, self.search_model.n_pixels,
-                                 grid.shapes(rows, self.search_level).astype(np.float32))
+                res = dev.score(handle, grid.shapes(rows, self.search_level).astype(np.float32), c0[:len(rows)], sigma_s)
+                E[rows] = whole(np.asarray(res.E, dtype=np.float64), res.n_outside, dev.n_pixels)
         starts = self._candidates(grid, E, self.opt.n_candidates if candidates is None else int(candidates))
         fits = sorted((self.fitter.fit_from_shape(fine, s) for s in starts), key=lambda f: f.error)
         if not fits:  # every hypothesis was off the image
@@ -377,5 +380,5 @@ TRACKING_SEARCH = DetectionOptions(n_scales=3, scale_range=1.3, n_candidates=3)
 def tracking_detector(fitter: Fitter, check: FitCheck) -> Detector:
     """The detector a tracker re-detects with: its own fitter's model, backend and iteration
     limit, searched coarse to fine, on the :data:`TRACKING_SEARCH` grid."""
-    return Detector(Fitter(fitter.model, fitter.backend, max_iter=fitter.max_iter, tol=fitter.tol), TRACKING_SEARCH, check)
+    return Detector(Fitter(fitter.device, max_iter=fitter.max_iter, tol=fitter.tol), TRACKING_SEARCH, check)
 

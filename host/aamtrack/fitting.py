@@ -41,9 +41,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import pyramid as levels
-from .backends import Backend, NumpyBackend
+from .backends import Backend
 from .backends.base import lm_solutions
 from .checks import as_shape
+from .device_model import DeviceModel
 from .model import AppearanceModel, apply_update
 from .texture import robust_error, standardise
 
@@ -120,7 +121,10 @@ class DampedStep:
 
 
 class Fitter:
-    """AAM search on one frame at a time. ``backend`` defaults to the NumPy reference.
+    """AAM search on one frame at a time. ``model``: an :class:`~aamtrack.model.AppearanceModel`
+    (prepared here on ``backend``, the NumPy reference by default) or a
+    :class:`~aamtrack.device_model.DeviceModel` (already prepared: ``backend`` is then its own,
+    or ``None``).
 
     Frames may be plain ``(rows, cols)`` arrays (grey, or BGR colour) or frames already
     uploaded to ``backend``; a search uploads a plain array once. ``pyramid``: search a model's
@@ -133,21 +137,23 @@ class Fitter:
     #: The coarser levels' stopping tolerance: they only need to bring the start close.
     COARSE_TOL = 1e-3
 
-    def __init__(self, model: AppearanceModel, backend: Backend | None = None, max_iter: int = DEFAULT_MAX_ITER,
+    def __init__(self, model: AppearanceModel | DeviceModel, backend: Backend | None = None, max_iter: int = DEFAULT_MAX_ITER,
                  tol: float = DEFAULT_TOL, fine_tune_steps: int = 2, damping=DAMPING, pyramid: bool = True,
                  robust_scale: float | None = None, jacobian: str = "gradient"):
         if jacobian not in JACOBIANS:
             raise ValueError(f"jacobian must be one of {', '.join(JACOBIANS)}, got {jacobian!r}")
         self.jacobian = jacobian
-        self.model = model
-        self.backend = backend or NumpyBackend()
+        #: the model on the backend (every level prepared once, shared with the coarser fitters)
+        self.device = DeviceModel.of(model, backend)
+        self.model = model = self.device.model
+        self.backend = self.device.backend
         if robust_scale is not None and not (np.isfinite(robust_scale) and robust_scale > 0):
             raise ValueError(f"robust_scale must be a positive number or None, got {robust_scale}")
         self.robust_scale = None if robust_scale is None else float(robust_scale)
-        self.coarse = (Fitter(model.coarser, self.backend, max_iter, self.COARSE_TOL, 0, damping,
+        self.coarse = (Fitter(self.device.coarser, None, max_iter, self.COARSE_TOL, 0, damping,
                               robust_scale=self.robust_scale)
-                       if pyramid and model.coarser is not None else None)
-        self.prepared = self.backend.prepare(model.backend_tables())
+                       if pyramid and self.device.coarser is not None else None)
+        self.prepared = self.device.prepared
         self.max_iter = int(max_iter)
         self.tol = float(tol)
         self.fine_tune_steps = int(fine_tune_steps)

@@ -151,6 +151,15 @@ class AppearanceModel:
         """Size (sqrt of the bounding-box area) of the mean shape in the reference frame, pixels."""
         return float(sh.shape_size(self.mean_shape))
 
+    @property
+    def reference_error(self) -> float:
+        """``E_ref``: the median ``E`` (eq. 4) of small perturbations of the training images
+        (``stats["E_small_perturbation_median"]``, written by training; ``0.4 m`` where a model
+        has none). The Lorentzian's scale, the occlusion threshold and the fit check derive
+        from it."""
+        m = self.n_pixels
+        return float(self.stats.get("E_small_perturbation_median", 0.4 * m)) or 0.4 * m
+
     def backend_tables(self) -> ModelTables:
         """The constants a backend's ``prepare`` takes (made once, then the same object)."""
         if self._backend_tables is None:

@@ -62,13 +62,14 @@ def read_init(path, n_points: int) -> np.ndarray:
     return as_shape(pts, str(path), n_points)
 
 
-def find_object(model, backend, frame, what: str) -> np.ndarray:
-    """``--init auto``: the object's shape ``(n, 2)`` on ``frame`` by the global search, logged
-    (a warning where the fit fails the check: the track starts there anyway)."""
+def find_object(device, frame, what: str) -> np.ndarray:
+    """``--init auto``: the object's shape ``(n, 2)`` on ``frame`` by the global search of
+    ``device`` (a :class:`~aamtrack.device_model.DeviceModel`), logged (a warning where the fit
+    fails the check: the track starts there anyway)."""
     from .detection import Detector
     from .fitting import Fitter
 
-    det = Detector(Fitter(model, backend)).detect(frame)
+    det = Detector(Fitter(device)).detect(frame)
     v = det.verdict
     text = (f"--init auto: {what}: {det.n_hypotheses} hypotheses in {1e3 * det.seconds:.0f} ms; best fit at "
             f"({det.fit.shape[:, 0].mean():.1f}, {det.fit.shape[:, 1].mean():.1f}), E {v.error_ratio:.2f} of the "
@@ -90,14 +91,21 @@ def track_video(video, model, init, output, tracker: str = "aam", backend=None, 
     ``progress(done, total)`` is called after each frame (``total``: the container's count or
     ``None``).
 
+    ``model`` may also be a :class:`~aamtrack.device_model.DeviceModel` on ``backend`` (a
+    batch worker's, prepared once for all its videos).
+
     Bad input raises :class:`~aamtrack.errors.InputError` (with the rows kept so far, marked
     incomplete); Ctrl-C raises :class:`TrackInterrupted`; nothing half-written is left under
     ``output``'s name.
     """
     from . import render
+    from .device_model import DeviceModel
     from .output import TrackWriter, check_writable
     from .trackers import make_tracker
     from .video import FrameSource
+
+    given = model
+    model = given.model if isinstance(given, DeviceModel) else given
 
     for out in (output, overlay, plot):
         if out is not None:
@@ -112,14 +120,16 @@ def track_video(video, model, init, output, tracker: str = "aam", backend=None, 
 
         init_shape = as_shape(init, "initial shape", model.n_points)
     source = FrameSource.open(video)
-    tracker_ = make_tracker(tracker, model, backend, max_iter=max_iter, paper=paper, **(options or {}))
+    tracker_ = make_tracker(tracker, given, backend, max_iter=max_iter, paper=paper, **(options or {}))
 
     frames = iter(source)
     if auto:
         first = next(frames, None)
         if first is None:
             raise InputError(f"{video}: no frames to find the object in")
-        init_shape = find_object(model, tracker_.backend, first[1], f"{video} frame 0")
+        # the tracker's model on its backend (the contour tracker alone has none: made here)
+        device = getattr(tracker_, "device", None) or DeviceModel.of(given, tracker_.backend)
+        init_shape = find_object(device, first[1], f"{video} frame 0")
         frames = itertools.chain([first], frames)
 
     writer = TrackWriter(output, model.n_points, force=force)

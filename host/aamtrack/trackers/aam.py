@@ -6,6 +6,7 @@ Fig. 1)."""
 from __future__ import annotations
 
 from ..backends import Backend
+from ..device_model import DeviceModel
 from ..fitting import DEFAULT_MAX_ITER, TRACKING_TOL, Fitter
 from ..model import AppearanceModel
 from .base import FrameResult, Tracker
@@ -16,10 +17,13 @@ class AAMTracker(Tracker):
 
     name = "aam"
 
-    def __init__(self, model: AppearanceModel, backend: Backend | None = None, max_iter: int = DEFAULT_MAX_ITER):
-        self.model = model
-        self.fitter = Fitter(model, backend, max_iter=max_iter, tol=TRACKING_TOL, pyramid=False)  # trackers search the finest level
-        self.backend = self.fitter.backend
+    def __init__(self, model: AppearanceModel | DeviceModel, backend: Backend | None = None,
+                 max_iter: int = DEFAULT_MAX_ITER):
+        self.device = DeviceModel.of(model, backend)
+        self.model = self.device.model
+        # trackers search the finest level
+        self.fitter = Fitter(self.device, max_iter=max_iter, tol=TRACKING_TOL, pyramid=False)
+        self.backend = self.device.backend
         self.index = -1
         self.pose = None
         self.appearance = None

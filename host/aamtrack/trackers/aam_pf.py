@@ -56,6 +56,7 @@ from .. import particles as pf
 from .. import shapes as sh
 from ..backends import Backend
 from ..checks import check_memory
+from ..device_model import DeviceModel
 from ..detection import (CheckOptions, Detector, FitCheck, accept_appearance_option, accept_error_option,
                          redetect_after_option, redetect_every_option, redetection_due, tracking_detector,
                          verify_option)
@@ -143,7 +144,7 @@ def resolve_options(model: AppearanceModel, opt: PFOptions) -> PFOptions:
     errors of textures whose every pixel has that mean square (``m g(E_ref / m)`` and
     ``m g(0.8)``, ``g(x) = x / (1 + x / sigma_p^2)``)."""
     m = model.n_pixels
-    e_ref = float(model.stats.get("E_small_perturbation_median", 0.4 * m)) or 0.4 * m
+    e_ref = model.reference_error
     e_bad = 0.8 * m
     sp = opt.robust_scale
     if opt.error == "robust":
@@ -222,22 +223,18 @@ class AAMParticleFilter(Tracker):
     #: The robust error, in units of ``m sigma_p^2``, below which part of the object is seen.
     PARTIAL_LIMIT = 0.7
 
-    def __init__(self, model: AppearanceModel, backend: Backend | None = None, options: PFOptions | None = None,
-                 max_iter: int = DEFAULT_MAX_ITER, **overrides):
-        self.model = model
+    def __init__(self, model: AppearanceModel | DeviceModel, backend: Backend | None = None,
+                 options: PFOptions | None = None, max_iter: int = DEFAULT_MAX_ITER, **overrides):
+        #: the model on the backend, prepared once for the whole track (its subsets too)
+        self.device = DeviceModel.of(model, backend)
+        self.model = model = self.device.model
         self.opt = resolve_options(model, with_overrides(options, PFOptions, overrides))
         check_memory(self.opt.n_particles * bytes_per_particle(model), f"a particle filter of {self.opt.n_particles} particles")
         # trackers search the finest level; with the robust error the refinement and the AAM
         # updates minimise it too
-        self.fitter = Fitter(model, backend, max_iter=max_iter, tol=TRACKING_TOL, pyramid=False,
+        self.fitter = Fitter(self.device, max_iter=max_iter, tol=TRACKING_TOL, pyramid=False,
                              robust_scale=self.opt.robust_scale if self.opt.error == "robust" else None)
-        self.backend = self.fitter.backend
-        self.prepared = self.fitter.prepared
-        #: hierarchical scoring's pixel subset, prepared once (None: every pixel)
-        self.subset = None
-        if self.opt.score_subset > 1:
-            tables, pixels = model.backend_tables().subset(self.opt.score_subset)
-            self.subset = (self.backend.prepare(tables), len(pixels))
+        self.backend = self.device.backend
         self.rng = np.random.default_rng(self.opt.seed)
         self.index = -1
         #: the particles after resampling, ``(N, 4)`` and ``(N, k)``; set by :meth:`start`
@@ -262,6 +259,17 @@ class AAMParticleFilter(Tracker):
         #: frames in a row, since the last good estimate, on which nothing of the object was
         #: seen (the partial-occlusion weights stop at ``UNSEEN_LIMIT``)
         self.unseen = 0
+
+    @property
+    def prepared(self):
+        """The finest level's prepared tables (:attr:`device`'s)."""
+        return self.device.prepared
+
+    @property
+    def subset(self):
+        """Hierarchical scoring's pixel subset ``(handle, pixels)`` on :attr:`device` (prepared
+        at its first use), or ``None`` where every pixel is scored."""
+        return self.device.subset(self.opt.score_subset) if self.opt.score_subset > 1 else None
 
     # -- prediction -------------------------------------------------------------------------------
     def _noise(self, n: int, poses: np.ndarray, factor: float = 1.0) -> np.ndarray:
@@ -314,10 +322,10 @@ class AAMParticleFilter(Tracker):
         C = m.clip_appearance(C)
         robust = self.opt.robust_scale if self.opt.error == "robust" else None
         shapes = m.image_shape(P, C)
-        if self.subset is not None and cloud:
+        if self.opt.score_subset > 1 and cloud:
             E, rho, n_outside = self._hierarchical_scores(frame, shapes, C, robust)
         else:
-            res = self.backend.score(self.prepared, frame, shapes, C, self.opt.sigma_s, robust)
+            res = self.device.score(frame, shapes, C, self.opt.sigma_s, robust)
             E, rho, n_outside = (np.asarray(res.E, dtype=np.float64), np.asarray(res.rho, dtype=np.float64),
                                  np.asarray(res.n_outside, np.int32))
         implausible = (n_outside > 0.5 * m.n_pixels) | ~np.isfinite(rho)
@@ -326,31 +334,13 @@ class AAMParticleFilter(Tracker):
         return Measurement(np.asarray(P, dtype=np.float64), C, E, rho, logw, bad, n_outside)
 
     def _hierarchical_scores(self, frame, shapes, C, robust):
-        """``E``, ``rho`` (float64) and ``n_outside`` (int32) of every particle: on the pixel
-        subset, scaled to the whole texture (``E`` and the outside count by ``m / m_sub``; ``rho``
-        with ``sigma_s`` scaled by ``sqrt(m_sub / m)``, which is the same), then the best
-        ``rescore`` fraction by that (at most ``rescore_limit`` of them) on every pixel. ``robust``: the robust error's
-        ``sigma_p`` (its ``E`` then), or ``None`` for eq. 4's."""
-        m = self.model.n_pixels
-        handle, m_sub = self.subset
-        ratio = m / m_sub
-        sub = self.backend.score(handle, frame, shapes, C, self.opt.sigma_s / np.sqrt(ratio), robust)
-        E = ratio * np.asarray(sub.E, dtype=np.float64)
-        rho = np.asarray(sub.rho, dtype=np.float64)
-        n_outside = np.rint(ratio * np.asarray(sub.n_outside)).astype(np.int32)
-        k = max(1, int(np.ceil(self.opt.rescore * len(shapes))))
-        if self.opt.rescore_limit > 0:
-            k = min(k, self.opt.rescore_limit)
-        key = np.where(np.isfinite(rho), rho, np.inf)
-        # the k best (a partition: a full sort of 10^5 particles costs more than their weights)
-        best = np.argpartition(key, k - 1)[:k] if k < len(key) else np.arange(len(key))
-        # np.take: a row gather 1.5-8x as fast as fancy indexing of these short rows
-        full = self.backend.score(self.prepared, frame, np.take(shapes, best, axis=0), np.take(C, best, axis=0),
-                                  self.opt.sigma_s, robust)
-        E[best] = full.E
-        rho[best] = full.rho
-        n_outside[best] = full.n_outside
-        return E, rho, n_outside
+        """``E``, ``rho`` (float64) and ``n_outside`` (int32) of every particle by hierarchical
+        scoring (:meth:`~aamtrack.device_model.DeviceModel.hierarchical_score`): on one in
+        ``score_subset`` pixels, then the best ``rescore`` fraction (at most ``rescore_limit``)
+        on every pixel. ``robust``: the robust error's ``sigma_p``, or ``None`` for eq. 4's."""
+        o = self.opt
+        return self.device.hierarchical_score(frame, shapes, C, o.sigma_s, robust, o.score_subset, o.rescore,
+                                              o.rescore_limit)
 
     def _recover(self, frame, meas: Measurement) -> Measurement:
         """While occluded: the best particles take one AAM update and replace the worst."""
@@ -401,15 +391,15 @@ class AAMParticleFilter(Tracker):
         # half the training perturbations' RMS per pixel: a covered pixel then saturates, so the
         # error counts the covered share of the object (a full cover by a smooth occluder
         # would otherwise pass for a half-seen object)
-        sp2 = 0.25 * m.stats.get("E_small_perturbation_median", 0.4 * m.n_pixels) / m.n_pixels
+        sp2 = 0.25 * m.reference_error / m.n_pixels
         sp = float(np.sqrt(sp2))
         limit = self.PARTIAL_LIMIT * m.n_pixels * sp2
 
         def robust(rows, cloud=False):
             shapes = m.image_shape(meas.P[rows], meas.C[rows])
-            if cloud and self.subset is not None:  # hierarchical, as the cloud's total error
+            if cloud and self.opt.score_subset > 1:  # hierarchical, as the cloud's total error
                 return self._hierarchical_scores(frame, shapes, meas.C[rows], sp)[0]
-            res = self.backend.score(self.prepared, frame, shapes, meas.C[rows], self.opt.sigma_s, sp)
+            res = self.device.score(frame, shapes, meas.C[rows], self.opt.sigma_s, sp)
             return np.asarray(res.E, dtype=np.float64)
 
         # the best few by the total error first: under a full occluder (the long case) none of

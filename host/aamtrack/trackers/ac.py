@@ -19,6 +19,7 @@ import numpy as np
 from .. import particles as pf
 from .. import shapes as sh
 from ..backends import Backend, NumpyBackend
+from ..device_model import DeviceModel
 from ..checks import check_memory
 from ..contours import BSpline, ShapeSpace, unit_normals
 from ..edgemap import EdgeMapper, direction_masks
@@ -73,8 +74,12 @@ class ACTracker(Tracker):
 
     name = "ac"
 
-    def __init__(self, model: AppearanceModel, backend: Backend | None = None, options: ACOptions | None = None, **overrides):
+    def __init__(self, model: AppearanceModel | DeviceModel, backend: Backend | None = None,
+                 options: ACOptions | None = None, **overrides):
         opt = with_overrides(options, ACOptions, overrides)
+        if isinstance(model, DeviceModel):  # the contour tracker prepares nothing: it needs the model alone
+            backend = DeviceModel.of(model, backend).backend
+            model = model.model
         self.model = model
         self.opt = opt
         self.backend = backend or NumpyBackend()

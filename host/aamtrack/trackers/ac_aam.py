@@ -31,6 +31,7 @@ import numpy as np
 
 from .. import shapes as sh
 from ..backends import Backend
+from ..device_model import DeviceModel
 from ..detection import (CheckOptions, Detector, FitCheck, accept_appearance_option, accept_error_option,
                          redetect_after_option, redetect_every_option, redetection_due, tracking_detector,
                          verify_option)
@@ -75,16 +76,18 @@ class ACAAMTracker(Tracker):
 
     name = "ac-aam"
 
-    def __init__(self, model: AppearanceModel, backend: Backend | None = None, options: ACAAMOptions | None = None,
-                 max_iter: int = DEFAULT_MAX_ITER, **overrides):
+    def __init__(self, model: AppearanceModel | DeviceModel, backend: Backend | None = None,
+                 options: ACAAMOptions | None = None, max_iter: int = DEFAULT_MAX_ITER, **overrides):
         if isinstance(options, ACOptions) and not isinstance(options, ACAAMOptions):
             # the contour tracker's options alone: AC-AAM's own take their defaults
             options = ACAAMOptions(**{f.name: getattr(options, f.name) for f in dataclasses.fields(ACOptions)})
         self.opt = with_overrides(options, ACAAMOptions, overrides)
-        self.model = model
+        self.device = DeviceModel.of(model, backend)
+        self.model = model = self.device.model
         # trackers search the finest level
-        self.fitter = Fitter(model, backend, max_iter=max_iter, tol=SEARCH_TOL, fine_tune_steps=SEARCH_LM_STEPS, pyramid=False)
-        self.backend = self.fitter.backend
+        self.fitter = Fitter(self.device, max_iter=max_iter, tol=SEARCH_TOL, fine_tune_steps=SEARCH_LM_STEPS,
+                             pyramid=False)
+        self.backend = self.device.backend
         self.ac = ACTracker(model, self.backend, self.opt)
         self.check = FitCheck(model, CheckOptions(self.opt.accept_error, self.opt.accept_appearance))
         self._detector: Detector | None = None
