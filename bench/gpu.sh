@@ -30,7 +30,7 @@ for g in $gpus; do
   echo "== $g: the GPU targets (group kernel)"
   "$py" - "$g" <<'PY'
 import sys
-from aamtrack.benchmark import run
+from aamtrack.microbench.kernels import run
 res = run(sizes=((100000, 2000, 10), (1000000, 2000, 10)), devices=[sys.argv[1]], variants=("group",),
           baseline_particles=100, repeats=5, log=lambda *a: None)
 for r in res["rows"]:

@@ -18,7 +18,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from common import table, write_json  # noqa: E402
 
-from aamtrack.benchmark import NUMPY_BASELINE, run  # noqa: E402
+from aamtrack.microbench.kernels import NUMPY_BASELINE, run  # noqa: E402
 
 
 def summarise(result):

@@ -24,7 +24,7 @@ from common import table, write_json  # noqa: E402
 
 from aamtrack.backends.opencl import SMALL_LAUNCH_SAMPLES, OpenCLBackend, choose_variant  # noqa: E402
 from aamtrack.backends.tuning import time_interleaved  # noqa: E402
-from aamtrack.benchmark import make_frame, make_particles, make_tables  # noqa: E402
+from aamtrack.microbench.kernels import make_frame, make_particles, make_tables  # noqa: E402
 
 SIZES = (1, 4, 16, 36, 100, 400, 1000)
 

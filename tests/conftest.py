@@ -10,6 +10,22 @@ from aamtrack import synthetic
 from aamtrack.training import train
 
 
+def bench_module(name: str):
+    """A module of ``bench/`` (the benchmarks' own code, not part of the installed package), by name."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    if name in sys.modules:
+        return sys.modules[name]
+    path = Path(__file__).resolve().parent.parent / "bench" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
 @pytest.fixture(scope="session")
 def sequence():
     return synthetic.make_sequence(seed=0)

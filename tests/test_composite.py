@@ -6,8 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from aamtrack import composite as cp
+from conftest import bench_module
 from aamtrack.evaluation import occlusion_events, real_scores
+
+cp = bench_module("composite")  # the scenes' compositor: benchmark code, in bench/
 
 
 def test_keyframes_ease_between_keys_and_hold_outside():

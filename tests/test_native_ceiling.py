@@ -1,9 +1,9 @@
-"""The benchmark's C gather loop (aamtrack.native_ceiling) samples what it claims to."""
+"""The benchmark's C gather loop (aamtrack.microbench.native) samples what it claims to."""
 
 import numpy as np
 import pytest
 
-from aamtrack import native_ceiling
+from aamtrack.microbench import native as native_ceiling
 
 
 def test_c_gather_loop_samples_bilinearly_inside_the_frame():

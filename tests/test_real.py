@@ -11,12 +11,14 @@ import cv2
 import numpy as np
 import pytest
 
-from aamtrack import composite as cp
+from conftest import bench_module
 from aamtrack.cli import main
 from aamtrack.evaluation import occlusion_events, real_scores
 from aamtrack.landmarks import read_pts
 from aamtrack.output import read_track
 from aamtrack.shapes import normalised_error
+
+cp = bench_module("composite")  # the scenes' compositor: benchmark code, in bench/
 
 DATA = Path(__file__).parent / "data"
 

@@ -549,7 +549,7 @@ def cmd_devices(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .benchmark import NUMPY_BASELINE, run
+    from .microbench.kernels import NUMPY_BASELINE, run
 
     res = run(sizes=((args.particles, args.pixels, args.modes),), devices=args.device, repeats=3,
               log=lambda s: print(s))

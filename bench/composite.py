@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from .synthetic import SyntheticSequence
+from aamtrack.synthetic import SyntheticSequence
 
 #: Most sub-frames averaged for one frame's motion blur.
 MAX_SUBFRAMES = 12

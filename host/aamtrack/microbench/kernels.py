@@ -23,10 +23,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .backends.base import ModelTables, WarpTables
-from .errors import BackendUnavailable
-from .mesh import build_texture_table, delaunay, drop_outside
-from .synthetic import TEMPLATE
+from ..backends.base import ModelTables, WarpTables
+from ..errors import BackendUnavailable
+from ..mesh import build_texture_table, delaunay, drop_outside
+from ..synthetic import TEMPLATE
 
 def make_tables(n_pixels: int, n_modes: int, rng: np.random.Generator):
     """A head-and-shoulders mesh with about ``n_pixels`` texture pixels and random modes."""
@@ -146,7 +146,7 @@ class Row:
 def run(sizes=((1000, 5000, 15), (10000, 5000, 15), (1000, 20000, 30), (100000, 2000, 10)), devices=None,
         variants=("runs-pairs", "runs-4byte", "group"), baseline_particles=1000, repeats=5, frame_size=(640, 480), log=print):
     """Run the benchmark; returns a dict with rows, ceilings and ratios (see the module docstring)."""
-    from .backends.opencl import OpenCLBackend, choose_variant, list_devices
+    from ..backends.opencl import OpenCLBackend, choose_variant, list_devices
 
     rng = np.random.default_rng(0)
     w, h = frame_size
@@ -154,7 +154,7 @@ def run(sizes=((1000, 5000, 15), (10000, 5000, 15), (1000, 20000, 30), (100000, 
     devs = devices if devices is not None else [f"{pi}:{di}" for pi, di, _, _ in list_devices()]
     rows: list[Row] = []
     info = {}
-    from . import native_ceiling
+    from . import native as native_ceiling
 
     native = native_ceiling.measure()
     if native is None:
