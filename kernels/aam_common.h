@@ -26,7 +26,7 @@
 #define AAM_RUNS 1         /* build aam_score_runs (CPU devices: 8-wide vectors, 32-byte aligned tables) */
 #endif
 #ifndef AAM_FLAT_STD
-#define AAM_FLAT_STD 1e-3f /* a texture whose std is at most this (grey levels) normalises to 0 */
+#define AAM_FLAT_STD 1e-3f /* the host's FLAT_TEXTURE_STD, passed by -D: a texture whose std is at most this (grey levels) normalises to 0 */
 #endif
 
 typedef float2 __attribute__((aligned(4))) aam_pair;  /* a pixel and its right neighbour */

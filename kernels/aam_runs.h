@@ -18,8 +18,14 @@
 #define AAM_PAIR_LOADS 1   /* the runs kernels read pixel pairs as 8-byte loads (0: 4-byte loads) */
 #endif
 
-/* Pixels per vector: fixed, since the lane macros below spell out 8 lanes. */
+/* Pixels per vector (the host's RUNS_VECTOR, passed by -D): fixed, since the lane macros below
+ * spell out 8 lanes. */
+#ifndef AAM_VEC
 #define AAM_VEC 8
+#endif
+#if AAM_VEC != 8
+#error "AAM_VEC must be 8: the lane macros spell out 8 lanes"
+#endif
 
 typedef float8 aam_floatv;
 typedef int8 aam_intv;

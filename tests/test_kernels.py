@@ -102,7 +102,8 @@ def test_scalar_argument_types_are_read_from_the_sources(device):
         src = (kernel_dir() / fname).read_text()
         for name in re.findall(r"__kernel\b[^;{]*?\bvoid\s+(\w+)\s*\(", src):
             variant = choose_variant(be.device, "group" if "_group" in name or name.endswith("sample") else None)
-            opts = build_options(tables, variant) if fname in ("aam_sample.cl", "aam_score.cl") else [f"-I{kernel_dir()}"]
+            opts = (build_options(tables, variant) if fname in ("aam_sample.cl", "aam_score.cl", "aam_search.cl")
+                    else [f"-I{kernel_dir()}"])
             if "_runs" in name and variant.kernel != "runs":
                 continue  # the runs kernels build only where their variant runs
             knl = be.kernel(fname, opts, name)

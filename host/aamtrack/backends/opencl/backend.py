@@ -20,7 +20,7 @@ from .. import tuning
 from ..base import (Backend, EdgeResult, ModelTables, PreparedModel, PreparedWarp, ResidualResult, SampleResult,
                     ScoreResult, SearchResult, UploadedImage, WarpTables)
 from .device import NO_PLATFORM_HELP, _cl, choose_device, host_thread_companion, limit_host_blas
-from .programs import DeviceKernel, ProgramCache, build_options, kernel_sources_hash
+from .programs import SEARCH_RECORD_FIELDS, DeviceKernel, ProgramCache, build_options, kernel_sources_hash
 from .runs import RUNS_VECTOR, estimate_runs, runs_sizes, triangle_runs
 from .variants import KernelVariant, choose_variant, interchangeable_variants
 
@@ -442,7 +442,7 @@ class OpenCLBackend(Backend):
         dbuf, lm_buf = self._factors(d, damping), self._factors(d, lm_damping)
         shape_scratch, jac_scratch = self._search_scratch(d, n, k, n_pts)
         r_scratch = self._buffer("search_residuals", 4 * n * 3 * d.runs.n_run_pixels)
-        n_rec = 4 + k + 6  # the kernel's AAM_RECORD: p, c, E and five ints, then the history
+        n_rec = 4 + k + SEARCH_RECORD_FIELDS  # the kernel's AAM_RECORD: p, c, E and five ints, then the history
         n_hist = max_iter + 1 + lm_steps
         # two copies back (residuals, records) where each result in its own buffer took nine
         outs = self._outputs(q, ("residuals", (n, m), np.float32), ("search_records", (n, n_rec + n_hist), np.float32))
@@ -490,8 +490,8 @@ class OpenCLBackend(Backend):
         d = self._variant_data(handle, variant)
         if d.search_kernel is None:
             s = model.tables.search
-            d.search_kernel = self.kernel("aam_score.cl", d.options, "aam_search_runs")
-            d.jacobian_kernel = self.kernel("aam_score.cl", d.options, "aam_jacobian_runs")
+            d.search_kernel = self.kernel("aam_search.cl", d.options, "aam_search_runs")
+            d.jacobian_kernel = self.kernel("aam_search.cl", d.options, "aam_jacobian_runs")
             d.search_tables = (self._const(s.mean_shape, np.float32), self._const(s.shape_basis, np.float32),
                                self._const(d.runs.run_columns(s.update_matrix), np.float32),
                                self._const(s.appearance_limit, np.float32))

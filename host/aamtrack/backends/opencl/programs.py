@@ -18,13 +18,29 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ...errors import BackendUnavailable
+from ...texture import FLAT_TEXTURE_STD
 from ..base import ModelTables, WarpTables
+from .runs import RUNS_VECTOR
 
 if TYPE_CHECKING:
     from .variants import KernelVariant
 
-KERNEL_FILES = ("aam_sample.cl", "aam_score.cl", "aam_edges.cl", "aam_ceiling.cl")
-KERNEL_HEADERS = ("aam_common.h", "aam_runs.h")
+KERNEL_FILES = ("aam_sample.cl", "aam_score.cl", "aam_search.cl", "aam_edges.cl", "aam_ceiling.cl")
+KERNEL_HEADERS = ("aam_common.h", "aam_runs.h", "aam_residuals.h")
+
+
+#: A search record's fields after the state's p and c (``aam_search_runs``): E and five counts.
+SEARCH_RECORD_FIELDS = 6
+
+
+def shared_defines() -> list[str]:
+    """The constants the kernels share with the host, each defined once in Python and passed to
+    every build by ``-D`` (the kernels' ``#ifndef`` defaults only serve a build by hand): the
+    runs kernels' vector width (:data:`~.runs.RUNS_VECTOR`, ``AAM_VEC``), the flat-texture
+    limit (:data:`aamtrack.texture.FLAT_TEXTURE_STD`, ``AAM_FLAT_STD``) and the search record's
+    fields (:data:`SEARCH_RECORD_FIELDS`, ``AAM_RECORD_FIELDS``)."""
+    return [f"-DAAM_VEC={RUNS_VECTOR}", f"-DAAM_FLAT_STD={float(FLAT_TEXTURE_STD)!r}f",
+            f"-DAAM_RECORD_FIELDS={SEARCH_RECORD_FIELDS}"]
 
 
 #: OpenCL C scalar types of kernel arguments and the NumPy types pyopencl packs them as.
@@ -96,7 +112,7 @@ def build_options(tables: ModelTables | WarpTables | None, variant: KernelVarian
     its pyramid levels of as many modes) and both errors, where each was a build of its own
     (30-80 ms each even from PoCL's cache, most of it PoCL preprocessing its OpenCL C header
     to hash the source; 2-vCPU AMD EPYC, PoCL 3.0)."""
-    opts = [f"-DLOCAL_SIZE={local_size}", f"-DAAM_HEADER_HASH=0x{header_hash()}", f"-I{kernel_dir()}"]
+    opts = [f"-DLOCAL_SIZE={local_size}", f"-DAAM_HEADER_HASH=0x{header_hash()}", f"-I{kernel_dir()}", *shared_defines()]
     if isinstance(tables, ModelTables):
         opts.append(f"-DN_MODES={tables.n_modes}")
     if variant is not None:

@@ -9,7 +9,7 @@ import numpy as np
 from ..base import ModelTables, WarpTables, group_by_triangle
 
 
-#: Pixels per vector of ``aam_score_runs`` (fixed in the kernel: its lane macros spell out 8).
+#: Pixels per vector of the runs kernels, passed to every build as ``AAM_VEC`` (the kernels' lane macros spell out 8).
 RUNS_VECTOR = 8
 
 
