@@ -110,7 +110,6 @@ def test_the_variant_is_decided_before_the_first_launch_and_kept(model, tmp_path
     shapes = model.image_shape(np.array([[0.0, 0.0, 60.0, 40.0]] * 5), np.zeros((5, model.n_modes)))
     dev.hierarchical_score(frame, shapes, np.zeros((5, model.n_modes)), 10.0, None, 8, 0.2)
     assert all(h.data.variant is dev.variant for h in handles)
-    assert all(len(h.data.by_variant) == 1 for h in handles)
 
 
 @pytest.mark.slow

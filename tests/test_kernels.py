@@ -502,7 +502,7 @@ def test_a_search_history_past_its_steps_is_nan_whatever_the_buffer_held(device,
     P[:, 2] += np.arange(5)  # different starts, different step counts
     kw = dict(damping=[1.0, 0.5], tol=1e-3, max_iter=20)
     be.search(hdl, frame, P, C, **kw)  # makes the record buffer
-    buf = be._bufs["search_records"]
+    buf = be._bufs["record"]
     cl.enqueue_fill_buffer(be.queue, buf, np.uint32(0x7FA00001), 0, buf.size).wait()  # signalling NaN
     be.prefill_outputs = False
     with warnings.catch_warnings():
@@ -1142,7 +1142,7 @@ def test_the_variant_is_chosen_by_measurement_and_cached(device, tmp_path, monke
     chosen = h.data.variant
     got = be.score(h, be.upload(frame), shapes, c, 5.0)
     check_close("E (tuned variant)", got.E, exp.E, E_RTOL)
-    assert h.data.variant is chosen and len(h.data.by_variant) == 1  # the score changed nothing
+    assert h.data.variant is chosen  # the score changed nothing
     # and the same bits as the rule's
     np.testing.assert_array_equal(got.E, rule.score(rule.prepare(tables), rule.upload(frame), shapes, c, 5.0).E)
 
@@ -1150,7 +1150,6 @@ def test_the_variant_is_chosen_by_measurement_and_cached(device, tmp_path, monke
     h2 = be2.prepare(tables)
     check_close("E (cached variant)", be2.score(h2, be2.upload(frame), shapes, c, 5.0).E, exp.E, E_RTOL)
     assert be2.tuning["source"] == "cache" and h2.data.variant.name == t["variant"]
-    assert len(h2.data.by_variant) == 1  # one program built, not two
 
     for bad in ("{not json", '{"%s": "runs-4byte"}' % t["key"],
                 '{"%s": {"variant": "runs-4byte", "times_ms": "fast"}}' % t["key"],
@@ -1373,3 +1372,32 @@ def test_a_batch_cluster_pins_no_worker_that_shares_the_cores():
     env = worker_environment(1, 4)
     assert env["POCL_AFFINITY"] == "0" and env["POCL_MAX_PTHREAD_COUNT"] == "1" and env["OPENBLAS_NUM_THREADS"] == "1"
     assert "POCL_AFFINITY" not in worker_environment(4, 4)
+
+
+def test_launches_bind_arguments_by_the_signatures_names(device):
+    """A launch names its arguments as the kernel's signature does: each kernel's names are read
+    from its source (distinct, as many as it has arguments), an argument that is not the
+    kernel's or one left out is an error that names it, and a table record may hold more than a
+    kernel takes."""
+    import re
+
+    from aamtrack.backends.opencl import kernel_params
+    be = backend_or_skip(device, None)
+    for fname in KERNEL_FILES:
+        src = (kernel_dir() / fname).read_text()
+        for name in re.findall(r"__kernel\b[^;{]*?\bvoid\s+(\w+)\s*\(", src):
+            names = [n for n, _ in kernel_params(src, name)]
+            assert len(set(names)) == len(names) and all(re.fullmatch(r"[A-Za-z_]\w*", n) for n in names), name
+    assert kernel_params("__kernel void k(__global const float *restrict_a, const int n) {}", "k") == \
+        [("restrict_a", None), ("n", np.int32)]
+    knl = be.kernel("aam_edges.cl", build_options(None, None), "aam_edge_search")
+    assert knl.param_names[:3] == ("edges", "w", "h") and knl.param_names[-2:] == ("dist", "found")
+    edges = be.upload_edges(np.zeros((5, 6), bool))
+    args = dict(edges=edges.data, w=np.int32(6), h=np.int32(5), total=np.int32(0), length=np.int32(1))
+    bufs = {n: be._buffer(n, 64) for n in ("points", "normals", "accept", "dist", "found")}
+    with pytest.raises(TypeError, match="no argument colour"):
+        knl.launch(be.queue, (64,), (64,), **args, **bufs, colour=np.int32(1))
+    with pytest.raises(TypeError, match="no value for its argument length"):
+        knl.launch(be.queue, (64,), (64,), {k: v for k, v in args.items() if k != "length"}, **bufs)
+    knl.launch(be.queue, (64,), (64,), {**args, "unused": 1}, **bufs)  # a record may hold more
+    be.queue.finish()

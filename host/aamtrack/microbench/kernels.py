@@ -120,7 +120,8 @@ def gather_ceiling(backend, w=320, h=240, n_items=2048, n_samples=8192, repeats=
 
     def timed(knl):
         def run():
-            knl(backend.queue, (n_items,), (8,), fh.data, np.int32(w), np.int32(h), np.int32(n_samples), out)
+            knl.launch(backend.queue, (n_items,), (8,), frame=fh.data, w=np.int32(w), h=np.int32(h),
+                       n_samples=np.int32(n_samples), out=out)
             backend.queue.finish()
         return median_time(run, repeats)
 

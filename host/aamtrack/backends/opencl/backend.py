@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import time
 import weakref
-from types import SimpleNamespace
+from types import MappingProxyType
 
 import numpy as np
 
@@ -19,6 +19,7 @@ from ...texture import residuals as texture_residuals
 from .. import tuning
 from ..base import (Backend, EdgeResult, ModelTables, PreparedModel, PreparedWarp, ResidualResult, SampleResult,
                     ScoreResult, SearchResult, UploadedImage, WarpTables)
+from .handles import ModelBuffers, WarpBuffers
 from .device import NO_PLATFORM_HELP, _cl, choose_device, host_thread_companion, limit_host_blas
 from .programs import SEARCH_RECORD_FIELDS, DeviceKernel, ProgramCache, build_options, kernel_sources_hash
 from .runs import RUNS_VECTOR, estimate_runs, runs_sizes, triangle_runs
@@ -155,25 +156,25 @@ class OpenCLBackend(Backend):
         return self.cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(a, dtype=dtype))
 
     # -- handles -------------------------------------------------------------------------------
-    def _prepare_warp(self, warp: WarpTables):
-        handle = SimpleNamespace(runs=None, pix_vert=self._const(warp.pixel_vertices.T, np.int32),  # [3][m]
-                                 pix_w=self._const(warp.pixel_weights.T, np.float32))  # [3][m]
+    def _prepare_warp(self, warp: WarpTables) -> WarpBuffers:
+        sizes = {"n_points": np.int32(warp.n_points), "n_pixels": np.int32(warp.n_pixels)}
         if self.sample_variant.kernel == "runs":
             runs = triangle_runs(warp)
             opts = build_options(warp, self.sample_variant, local_size=self.local_size)
-            handle.runs = runs
-            handle.kernel = self.kernel("aam_sample.cl", opts, "aam_sample_runs")
-            handle.tri_vert = self._const(runs.tri_vert, np.int32)
-            handle.tri_run = self._const(runs.tri_run, np.int32)
-            handle.run_ab = self._const(runs.run_ab, np.float32)
-            handle.run_dst = self._const(runs.run_dst, np.int32)
-            handle.run_sizes = runs_sizes(runs)
-        else:
-            handle.kernel = self.kernel("aam_sample.cl", build_options(warp, None, local_size=self.local_size), "aam_sample")
-        handle.sizes = (np.int32(warp.n_points), np.int32(warp.n_pixels))
-        return handle
+            return WarpBuffers(warp, self.kernel("aam_sample.cl", opts, "aam_sample_runs"), runs, MappingProxyType(
+                {**sizes, **self._run_tables(runs), "run_dst": self._const(runs.run_dst, np.int32)}))
+        opts = build_options(warp, None, local_size=self.local_size)
+        return WarpBuffers(warp, self.kernel("aam_sample.cl", opts, "aam_sample"), None, MappingProxyType(
+            {**sizes, "pix_vert": self._const(warp.pixel_vertices.T, np.int32),  # [3][m]
+             "pix_w": self._const(warp.pixel_weights.T, np.float32)}))  # [3][m]
 
-    def _prepare_model(self, tables: ModelTables, warp: PreparedWarp, variant=None):
+    def _run_tables(self, runs) -> dict:
+        """The runs kernels' triangle tables of ``runs`` on the device, by argument name."""
+        n_tris, run_vectors = runs_sizes(runs)
+        return {"n_tris": n_tris, "run_vectors": run_vectors, "tri_vert": self._const(runs.tri_vert, np.int32),
+                "tri_run": self._const(runs.tri_run, np.int32), "run_ab": self._const(runs.run_ab, np.float32)}
+
+    def _prepare_model(self, tables: ModelTables, warp: PreparedWarp, variant=None) -> ModelBuffers:
         """A prepared model's kernels and tables; its variant is ``variant`` (a
         :class:`KernelVariant`, as :meth:`decide_variant` gives) or, where ``None``, decided here
         for these tables, and never changes."""
@@ -181,9 +182,40 @@ class OpenCLBackend(Backend):
             variant = self.decide_variant(tables)
         elif not isinstance(variant, KernelVariant):
             raise TypeError(f"variant must be a KernelVariant (OpenCLBackend.decide_variant), got {type(variant).__name__}")
-        handle = SimpleNamespace(tables=tables, warp=warp, by_variant={}, variant=variant)
-        self._variant_data(handle, variant)
-        return handle
+        return self._model_buffers(tables, warp, variant)
+
+    def _model_buffers(self, tables: ModelTables, warp: PreparedWarp, variant: KernelVariant) -> ModelBuffers:
+        """The kernels and device tables of ``tables`` for ``variant`` (:class:`ModelBuffers`)."""
+        runs = triangle_runs(tables) if variant.kernel == "runs" else None
+        opts = build_options(tables, variant, local_size=self.local_size)
+        name = "aam_score_runs" if runs is not None else "aam_score_group"
+        score, robust = self.kernel("aam_score.cl", opts, name), self.kernel("aam_score.cl", opts, name + "_robust")
+        sizes = {"n_points": np.int32(tables.n_points), "n_pixels": np.int32(tables.n_pixels)}
+        if runs is None:
+            return ModelBuffers(tables, warp, variant, tuple(opts), None, score, robust, None, None, None,
+                                MappingProxyType({**sizes, "pix_vert": warp.data.tables["pix_vert"],
+                                                  "pix_w": warp.data.tables["pix_w"],
+                                                  "mean_tex": self._const(tables.mean_texture, np.float32),
+                                                  "basis": self._const(tables.texture_basis.T, np.float32)}),  # [k][m]
+                                MappingProxyType({}))
+        run_dst = warp.data.tables.get("run_dst")  # the warp's: the same grouping of the same pixels
+        table = {**sizes, **self._run_tables(runs), "run_model": self._const(runs.run_model(), np.float32),
+                 "est_runs": np.int32(estimate_runs(runs))}
+        residual = search_kernel = jacobian = None
+        search = {}
+        if run_dst is not None:  # the runs kernels of residuals and searches need the warp's runs too
+            table["run_dst"] = run_dst
+            residual = self.kernel("aam_score.cl", opts, "aam_residuals_runs")
+            s = tables.search
+            if s is not None:
+                search_kernel = self.kernel("aam_search.cl", opts, "aam_search_runs")
+                jacobian = self.kernel("aam_search.cl", opts, "aam_jacobian_runs")
+                search = {"mean_shape": self._const(s.mean_shape, np.float32),
+                          "shape_basis": self._const(s.shape_basis, np.float32),
+                          "run_update": self._const(runs.run_columns(s.update_matrix), np.float32),
+                          "limit": self._const(s.appearance_limit, np.float32)}
+        return ModelBuffers(tables, warp, variant, tuple(opts), runs, score, robust, residual, search_kernel, jacobian,
+                            MappingProxyType(table), MappingProxyType(search))
 
     def decide_variant(self, tables: ModelTables) -> KernelVariant:
         """The score kernel variant of a model of ``tables``' size, decided once per size on this
@@ -237,35 +269,9 @@ class OpenCLBackend(Backend):
         warp = self.prepare_warp(tables.warp)
         calls = {}
         for name in names:
-            v = choose_variant(self.device, name)
-            handle = SimpleNamespace(tables=tables, warp=warp, by_variant={}, variant=v)
-            calls[name] = (lambda h=handle, v=v: self._run_score(h, v, frame, shapes, c, 1.0, None, record=False))
+            d = self._model_buffers(tables, warp, choose_variant(self.device, name))
+            calls[name] = (lambda d=d: self._run_score(d, frame, shapes, c, 1.0, None, record=False))
         return tuning.time_interleaved(calls)
-
-    def _variant_data(self, handle, variant: KernelVariant):
-        """The score kernel and tables of one variant for a prepared model (made once)."""
-        key = (variant.kernel, variant.pair_loads)
-        data = handle.by_variant.get(key)
-        if data is not None:
-            return data
-        tables = handle.tables
-        runs = triangle_runs(tables) if variant.kernel == "runs" else None
-        opts = build_options(tables, variant, local_size=self.local_size)
-        name = "aam_score_runs" if runs is not None else "aam_score_group"
-        kernels = dict(options=opts, kernel=self.kernel("aam_score.cl", opts, name),
-                       robust_kernel=self.kernel("aam_score.cl", opts, name + "_robust"))
-        if runs is not None:
-            data = SimpleNamespace(**kernels, runs=runs, run_sizes=runs_sizes(runs), search_kernel=None, damping={},
-                                   est_runs=np.int32(estimate_runs(runs)),
-                                   residual_kernel=self.kernel("aam_score.cl", opts, "aam_residuals_runs"),
-                                   tri_vert=self._const(runs.tri_vert, np.int32), tri_run=self._const(runs.tri_run, np.int32),
-                                   run_ab=self._const(runs.run_ab, np.float32), run_model=self._const(runs.run_model(), np.float32))
-        else:
-            data = SimpleNamespace(**kernels,
-                                   mean_tex=self._const(tables.mean_texture, np.float32),
-                                   basis=self._const(tables.texture_basis.T, np.float32))  # [k][m]
-        handle.by_variant[key] = data
-        return data
 
     def upload(self, frame) -> UploadedImage:
         return self._pooled(super().upload(frame))
@@ -337,17 +343,24 @@ class OpenCLBackend(Backend):
         return buf
 
     def _outputs(self, queue, *specs):
-        """Host arrays and scratch buffers for outputs ``(name, shape, dtype)``, NaN/-1-prefilled
-        when :attr:`prefill_outputs` is set."""
-        out = []
+        """Host arrays and scratch buffers for outputs ``(argument name, shape, dtype)``,
+        NaN/-1-prefilled when :attr:`prefill_outputs` is set: ``(pairs, buffers)``, the
+        ``(host, buffer)`` pairs for :meth:`_finish` and the buffers by argument name."""
+        pairs, named = [], {}
         for name, shape, dtype in specs:
             host = np.empty(shape, dtype=dtype)
             buf = self._buffer(name, host.nbytes)
             if self.prefill_outputs:
                 pattern = np.int32(-1) if np.issubdtype(dtype, np.integer) else np.float32(np.nan)
                 self.cl.enqueue_fill_buffer(queue, buf, pattern, 0, host.nbytes)
-            out.append((host, buf))
-        return out
+            pairs.append((host, buf))
+            named[name] = buf
+        return pairs, named
+
+    @staticmethod
+    def _image(image: UploadedImage, name: str = "frame") -> dict:
+        """An uploaded image's kernel arguments: its buffer and size."""
+        return {name: image.data, "w": np.int32(image.width), "h": np.int32(image.height)}
 
     def _finish(self, label, event, outputs, queue):
         """Copy the outputs back; the kernel's event is recorded under ``label`` when profiling
@@ -378,60 +391,51 @@ class OpenCLBackend(Backend):
         q = self.queue_for(n * m)
         sbuf = self._to_device("shapes", shapes, np.float32, q)
         d = warp.data
-        if d.runs is not None:
-            return self._sample_runs(d, frame, sbuf, n, q)
-        outs = self._outputs(q, ("textures", (n, m), np.float32), ("n_outside", n, np.int32))
-        ev = d.kernel(q, (self.local_size, n), (self.local_size, 1), frame.data, np.int32(frame.width),
-                      np.int32(frame.height), sbuf, np.int32(n), *d.sizes, d.pix_vert, d.pix_w, outs[0][1], outs[1][1])
-        return SampleResult(*self._finish("sample", ev, outs, q))
-
-    def _sample_runs(self, d, frame: UploadedImage, sbuf, n: int, q) -> SampleResult:
-        """``aam_sample_runs`` on queue ``q`` (it stores the samples in texture order)."""
-        outs = self._outputs(q, ("textures", (n, d.runs.order.size), np.float32), ("n_outside", n, np.int32))
-        gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
-        ev = d.kernel(q, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height), sbuf,
-                      np.int32(n), *d.sizes, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab, d.run_dst, outs[0][1],
-                      outs[1][1])
-        return SampleResult(*self._finish("sample", ev, outs, q))
+        pairs, outs = self._outputs(q, ("textures", (n, m), np.float32), ("n_outside", n, np.int32))
+        if d.runs is not None:  # it stores the samples in texture order
+            gs, ls = (-(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE,), (RUNS_LOCAL_SIZE,)
+        else:
+            gs, ls = (self.local_size, n), (self.local_size, 1)
+        ev = d.kernel.launch(q, gs, ls, d.tables, **self._image(frame), shapes=sbuf, n_shapes=np.int32(n), **outs)
+        return SampleResult(*self._finish("sample", ev, pairs, q))
 
     def _residuals(self, model: PreparedModel, frame: UploadedImage, shapes, c) -> ResidualResult:
         """``aam_residuals_runs`` (a kernel of the score program) where the runs kernels run,
         else the samples and the host's float32 arithmetic (:func:`aamtrack.texture.residuals`,
         the model's float32 tables made at the first call)."""
-        handle, warp = model.data, model.warp.data
+        d = model.data
         n, m = len(shapes), model.tables.n_pixels
-        variant = handle.variant
-        if variant.kernel != "runs" or warp.runs is None:
-            if getattr(handle, "host_model", None) is None:
-                handle.host_model = (np.asarray(model.tables.mean_texture, np.float32),
-                                     np.ascontiguousarray(model.tables.texture_basis.T, dtype=np.float32))
-            mean, basis_t = handle.host_model
+        if d.residual_kernel is None:
+            host = d.cache.get("host_model")
+            if host is None:
+                host = d.cache["host_model"] = (np.asarray(model.tables.mean_texture, np.float32),
+                                                np.ascontiguousarray(model.tables.texture_basis.T, dtype=np.float32))
+            mean, basis_t = host
             res = self._sample(model.warp, frame, shapes)
             model_tex = np.asarray(c, dtype=np.float32) @ basis_t
             model_tex += mean
             r, E = texture_residuals(res.textures, model_tex, np.float32)
             return ResidualResult(r, E, res.n_outside)
-        d = self._variant_data(handle, variant)
         q = self.queue_for(n * m)
         sbuf = self._to_device("shapes", shapes, np.float32, q)
         cbuf = self._to_device("c", c, np.float32, q)
-        outs = self._outputs(q, ("residuals", (n, m), np.float32), ("E", n, np.float32), ("n_outside", n, np.int32))
+        pairs, outs = self._outputs(q, ("r_out", (n, m), np.float32), ("E_out", n, np.float32),
+                                    ("n_outside", n, np.int32))
         gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
-        ev = d.residual_kernel(q, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height),
-                               sbuf, cbuf, np.int32(n), *warp.sizes, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab,
-                               d.run_model, warp.run_dst, *(buf for _, buf in outs))
-        r, E, n_outside = self._finish("residuals", ev, outs, q)
+        ev = d.residual_kernel.launch(q, (gs,), (RUNS_LOCAL_SIZE,), d.tables, **self._image(frame), shapes=sbuf,
+                                      c=cbuf, n=np.int32(n), **outs)
+        r, E, n_outside = self._finish("residuals", ev, pairs, q)
         return ResidualResult(r, E.astype(np.float64), n_outside)
 
     def _search(self, model: PreparedModel, frame: UploadedImage, P, C, damping, tol, max_iter, lm_steps, lm_damping,
                 gradient_step) -> SearchResult:
-        """``aam_search_runs`` (a kernel of the score program: each state's whole regression
-        phase in one work-item, no host round trip per step) where the runs kernels run, else
-        the reference's host loop over :meth:`_residuals`."""
-        d = self._search_data(model)
-        if d is None:
+        """``aam_search_runs`` (``kernels/aam_search.cl``: each state's whole regression phase
+        and its Levenberg-Marquardt steps in one work-item, no host round trip per step) where
+        the runs kernels run, else the reference's host loop over :meth:`_residuals`."""
+        d = model.data
+        if d.search_kernel is None:
             return super()._search(model, frame, P, C, damping, tol, max_iter, lm_steps, lm_damping, gradient_step)
-        tables, warp = model.tables, model.warp.data
+        tables = model.tables
         n, m, k, n_pts = len(P), tables.n_pixels, tables.n_modes, tables.n_points
         # the search samples a state's texture at least once an iteration; a state's whole
         # search is one work-item, each in its own work-group, so that a few states spread over
@@ -439,20 +443,18 @@ class OpenCLBackend(Backend):
         q = self.queue_for(n * m * (max_iter + 1 + 5 * lm_steps)) if n < SEARCH_SPREAD_STATES else self.queue
         local = 1 if q is self.queue else RUNS_LOCAL_SIZE
         sbuf = self._to_device("states", np.hstack([P, C]), np.float32, q)
-        dbuf, lm_buf = self._factors(d, damping), self._factors(d, lm_damping)
-        shape_scratch, jac_scratch = self._search_scratch(d, n, k, n_pts)
-        r_scratch = self._buffer("search_residuals", 4 * n * 3 * d.runs.n_run_pixels)
         n_rec = 4 + k + SEARCH_RECORD_FIELDS  # the kernel's AAM_RECORD: p, c, E and five ints, then the history
         n_hist = max_iter + 1 + lm_steps
         # two copies back (residuals, records) where each result in its own buffer took nine
-        outs = self._outputs(q, ("residuals", (n, m), np.float32), ("search_records", (n, n_rec + n_hist), np.float32))
+        pairs, outs = self._outputs(q, ("r_out", (n, m), np.float32), ("record", (n, n_rec + n_hist), np.float32))
         gs = -(-n // local) * local
-        ev = d.search_kernel(q, (gs,), (local,), frame.data, np.int32(frame.width), np.int32(frame.height),
-                             sbuf, np.int32(n), *warp.sizes, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab,
-                             d.run_model, warp.run_dst, *d.search_tables, dbuf, np.int32(len(damping)),
-                             np.float32(tol), np.int32(max_iter), np.int32(lm_steps), lm_buf, np.int32(len(lm_damping)),
-                             np.float32(gradient_step), shape_scratch, r_scratch, jac_scratch, *(buf for _, buf in outs))
-        r, rec = self._finish("search", ev, outs, q)
+        ev = d.search_kernel.launch(
+            q, (gs,), (local,), d.tables, **self._image(frame), **d.search, states=sbuf, n=np.int32(n),
+            damping=self._factors(d, damping), n_damping=np.int32(len(damping)), tol=np.float32(tol),
+            max_iter=np.int32(max_iter), lm_steps=np.int32(lm_steps), lm_damping=self._factors(d, lm_damping),
+            n_lm=np.int32(len(lm_damping)), step=np.float32(gradient_step), **self._search_scratch(d, n, k, n_pts),
+            r_scratch=self._buffer("r_scratch", 4 * n * 3 * d.runs.n_run_pixels), **outs)
+        r, rec = self._finish("search", ev, pairs, q)
         # n_outside, iterations, steps, converged, lm steps: one copy, its columns taken apart
         ints = rec[:, 4 + k + 1:n_rec].view(np.int32).T.copy()
         # the slots past a state's last step hold whatever the buffer held (signalling-NaN bit
@@ -463,99 +465,74 @@ class OpenCLBackend(Backend):
         return SearchResult(state[:, :4], state[:, 4:4 + k], r, state[:, 4 + k], ints[0], ints[1], ints[2],
                             ints[3] != 0, ints[4], hist.astype(np.float64))
 
-    def _search_scratch(self, d, n: int, k: int, n_points: int):
-        """The search and Jacobian kernels' work space for ``n`` states: two shapes each (image and
-        reference), and the Jacobian's slots per vector of run pixels (t0, then the rows rounded
-        up to 4: the kernels' ``1 + AAM_KP``)."""
+    def _search_scratch(self, d: ModelBuffers, n: int, k: int, n_points: int) -> dict:
+        """The search and Jacobian kernels' work space for ``n`` states, by argument name: two
+        shapes each (image and reference), and the Jacobian's slots per vector of run pixels (t0,
+        then the rows rounded up to 4: the kernels' ``1 + AAM_KP``)."""
         kp = -(-(4 + k) // 4) * 4
-        return (self._buffer("search_shapes", 4 * n * 2 * n_points * 2),
-                self._buffer("jacobian_scratch", 4 * n * d.runs.n_run_pixels * (1 + kp)))
+        return {"shape_scratch": self._buffer("shape_scratch", 4 * n * 2 * n_points * 2),
+                "jac_scratch": self._buffer("jac_scratch", 4 * n * d.runs.n_run_pixels * (1 + kp))}
 
-    def _factors(self, d, values):
+    def _factors(self, d: ModelBuffers, values):
         """A constant buffer of float32 ``values`` (a fitter's damping factors), one per distinct
         set and prepared model: no upload per search."""
-        key = tuple(np.asarray(values, np.float32).tolist())
-        buf = d.damping.get(key)
+        key = ("factors",) + tuple(np.asarray(values, np.float32).tolist())
+        buf = d.cache.get(key)
         if buf is None:
-            buf = d.damping[key] = self._const(np.array(key, np.float32), np.float32)
+            buf = d.cache[key] = self._const(np.array(key[1:], np.float32), np.float32)
         return buf
 
-    def _search_data(self, model: PreparedModel):
-        """The runs variant's data of a prepared model with its search kernels and tables
-        (made at the first search or Jacobian), or ``None`` where the runs kernels do not run."""
-        handle, warp = model.data, model.warp.data
-        variant = handle.variant
-        if variant.kernel != "runs" or warp.runs is None:
-            return None
-        d = self._variant_data(handle, variant)
-        if d.search_kernel is None:
-            s = model.tables.search
-            d.search_kernel = self.kernel("aam_search.cl", d.options, "aam_search_runs")
-            d.jacobian_kernel = self.kernel("aam_search.cl", d.options, "aam_jacobian_runs")
-            d.search_tables = (self._const(s.mean_shape, np.float32), self._const(s.shape_basis, np.float32),
-                               self._const(d.runs.run_columns(s.update_matrix), np.float32),
-                               self._const(s.appearance_limit, np.float32))
-        return d
-
     def _jacobian(self, model: PreparedModel, frame: UploadedImage, P, C, step) -> np.ndarray:
-        """``aam_jacobian_runs`` (a kernel of the score program: the five textures, the chain
-        rule and the standardisation in one pass and a second) where the runs kernels run, else
-        the reference's samples and host arithmetic in float32."""
-        d = self._search_data(model)
-        if d is None:
+        """``aam_jacobian_runs`` (``kernels/aam_search.cl``: the five textures, the chain rule
+        and the standardisation in one pass and a second) where the runs kernels run, else the
+        reference's samples and host arithmetic in float32."""
+        d = model.data
+        if d.jacobian_kernel is None:
             return super()._jacobian(model, frame, P, C, step)
-        tables, warp = model.tables, model.warp.data
+        tables = model.tables
         n, m, k, n_pts = len(P), tables.n_pixels, tables.n_modes, tables.n_points
         q = self.queue_for(5 * n * m)
         sbuf = self._to_device("states", np.hstack([P, C]), np.float32, q)
-        shape_scratch, jac_scratch = self._search_scratch(d, n, k, n_pts)
-        outs = self._outputs(q, ("jacobian", (n, 4 + k, m), np.float32))
+        pairs, outs = self._outputs(q, ("jt_out", (n, 4 + k, m), np.float32))
         gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
-        ev = d.jacobian_kernel(q, (gs,), (RUNS_LOCAL_SIZE,), frame.data, np.int32(frame.width), np.int32(frame.height),
-                               sbuf, np.int32(n), *warp.sizes, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab,
-                               d.run_model, warp.run_dst, *d.search_tables[:2], np.float32(step), shape_scratch,
-                               jac_scratch, *(buf for _, buf in outs))
-        return self._finish("jacobian", ev, outs, q)[0]
+        ev = d.jacobian_kernel.launch(q, (gs,), (RUNS_LOCAL_SIZE,), d.tables, **self._image(frame), states=sbuf,
+                                      n=np.int32(n), mean_shape=d.search["mean_shape"],
+                                      shape_basis=d.search["shape_basis"], step=np.float32(step),
+                                      **self._search_scratch(d, n, k, n_pts), **outs)
+        return self._finish("jacobian", ev, pairs, q)[0]
 
     def _score(self, model: PreparedModel, frame: UploadedImage, shapes, c, sigma_s, robust_scale=None) -> ScoreResult:
-        handle = model.data
-        return self._run_score(handle, handle.variant, frame, shapes, c, sigma_s, robust_scale)
+        return self._run_score(model.data, frame, shapes, c, sigma_s, robust_scale)
 
-    def _run_score(self, handle, variant: KernelVariant, frame: UploadedImage, shapes, c, sigma_s, robust_scale,
+    def _run_score(self, d: ModelBuffers, frame: UploadedImage, shapes, c, sigma_s, robust_scale,
                    record: bool = True) -> ScoreResult:
         n = len(shapes)
-        q = self.queue_for(n * handle.tables.n_pixels, SMALL_SCORE_SAMPLES)
+        q = self.queue_for(n * d.model_tables.n_pixels, SMALL_SCORE_SAMPLES)
         sbuf = self._to_device("shapes", shapes, np.float32, q)
         cbuf = self._to_device("c", c, np.float32, q)
-        outs = self._outputs(q, ("E", n, np.float32), ("rho", n, np.float32), ("n_outside", n, np.int32))
-        inv = np.float32(1.0 / (2.0 * sigma_s**2))
-        inv_sp2 = np.float32(0.0 if robust_scale is None else 1.0 / robust_scale**2)
-        w = handle.warp.data
-        head = (frame.data, np.int32(frame.width), np.int32(frame.height), sbuf, cbuf, np.int32(n), *w.sizes)
-        out_bufs = tuple(buf for _, buf in outs)
-        d = self._variant_data(handle, variant)
-        knl = d.kernel if robust_scale is None else d.robust_kernel  # the robust error: a kernel of the same program
-        if variant.kernel == "runs":
-            gs = -(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE
-            ev = knl(q, (gs,), (RUNS_LOCAL_SIZE,), *head, *d.run_sizes, d.tri_vert, d.tri_run, d.run_ab, d.run_model,
-                     inv, inv_sp2, d.est_runs, *out_bufs)
+        pairs, outs = self._outputs(q, ("E_out", n, np.float32), ("rho_out", n, np.float32), ("n_outside", n, np.int32))
+        knl = d.score_kernel if robust_scale is None else d.robust_kernel  # the robust error: a kernel of the same program
+        if d.runs is not None:
+            gs, ls = (-(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE,), (RUNS_LOCAL_SIZE,)
         else:
-            ev = knl(q, (self.local_size, n), (self.local_size, 1), *head, w.pix_vert, w.pix_w, d.mean_tex, d.basis,
-                     inv, inv_sp2, *out_bufs)
-        return ScoreResult(*self._finish("score" if record else None, ev, outs, q))
+            gs, ls = (self.local_size, n), (self.local_size, 1)
+        ev = knl.launch(q, gs, ls, d.tables, **self._image(frame), shapes=sbuf, c=cbuf, n=np.int32(n),
+                        inv_two_s2=np.float32(1.0 / (2.0 * sigma_s**2)),
+                        inv_sp2=np.float32(0.0 if robust_scale is None else 1.0 / robust_scale**2), **outs)
+        return ScoreResult(*self._finish("score" if record else None, ev, pairs, q))
 
     def _edge_search(self, edges: UploadedImage, points, normals, length, accept=None) -> EdgeResult:
         knl = self.kernel("aam_edges.cl", build_options(None, None, local_size=EDGE_LOCAL_SIZE), "aam_edge_search")
         shape = points.shape[:-1]
         total = int(np.prod(shape))
         q = self.queue_for(total * int(length), SMALL_EDGE_SAMPLES)
-        pb = self._to_device("edge_points", points, np.float32, q)
-        nb = self._to_device("edge_normals", normals, np.float32, q)
-        ab = self._to_device("edge_accept", np.full(shape, 0xFF) if accept is None else accept, np.uint8, q)
-        outs = self._outputs(q, ("edge_dist", shape, np.float32), ("edge_found", shape, np.int32))
+        pairs, outs = self._outputs(q, ("dist", shape, np.float32), ("found", shape, np.int32))
         gs = -(-total // EDGE_LOCAL_SIZE) * EDGE_LOCAL_SIZE
-        ev = knl(q, (gs,), (EDGE_LOCAL_SIZE,), edges.data, np.int32(edges.width), np.int32(edges.height), pb, nb,
-                 ab, np.int32(total), np.int32(length), *(buf for _, buf in outs))
-        dist, found = self._finish("edge_search", ev, outs, q)
+        ev = knl.launch(q, (gs,), (EDGE_LOCAL_SIZE,), **self._image(edges, "edges"),
+                        points=self._to_device("edge_points", points, np.float32, q),
+                        normals=self._to_device("edge_normals", normals, np.float32, q),
+                        accept=self._to_device("edge_accept", np.full(shape, 0xFF) if accept is None else accept,
+                                               np.uint8, q),
+                        total=np.int32(total), length=np.int32(length), **outs)
+        dist, found = self._finish("edge_search", ev, pairs, q)
         return EdgeResult(dist, found.astype(bool))
-

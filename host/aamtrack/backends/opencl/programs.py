@@ -47,26 +47,34 @@ def shared_defines() -> list[str]:
 SCALAR_TYPES = {"int": np.int32, "uint": np.uint32, "float": np.float32}
 
 
-def kernel_scalar_dtypes(source: str, name: str) -> list:
-    """The argument types of kernel ``name`` in OpenCL C ``source``, as pyopencl's
-    ``Kernel.set_scalar_arg_dtypes`` takes them: ``None`` for a pointer (a buffer), else the
-    NumPy type of the scalar. Declared, pyopencl packs a call's scalars in one step (about 1 us
-    on a 2-vCPU machine) instead of inspecting each (about 11 us per scalar argument).
+def kernel_params(source: str, name: str) -> list[tuple[str, object]]:
+    """The arguments of kernel ``name`` in OpenCL C ``source``, in order: ``(name, type)``, the
+    type ``None`` for a pointer (a buffer), else the NumPy type pyopencl packs the scalar as.
     Read from the source so that the kernels' signatures stay their only statement."""
     found = re.search(r"__kernel\b[^;{]*?\bvoid\s+" + re.escape(name) + r"\s*\(([^)]*)\)", source)
     if found is None:
         raise ValueError(f"kernel {name} not found in the source")
     out = []
     for param in found.group(1).split(","):
-        if "*" in param:
-            out.append(None)
+        words = param.replace("*", " * ").replace("const", " ").split()
+        if not words:
+            raise ValueError(f"kernel {name}: an empty argument in its signature")
+        if "*" in words:
+            out.append((words[-1], None))
             continue
-        words = param.replace("const", " ").split()
         if len(words) != 2 or words[0] not in SCALAR_TYPES:
             raise ValueError(f"kernel {name}: argument {param.strip()!r} is neither a pointer nor one of "
                              f"{', '.join(SCALAR_TYPES)}")
-        out.append(SCALAR_TYPES[words[0]])
+        out.append((words[1], SCALAR_TYPES[words[0]]))
     return out
+
+
+def kernel_scalar_dtypes(source: str, name: str) -> list:
+    """The argument types of kernel ``name`` in OpenCL C ``source``, as pyopencl's
+    ``Kernel.set_scalar_arg_dtypes`` takes them: ``None`` for a pointer (a buffer), else the
+    NumPy type of the scalar. Declared, pyopencl packs a call's scalars in one step (about 1 us
+    on a 2-vCPU machine) instead of inspecting each (about 11 us per scalar argument)."""
+    return [t for _, t in kernel_params(source, name)]
 
 
 @lru_cache(maxsize=1)
@@ -133,7 +141,11 @@ class DeviceKernel:
         self.filename = filename
         self.options = list(options)
         self.name = name
-        self.scalar_dtypes = kernel_scalar_dtypes((kernel_dir() / filename).read_text(), name)
+        params = kernel_params((kernel_dir() / filename).read_text(), name)
+        #: the arguments' names, in the signature's order
+        self.param_names = tuple(n for n, _ in params)
+        self._param_set = frozenset(self.param_names)
+        self.scalar_dtypes = [t for _, t in params]
         self._by_device: dict = {}
 
     def on(self, device):
@@ -149,8 +161,20 @@ class DeviceKernel:
     def num_args(self) -> int:
         return self.on(self.programs.context.devices[0]).num_args
 
-    def __call__(self, queue, *args, **kwargs):
-        return self.on(queue.device)(queue, *args, **kwargs)
+    def launch(self, queue, global_size, local_size, tables=None, **named):
+        """Enqueue the kernel with its arguments bound by the signature's names: each from
+        ``named`` (every name there must be an argument of the kernel) or else from ``tables``
+        (a mapping, a prepared table's record, which may hold more than this kernel takes).
+        An argument found in neither is an error that names it."""
+        unknown = named.keys() - self._param_set
+        if unknown:
+            raise TypeError(f"kernel {self.name} has no argument {', '.join(sorted(unknown))}")
+        tables = tables if tables is not None else {}
+        try:
+            args = [named[n] if n in named else tables[n] for n in self.param_names]
+        except KeyError as e:
+            raise TypeError(f"kernel {self.name}: no value for its argument {e.args[0]}") from None
+        return self.on(queue.device)(queue, global_size, local_size, *args)
 
 
 
