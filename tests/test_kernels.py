@@ -686,8 +686,12 @@ def test_inputs_read_in_host_memory_give_what_copied_inputs_give(device, variant
         sample = be.sample(hdl, fr, shapes[:300])
         res = be.residuals(hdl, fr, shapes[:40], c[:40])
         edge = be.edge_search(be.upload_edges(edges), shapes[:50], nrm, 6)
-        return [score.E, score.rho, score.n_outside, robust.E, sample.textures, sample.n_outside, res.r, res.E,
-                edge.dist, edge.found]
+        out = [score.E, score.rho, score.n_outside, robust.E, sample.textures, sample.n_outside, res.r, res.E,
+               edge.dist, edge.found]
+        if tables.search is not None:
+            found = be.search(hdl, fr, P, C, damping=(1.0, 0.5), tol=0.0, max_iter=3, lm_steps=1)
+            out += [found.P, found.C, found.E, found.history, be.jacobian(hdl, fr, P[:2], C[:2])]
+        return out
 
     monkeypatch.setattr(ocl, "HOST_PTR_BYTES", 0)
     in_place = run()

@@ -332,12 +332,30 @@ def test_robust_pixel_weights(model):
     """IRLS weights of the Geman-McClure function: 1 at r = 0, 1/4 at r = sigma_p, about
     (sigma_p / r)^4 far out; the plain search has none. A bad scale is refused."""
     r = np.array([[0.0, 0.5, -0.5, 10.0]])
-    w = Fitter(model, robust_scale=0.5).pixel_weights(r)
+    w = Fitter(model, robust_scale=0.5).objective.weights(r)
     np.testing.assert_allclose(w, [[1.0, 0.25, 0.25, 1 / (1 + 400) ** 2]])
-    assert Fitter(model).pixel_weights(r) is None
+    assert Fitter(model).objective.weights(r) is None
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="robust_scale"):
             Fitter(model, robust_scale=bad)
+
+
+def test_robust_search_is_the_plain_search_with_weights(model, sequence):
+    """One loop, two objectives: with a robust scale far above every residual (every weight 1,
+    the robust error E to 1e-12) the robust search, run by the fitter's host loop, takes the
+    same steps as the reference backend's plain search, to float64 rounding."""
+    frame = sequence.frames[3]
+    p, c = Fitter(model).initial_state(frame, sequence.landmarks[3] + 4.0)
+    plain = Fitter(model, fine_tune_steps=0).fit(frame, p, c)
+    robust = Fitter(model, fine_tune_steps=0, robust_scale=1e7).fit(frame, p, c)
+    assert plain.iterations == robust.iterations and len(plain.history) == len(robust.history) > 2
+    np.testing.assert_allclose(robust.pose, plain.pose, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(robust.history, plain.history, rtol=1e-9)
+    # ... and the Levenberg-Marquardt steps (the fitter's by differences, the backend's by the gradient)
+    plain = Fitter(model, jacobian="differences").fit(frame, p, c)
+    robust = Fitter(model, jacobian="differences", robust_scale=1e7).fit(frame, p, c)
+    assert len(plain.history) == len(robust.history)
+    np.testing.assert_allclose(robust.pose, plain.pose, rtol=0, atol=1e-6)  # pixels: the weights 1 - 2e-14 r^2 round otherwise
 
 
 def test_float32_standardise_matches_float64():

@@ -42,21 +42,19 @@ import numpy as np
 
 from . import pyramid as levels
 from .backends import Backend
-from .backends.base import lm_solutions
+from .backends.host_search import Objective, Regression, Residuals, fine_tune, regression
 from .checks import as_shape
 from .device_model import DeviceModel
 from .model import AppearanceModel, apply_update
-from .texture import robust_error, standardise
+from .texture import standardise
 
 #: Search iterations per fit, unless told otherwise (the trackers' and the command line's default).
 DEFAULT_MAX_ITER = 30
 
 #: The regression phase's stopping tolerance (relative decrease of the objective per step) of a
-#: single fit. Its steps make the big moves and then lower E by 1-2% each, for all 30
-#: iterations, while the two Levenberg-Marquardt steps do the final convergence; stopping the
-#: regression at a 3% step kept convergence and precision (bench/fit_real.py's faces, side by
-#: side: 100% / 100% / 96% at 5 / 10 / 20% starts against 100% / 100% / 98%, median error
-#: 0.0050-0.0051 both, 25% and 30% sweeps 94% and 79% both) at 0.63 of the time.
+#: single fit: its late steps lower E by 1-2% each while the two Levenberg-Marquardt steps do
+#: the final convergence, so stopping at a 3% step keeps convergence and precision at about
+#: two thirds of the time (bench/fit_real.py; docs/measurements.md).
 DEFAULT_TOL = 0.03
 #: The aam and aam-pf trackers' tolerance (AC-AAM's search has its own: trackers.ac_aam.SEARCH_TOL).
 TRACKING_TOL = 1e-4
@@ -90,22 +88,6 @@ class FitResult:
     converged: bool
     n_outside: int
     history: list = field(default_factory=list)
-
-
-@dataclass(frozen=True)
-class Residuals:
-    """Residuals of ``K`` states: ``r (K, m)`` in the backend's precision (float32 for OpenCL,
-    float64 for the NumPy reference), ``E (K,)`` float64 (eq. 4),
-    ``n_outside (K,) int32``, and ``objective (K,)`` float64: what the search minimises (``E``,
-    or the robust error of a robust search)."""
-
-    r: np.ndarray
-    E: np.ndarray
-    n_outside: np.ndarray
-    objective: np.ndarray
-
-    def take(self, rows) -> "Residuals":
-        return Residuals(self.r[rows], self.E[rows], self.n_outside[rows], self.objective[rows])
 
 
 @dataclass(frozen=True)
@@ -150,6 +132,8 @@ class Fitter:
         if robust_scale is not None and not (np.isfinite(robust_scale) and robust_scale > 0):
             raise ValueError(f"robust_scale must be a positive number or None, got {robust_scale}")
         self.robust_scale = None if robust_scale is None else float(robust_scale)
+        #: what the search lowers (E, or the robust error)
+        self.objective = Objective(self.robust_scale)
         self.coarse = (Fitter(self.device.coarser, None, max_iter, self.COARSE_TOL, 0, damping,
                               robust_scale=self.robust_scale)
                        if pyramid and self.device.coarser is not None else None)
@@ -175,45 +159,33 @@ class Fitter:
         backend's in float32 (on a CPU device computed by a kernel of the score program, else its
         samples standardised on the host in float32), the NumPy reference's in float64."""
         res = self.backend.residuals(self.prepared, frame, self.model.image_shape(P, C), C)
-        objective = res.E if self.robust_scale is None else robust_error(res.r, self.robust_scale)
-        return Residuals(res.r, res.E, res.n_outside, objective)
+        return self.objective.residuals(res.r, res.E, res.n_outside)
 
-    def pixel_weights(self, r: np.ndarray) -> np.ndarray | None:
-        """The robust search's per-pixel weights ``(..., m)`` of residuals ``r (..., m)``
-        (``None`` for the plain search: every pixel weighs 1)."""
-        if self.robust_scale is None:
-            return None
-        return 1.0 / np.square(1.0 + np.square(r) / self.robust_scale**2)
+    def _update(self, P: np.ndarray, C: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """States ``P (K, 4)``, ``C (K, k)`` moved by ``delta (K, 4 + k)``, the appearance clipped."""
+        Pk, Ck = apply_update(P, C, delta)
+        return Pk, self.model.clip_appearance(Ck)
+
+    def _regression(self, frame, P, C, max_iter: int, tol: float, res: Residuals | None = None) -> Regression:
+        """The robust search's regression phase (:func:`~aamtrack.backends.host_search.regression`
+        with this fitter's objective and the backend's residuals)."""
+        return regression(lambda Pk, Ck: self.residuals(frame, Pk, Ck), self._update, self.R_t, P, C, self.damping,
+                          tol, max_iter, self.objective, res)
 
     def damped_step(self, frame, P: np.ndarray, C: np.ndarray, res: Residuals | None = None) -> DampedStep:
         """One AAM update of each of ``K`` states (eqs. 5, 6): ``[dp; dc] = R r``, tried with
         the damping factors in turn; each state takes the first factor that lowers its
         objective, or stays. The plain search's is one iteration of the backend's
-        :meth:`~aamtrack.backends.Backend.search`; the robust search's is done here (all ``K x
-        len(damping)`` candidates in one backend call; ``res``: the states' residuals if known)."""
-        m = self.model
+        :meth:`~aamtrack.backends.Backend.search`; the robust search's one iteration of the host
+        loop (all ``K x len(damping)`` candidates in one backend call; ``res``: the states'
+        residuals if known)."""
         P = np.asarray(P, dtype=np.float64)
         C = np.asarray(C, dtype=np.float64)
-        if self.robust_scale is None:
+        if self.objective.robust_scale is None:
             out = self.backend.search(self.prepared, frame, P, C, damping=self.damping, tol=0.0, max_iter=1)
             return DampedStep(out.P, out.C, Residuals(out.r, out.E, out.n_outside, out.E), out.steps > 0)
-        K, D = len(P), len(self.damping)
-        if res is None:
-            res = self.residuals(frame, P, C)
-        w = self.pixel_weights(res.r)
-        delta = ((res.r if w is None else w * res.r) @ self.R_t).astype(np.float64)  # (K, 4 + k)
-        steps = (self.damping[None, :, None] * delta[:, None, :]).reshape(K * D, -1)
-        Pk, Ck = apply_update(np.repeat(P, D, axis=0), np.repeat(C, D, axis=0), steps)
-        Ck = m.clip_appearance(Ck)
-        cand = self.residuals(frame, Pk, Ck)
-        better = cand.objective.reshape(K, D) < res.objective[:, None]
-        improved = better.any(axis=1)
-        rows = np.arange(K) * D + np.argmax(better, axis=1)
-        keep = improved[:, None]
-        out = Residuals(np.where(keep, cand.r[rows], res.r), np.where(improved, cand.E[rows], res.E),
-                        np.where(improved, cand.n_outside[rows], res.n_outside).astype(np.int32),
-                        np.where(improved, cand.objective[rows], res.objective))
-        return DampedStep(np.where(keep, Pk[rows], P), np.where(keep, Ck[rows], C), out, improved)
+        reg = self._regression(frame, P, C, 1, 0.0, res)
+        return DampedStep(reg.P, reg.C, reg.res, reg.steps > 0)
 
     def initial_state(self, frame, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pose and appearance from a starting shape ``(n, 2)`` (x, y image pixels): Procrustes
@@ -240,60 +212,22 @@ class Fitter:
             out = self.backend.search(self.prepared, frame, P, C, damping=self.damping, tol=self.tol, max_iter=max_iter,
                                       lm_steps=lm, lm_damping=LM_DAMPING, gradient_step=GRADIENT_STEP)
             P, C, res = out.P, out.C, Residuals(out.r, out.E, out.n_outside, out.E)
-            it, converged = int(out.iterations[0]), bool(out.converged[0])
-            history = [float(e) for e in out.history[0, :out.steps[0] + out.lm_steps[0] + 1]]
+            it, converged, n_history = int(out.iterations[0]), bool(out.converged[0]), out.steps[0] + out.lm_steps[0] + 1
+            history = out.history[0, :n_history]
             host_lm_steps -= lm
         else:
-            P, C, res, it, converged, history = self._robust_regression(frame, P, C, max_iter)
-        for _ in range(host_lm_steps):
-            step = self._lm_step(frame, P, C, res)
-            if step is None:
-                break
-            P, C, res = step
-            history.append(float(res.objective[0]))
+            reg = self._regression(frame, P, C, max_iter, self.tol)
+            P, C, res = reg.P, reg.C, reg.res
+            it, converged, history = int(reg.iterations[0]), bool(reg.converged[0]), reg.history[0, :reg.steps[0] + 1]
+        history = [float(e) for e in history]
+        if host_lm_steps > 0:
+            # J^T (K, m) in float32: its products are 18 x 18 and 18 numbers, each a sum over m
+            # pixels (relative error about 1e-7), at 0.6 of the float64 time
+            P, C, res, taken = fine_tune(lambda Pk, Ck: self.jacobian_t(frame, Pk, Ck),
+                                         lambda Pk, Ck: self.residuals(frame, Pk, Ck), self._update, P, C, res,
+                                         host_lm_steps, LM_DAMPING, np.float32, self.objective)
+            history += taken
         return FitResult(m.image_shape(P[0], C[0]), P[0], C[0], float(res.E[0]), it, converged, int(res.n_outside[0]), history)
-
-    def _robust_regression(self, frame, P, C, max_iter: int):
-        """The robust search's regression phase (:meth:`damped_step` until none lowers the
-        robust error): ``(P, C, residuals, iterations, converged, history)``."""
-        res = self.residuals(frame, P, C)
-        history = [float(res.objective[0])]
-        converged = False
-        it = 0
-        for it in range(1, max_iter + 1):
-            step = self.damped_step(frame, P, C, res)
-            if not step.improved[0]:
-                converged = True
-                break
-            rel = (res.objective[0] - step.res.objective[0]) / max(res.objective[0], 1e-300)
-            P, C, res = step.P, step.C, step.res
-            history.append(float(res.objective[0]))
-            if rel < self.tol:
-                converged = True
-                break
-        return P, C, res, it, converged, history
-
-    def _lm_step(self, frame, P, C, res: Residuals):
-        """One Levenberg-Marquardt step of a single state ``P (1, 4)``, ``C (1, k)``: the best of
-        four damping values ``mu``, or ``None`` where none lowers the objective (a robust
-        search: one reweighted step, the weights from the current residuals)."""
-        m = self.model
-        Jt = self.jacobian_t(frame, P, C)
-        # J^T (K, m) in float32: its products are 18 x 18 and 18 numbers, each a sum over m
-        # pixels (relative error about 1e-7), at 0.6 of the float64 time
-        w = self.pixel_weights(res.r[0])
-        WJt = Jt if w is None else Jt * w.astype(np.float32)
-        steps = lm_solutions((WJt @ Jt.T).astype(np.float64), (WJt @ res.r[0].astype(np.float32)).astype(np.float64),
-                             LM_DAMPING)
-        if len(steps) == 0:
-            return None
-        Ps, Cs = apply_update(np.repeat(P, len(steps), axis=0), np.repeat(C, len(steps), axis=0), steps)
-        Cs = m.clip_appearance(Cs)
-        cand = self.residuals(frame, Ps, Cs)
-        j = int(np.argmin(cand.objective))
-        if not cand.objective[j] < res.objective[0]:
-            return None
-        return Ps[j:j + 1], Cs[j:j + 1], cand.take(slice(j, j + 1))
 
     def jacobian_t(self, frame, P: np.ndarray, C: np.ndarray) -> np.ndarray:
         """``J^T (K, m)`` in the backend's precision (float32 on OpenCL), ``K = 4 + k``: the
@@ -322,8 +256,7 @@ class Fitter:
 
     def _coarser_frame(self, frame):
         """The next coarser level of an uploaded frame, made and uploaded at its first search
-        (a tracker's or detector's several searches of a frame share it: the level costs 0.12
-        ms to make and upload at 480 x 360, 0.5 ms at 1280 x 720)."""
+        (a tracker's or detector's several searches of a frame share it)."""
         coarser = frame.derived.get("coarser")
         if coarser is None:
             coarser = frame.derived["coarser"] = self.backend.upload(levels.downsample(frame.source))

@@ -34,7 +34,6 @@ import numpy as np
 
 from .. import shapes as sh
 from ..checks import as_frame
-from ..texture import FLAT_TEXTURE_STD
 from ..texture import residuals as texture_residuals
 
 
@@ -536,109 +535,16 @@ class Backend(ABC):
         r, E = texture_residuals(res.textures, t.mean_texture + np.asarray(c, dtype=np.float64) @ t.texture_basis.T)
         return ResidualResult(r, E, res.n_outside)
 
+    @abstractmethod
     def _search(self, model: PreparedModel, frame: UploadedImage, P: np.ndarray, C: np.ndarray, damping: np.ndarray,
                 tol: float, max_iter: int, lm_steps: int, lm_damping: np.ndarray, gradient_step: float) -> SearchResult:
-        """The reference: :meth:`_residuals` of every state and of all its damped candidates
-        at once per iteration (``R r`` in the result dtype, the states in float64), then the
-        Levenberg-Marquardt steps (:meth:`_lm_steps`)."""
-        s = model.tables.search
-        R_t = np.asarray(s.update_matrix.T, dtype=self.result_dtype)
-        N, D = len(P), len(damping)
-        P, C = P.copy(), C.copy()
-        res = self._residuals(model, frame, s.image_shapes(P, C), C)
-        r, E, n_outside = np.array(res.r), np.array(res.E, dtype=np.float64), np.array(res.n_outside, dtype=np.int32)
-        history = np.full((N, max_iter + 1 + lm_steps), np.nan)
-        history[:, 0] = E
-        iterations, steps, converged = np.zeros(N, np.int32), np.zeros(N, np.int32), np.zeros(N, bool)
-        active = np.arange(N)
-        for it in range(1, max_iter + 1):
-            if active.size == 0:
-                break
-            iterations[active] = it
-            delta = (r[active] @ R_t).astype(np.float64)  # (A, 4 + k)
-            step = (damping[None, :, None] * delta[:, None, :]).reshape(len(active) * D, -1)
-            Pk = sh.compose_poses(np.repeat(P[active], D, axis=0), step[:, :4])
-            Ck = np.clip(np.repeat(C[active], D, axis=0) + step[:, 4:], -s.appearance_limit, s.appearance_limit)
-            cand = self._residuals(model, frame, s.image_shapes(Pk, Ck), Ck)
-            cand_E = np.asarray(cand.E, dtype=np.float64)
-            better = cand_E.reshape(len(active), D) < E[active, None]
-            found = better.any(axis=1)
-            rows = (np.arange(len(active)) * D + np.argmax(better, axis=1))[found]
-            took = active[found]
-            rel = (E[took] - cand_E[rows]) / np.maximum(E[took], 1e-300)
-            P[took], C[took], r[took], E[took] = Pk[rows], Ck[rows], cand.r[rows], cand_E[rows]
-            n_outside[took] = cand.n_outside[rows]
-            steps[took] += 1
-            history[took, steps[took]] = E[took]
-            stop = np.concatenate([active[~found], took[rel < tol]])
-            converged[stop] = True
-            active = np.setdiff1d(active, stop)
-        lm_taken = np.zeros(N, np.int32)
-        for i in range(N):
-            lm_taken[i] = self._lm_steps(model, frame, P, C, r, E, n_outside, history, i, steps[i], lm_steps, lm_damping,
-                                         gradient_step)
-        return SearchResult(P, C, r, E, n_outside, iterations, steps, converged, lm_taken, history)
+        """:meth:`search` of checked arguments (the reference:
+        :func:`aamtrack.backends.host_search.reference_search`)."""
 
-    def _lm_steps(self, model, frame, P, C, r, E, n_outside, history, i, done, lm_steps, lm_damping, step) -> int:
-        """The reference's Levenberg-Marquardt steps of state ``i`` (the arrays updated in
-        place, ``history`` from column ``done + 1``): ``J J^T`` and ``J r`` in the result dtype,
-        the four systems solved at once in float64 (each on its own, the singular ones left out,
-        where one is singular). Returns the steps taken."""
-        s = model.tables.search
-        dt = np.dtype(self.result_dtype)
-        for taken in range(lm_steps):
-            Jt = self._jacobian(model, frame, P[i:i + 1], C[i:i + 1], step)[0]
-            x = lm_solutions((Jt @ Jt.T).astype(np.float64), (Jt @ np.asarray(r[i], dtype=dt)).astype(np.float64),
-                             lm_damping)
-            if len(x) == 0:
-                return taken
-            Pk = sh.compose_poses(np.repeat(P[i:i + 1], len(x), axis=0), x[:, :4])
-            Ck = np.clip(C[i] + x[:, 4:], -s.appearance_limit, s.appearance_limit)
-            cand = self._residuals(model, frame, s.image_shapes(Pk, Ck), Ck)
-            cand_E = np.asarray(cand.E, dtype=np.float64)
-            j = int(np.argmin(cand_E))  # a NaN is the minimum here: the search ends
-            if not cand_E[j] < E[i]:
-                return taken
-            P[i], C[i], r[i], E[i], n_outside[i] = Pk[j], Ck[j], cand.r[j], cand_E[j], cand.n_outside[j]
-            history[i, done + 1 + taken] = E[i]
-        return lm_steps
-
+    @abstractmethod
     def _jacobian(self, model: PreparedModel, frame: UploadedImage, P: np.ndarray, C: np.ndarray, step: float) -> np.ndarray:
-        """The reference: five :meth:`_sample` textures per state, the rest on the host in the
-        result dtype (float32 products of ``K x m`` arrays: float64 ones cost more than the rest
-        of a Levenberg-Marquardt step), the texture's mean and sd in float64."""
-        t = model.tables
-        N, n, m, K = len(P), t.n_points, t.n_pixels, 4 + t.n_modes
-        dt = np.dtype(self.result_dtype)
-        shifts = step * np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]], dtype=np.float64)[:, None, :]
-        shapes = t.search.image_shapes(P, C)[:, None] + shifts  # (N, 5, n, 2)
-        tex = np.asarray(self._sample(model.warp, frame, shapes.reshape(-1, n, 2)).textures, dtype=dt).reshape(N, 5, m)
-        half = dt.type(0.5 / step)
-        Ix, Iy = (tex[:, 1] - tex[:, 2]) * half, (tex[:, 3] - tex[:, 4]) * half
-        # the gradient turned into the reference frame: g = A(p)^T grad I, A = [[s, -b], [b, s]]
-        s_, b_ = (1 + P[:, 0, None]).astype(dt), P[:, 1, None].astype(dt)
-        gx, gy = s_ * Ix + b_ * Iy, s_ * Iy - b_ * Ix
-        pos = t.reference_positions.astype(dt)  # (2, 1 + k, m)
-        ref = pos[:, 0][:, None] + np.einsum("nk,dkm->dnm", C.astype(dt), pos[:, 1:])  # (2, N, m)
-        Jt = np.empty((N, K, m), dt)
-        Jt[:, 0] = gx * ref[0] + gy * ref[1]  # d(scale term a): A(p) ref
-        Jt[:, 1] = gy * ref[0] - gx * ref[1]  # d(rotation term b): A(p) (-ref_y, ref_x)
-        Jt[:, 2], Jt[:, 3] = gx, gy  # translation
-        np.multiply(pos[0, 1:][None], gx[:, None], out=Jt[:, 4:])
-        Jt[:, 4:] += pos[1, 1:][None] * gy[:, None]
-        t0 = tex[:, 0].astype(np.float64)
-        d0 = t0 - t0.mean(axis=1, keepdims=True)
-        sd = np.sqrt(np.mean(d0 * d0, axis=1))
-        for i in range(N):
-            if sd[i] <= FLAT_TEXTURE_STD:
-                Jt[i] = 0.0  # a flat texture standardises to zeros, whatever moves it
-                continue
-            tp = (d0[i] / sd[i]).astype(dt)
-            Jt[i] -= Jt[i].mean(axis=1, keepdims=True)
-            Jt[i] -= np.outer(Jt[i] @ tp * dt.type(1.0 / m), tp)
-            Jt[i] *= dt.type(1.0 / sd[i])
-        Jt[:, 4:] -= np.asarray(t.texture_basis.T, dtype=dt)
-        return Jt
+        """:meth:`jacobian` of checked arguments (the reference:
+        :func:`aamtrack.backends.host_search.reference_jacobian`)."""
 
     @abstractmethod
     def _edge_search(self, edges: UploadedImage, points: np.ndarray, normals: np.ndarray, length: int,
@@ -652,25 +558,6 @@ class Backend(ABC):
         if kind is not None and handle.kind != kind:
             raise ValueError(f"expected an uploaded {kind} map, got an uploaded {handle.kind}")
         return handle
-
-
-def lm_solutions(JtJ: np.ndarray, g: np.ndarray, lm_damping: np.ndarray) -> np.ndarray:
-    """The Levenberg-Marquardt steps ``x (D', K)`` float64 of ``(JtJ + mu D) x = -g`` for each
-    ``mu`` of ``lm_damping (D,)``, ``D`` the diagonal of ``JtJ (K, K)`` (plus 1e-12): all in one
-    batched solve, or, where one system is singular, each on its own with the singular ones left
-    out (``D' <= D``, in the order of ``lm_damping``)."""
-    dia = np.diag(np.diag(JtJ) + 1e-12)
-    try:
-        rhs = np.broadcast_to(g, (len(lm_damping), len(g)))[..., None]
-        return -np.linalg.solve(JtJ + np.asarray(lm_damping)[:, None, None] * dia, rhs)[..., 0]
-    except np.linalg.LinAlgError:
-        x = []
-        for mu in lm_damping:
-            try:
-                x.append(-np.linalg.solve(JtJ + mu * dia, g))
-            except np.linalg.LinAlgError:
-                continue
-        return np.array(x).reshape(len(x), len(g))
 
 
 def _positive_finite(values: np.ndarray) -> bool:

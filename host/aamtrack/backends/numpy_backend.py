@@ -13,7 +13,8 @@ import numpy as np
 from ..mesh import warp_positions
 from ..texture import lorentzian, robust_error, standardise
 from .base import (Backend, EdgeResult, ModelTables, PreparedModel, PreparedWarp, SampleResult, ScoreResult,
-                   UploadedImage, WarpTables)
+                   SearchResult, UploadedImage, WarpTables)
+from .host_search import reference_jacobian, reference_search
 
 #: Particles per chunk: bounds the ``(chunk, m, 3, 2)`` float64 temporaries to ~100 MB at m = 20000.
 _CHUNK_ELEMENTS = 4_000_000
@@ -100,6 +101,13 @@ class NumpyBackend(Backend):
             else:
                 E[sl] = robust_error(standardise(values) - g_model, robust_scale)
         return ScoreResult(E, lorentzian(E, sigma_s), nout)
+
+    def _search(self, model: PreparedModel, frame: UploadedImage, P, C, damping, tol, max_iter, lm_steps, lm_damping,
+                gradient_step) -> SearchResult:
+        return reference_search(self, model, frame, P, C, damping, tol, max_iter, lm_steps, lm_damping, gradient_step)
+
+    def _jacobian(self, model: PreparedModel, frame: UploadedImage, P, C, step) -> np.ndarray:
+        return reference_jacobian(self, model, frame, P, C, step)
 
     def _edge_search(self, edges: UploadedImage, points, normals, length, accept=None) -> EdgeResult:
         return edge_search(edges.data, points, normals, length, accept)

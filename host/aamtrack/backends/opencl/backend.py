@@ -19,10 +19,11 @@ from ...texture import residuals as texture_residuals
 from .. import tuning
 from ..base import (Backend, EdgeResult, ModelTables, PreparedModel, PreparedWarp, ResidualResult, SampleResult,
                     ScoreResult, SearchResult, UploadedImage, WarpTables)
+from ..host_search import reference_jacobian, reference_search
 from .handles import ModelBuffers, WarpBuffers
 from .device import NO_PLATFORM_HELP, _cl, choose_device, host_thread_companion, limit_host_blas
 from .programs import SEARCH_RECORD_FIELDS, DeviceKernel, ProgramCache, build_options, kernel_sources_hash
-from .runs import RUNS_VECTOR, estimate_runs, runs_sizes, triangle_runs
+from .runs import estimate_runs, runs_sizes, triangle_runs
 from .variants import KernelVariant, choose_variant, interchangeable_variants
 
 log = logging.getLogger(__name__)
@@ -434,7 +435,7 @@ class OpenCLBackend(Backend):
         the runs kernels run, else the reference's host loop over :meth:`_residuals`."""
         d = model.data
         if d.search_kernel is None:
-            return super()._search(model, frame, P, C, damping, tol, max_iter, lm_steps, lm_damping, gradient_step)
+            return reference_search(self, model, frame, P, C, damping, tol, max_iter, lm_steps, lm_damping, gradient_step)
         tables = model.tables
         n, m, k, n_pts = len(P), tables.n_pixels, tables.n_modes, tables.n_points
         # the search samples a state's texture at least once an iteration; a state's whole
@@ -488,7 +489,7 @@ class OpenCLBackend(Backend):
         reference's samples and host arithmetic in float32."""
         d = model.data
         if d.jacobian_kernel is None:
-            return super()._jacobian(model, frame, P, C, step)
+            return reference_jacobian(self, model, frame, P, C, step)
         tables = model.tables
         n, m, k, n_pts = len(P), tables.n_pixels, tables.n_modes, tables.n_points
         q = self.queue_for(5 * n * m)
