@@ -177,9 +177,8 @@ class HypothesisGrid:
         array is one buffer, refilled for the next chunk: use it before asking for the next
         (a score copies it to the device). Filled base by base with broadcast sums into one
         buffer, each shape a row of ``2n`` values (x, y interleaved) and the offsets tiled to
-        match: 42,780 hypotheses of a 68-point model take 4.7-5.7 ms, where x and y written
-        apart into the trailing axis took 8.3-12.5 (the same values) and the gathers and new
-        arrays of :meth:`shapes` three times that."""
+        match, half the time of x and y written apart into the trailing axis
+        (docs/measurements.md)."""
         f = 0.5 ** int(level)
         base, off = self.base * f, self.offsets * f
         n_base, n = base.shape[:2]

@@ -104,8 +104,8 @@ def _median(a: np.ndarray, in_place: bool = False) -> float:
     Up to :data:`MEDIAN_SAMPLED_FROM` values: one partition at the upper middle element, the
     lower one the largest below it (``np.median`` partitions at both; ``in_place``: partition
     ``a`` itself, a contiguous work array). Beyond, a partition is not safe: on the gradient
-    magnitudes of 1440 x 1080 frames (a video upscaled 3x) NumPy's introselect took 120-150 ms
-    on one frame in four where it takes 4 on the others, the same values shuffled 4. So a
+    magnitudes of large frames NumPy's introselect hits its worst case on some frames, 30x the
+    time of the others (docs/measurements.md). So a
     strided sample's middle quantiles bracket the middle, a count places the bracket, and only
     the values inside are sorted (a sort has no such worst case); where the bracket misses the
     middle, all the values are."""

@@ -190,9 +190,8 @@ class AppearanceModel:
         The shape is bilinear in the pose's ``(1 + a, b)`` and ``c``, so it is one matrix product
         of ``f = [(1 + a) c, b c, 1 + a, b, t_x, t_y]`` ``(2k + 4)`` with a constant matrix
         whose columns are the points' x and y interleaved: a search and the particle filter make
-        shapes on every step, and for 10^4 particles of a 68-point 14-mode model this takes 4.9
-        ms where the mean shape plus modes, then the pose, in elementwise passes took 31 (a
-        14-point model: 1.2 against 2.3; best of five on a 2-vCPU AMD EPYC)."""
+        shapes on every step, and elementwise passes took several times as long
+        (docs/measurements.md)."""
         p = np.asarray(p, dtype=np.float64)
         c = np.asarray(c, dtype=np.float64)
         k, n = self.n_modes, self.n_points
@@ -201,7 +200,7 @@ class AppearanceModel:
             lead = np.broadcast_shapes(lead, c.shape[:-1])
             p, c = np.broadcast_to(p, lead + (4,)), np.broadcast_to(c, lead + (k,))
         P, C = p.reshape(-1, 4), c.reshape(-1, k)
-        # f written in place (the products and a concatenation took 5 of 13 ms at 10^5 states)
+        # f written in place: the products and a concatenation took a third of the time
         f = np.empty((len(P), 2 * k + 4))
         np.add(P[:, 0:1], 1.0, out=f[:, 2 * k:2 * k + 1])  # 1 + a
         f[:, 2 * k + 1:] = P[:, 1:]  # b, t_x, t_y

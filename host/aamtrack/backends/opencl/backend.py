@@ -34,10 +34,7 @@ log = logging.getLogger(__name__)
 RUNS_LOCAL_SIZE = 8
 
 #: Searches of at least this many states run on the threaded device, one state per work-group:
-#: a state's search costs tens of microseconds, more than the hand-over. One damped step of a
-#: 5000-pixel model on a 2-vCPU AMD EPYC (medians, in turns with the calling thread's 8 to a
-#: group): 10 states 0.47 against 0.61 ms, 20 0.81 against 1.09, 64 2.37 against 3.71; 6
-#: states 0.35 against 0.31, 5 the same.
+#: a state's search costs tens of microseconds, more than the hand-over (docs/measurements.md).
 SEARCH_SPREAD_STATES = 8
 
 #: Launches of at most this many bilinear samples (shapes x texture pixels; points x steps of an
@@ -46,21 +43,17 @@ SEARCH_SPREAD_STATES = 8
 #: than the work (bench/sample.py measures both).
 SMALL_LAUNCH_SAMPLES = 1_000_000
 #: The same for the fused score, whose samples cost more (a model texture and a Lorentzian
-#: each): from about here its two cores win. On this project's 2-vCPU AMD EPYC, best of three
-#: interleaved: 0.2M samples 0.50 ms in the calling thread against 0.57 ms threaded, 0.5M 1.12
-#: against 0.94 ms, 1M 2.11 against 1.47 ms.
+#: each): from about here its two cores win (bench/kernels.py; docs/measurements.md).
 SMALL_SCORE_SAMPLES = 300_000
 
 #: The same for the edge search, in probes (points x steps): its work-items walk their normals
 #: one by one and stop at an edge, scalar code whose probes cost more than a sample's share of
-#: the hand-over. On a 2-vCPU AMD EPYC, PoCL's threads pinned, 28 points x 8 steps a particle:
-#: 50 particles 0.31 ms in the calling thread against 0.40 ms threaded, 100 0.55 against 0.51,
-#: 500 2.41 against 1.53.
+#: the hand-over (docs/measurements.md).
 SMALL_EDGE_SAMPLES = 20_000
 
 #: Inputs of at least this many bytes are read by a CPU device where they lie in host memory
-#: (a buffer of the host pointer) rather than copied into a scratch buffer: 100,000 shapes of
-#: 68 points (54 MB) took 8.3 ms to copy on a 2-vCPU AMD EPYC, before the kernel could start.
+#: (a buffer of the host pointer) rather than copied into a scratch buffer, whose copy delays the
+#: kernel's start (bench/kernels.py --linearity; docs/measurements.md).
 HOST_PTR_BYTES = 1 << 20
 
 #: Work-items per work-group of the edge search (one point each).
@@ -289,7 +282,7 @@ class OpenCLBackend(Backend):
     def _image_buffer(self, a, dtype):
         """A buffer holding image ``a``: one of this size that no handle holds any more, else a
         new one. A kept buffer is only copied into, where a new one is allocated and paged in
-        as it is filled (the whole command on a 1440 x 1080 video: aam-pf 1.03x as fast)."""
+        as it is filled."""
         a = np.ascontiguousarray(a, dtype=dtype)
         free = self._free_images.get(a.nbytes)
         if not free:
@@ -330,8 +323,8 @@ class OpenCLBackend(Backend):
     def _to_device(self, name: str, a, dtype, queue):
         """``a`` as ``dtype`` in scratch buffer ``name``, copied without waiting: the operation's
         last copy back (:meth:`_finish`) waits for the whole chain, the queue being in order.
-        On the threaded device each blocking copy is a hand-over to its threads and back (about
-        35 us on a 2-vCPU AMD EPYC, against 3.5 us on the host-thread device)."""
+        On the threaded device each blocking copy is a hand-over to its threads and back, ten
+        times the host-thread device's (docs/measurements.md)."""
         a = np.ascontiguousarray(a, dtype=dtype)
         if self.host_memory and a.nbytes >= HOST_PTR_BYTES:
             # the device reads host memory: the array itself, no copy (kept until _finish)

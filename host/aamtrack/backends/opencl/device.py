@@ -42,9 +42,9 @@ _MARK_ENV = "AAMTRACK_POCL_DEVICES_SET"
 
 def request_host_thread_device() -> None:
     """Before PoCL starts, ask PyPI's PoCL for its single-threaded CPU device ("basic") beside
-    the threaded one: small launches then run in the calling thread. On this project's 2-core
-    test machine a sample of 4 shapes took 0.085 ms there against 0.47 ms through the threaded
-    driver, whose hand-over to its worker threads and back costs more than the work.
+    the threaded one: small launches then run in the calling thread, where the threaded
+    driver's hand-over to its worker threads and back costs more than the work
+    (bench/sample.py; docs/measurements.md).
 
     Only where the one OpenCL platform is PyPI's ``pocl-binary-distribution`` (CPU drivers
     only): not where the user set ``POCL_DEVICES``, ``OCL_ICD_VENDORS`` or
@@ -73,10 +73,8 @@ _PIN_MARK_ENV = "AAMTRACK_POCL_AFFINITY_SET"
 def request_pinned_pocl_threads() -> None:
     """Before PoCL starts, ask its threaded CPU driver to pin its worker thread i to core i
     (``POCL_AFFINITY=1``). Unpinned, Linux often wakes both workers of a 2-core machine on the
-    one core after the host thread has been busy there, and a launch then runs on one core:
-    on a 2-vCPU AMD EPYC a score launch of 1000 particles x 623 pixels took 1.6-1.95 ms after
-    3-10 ms of host work and 1.0 ms after a sleep; pinned, 0.97-1.09 ms after either (inside
-    aam-pf at 1000 particles: 1.99 against 1.03 ms median).
+    one core after the host thread has been busy there, and a launch then runs on one core at
+    half speed (docs/measurements.md).
 
     Only where pinning cannot crowd the threads: not where the user set ``POCL_AFFINITY``; not
     where this process may not run on every core (``taskset``, a cpuset: core i need not be
@@ -130,9 +128,7 @@ def limit_host_blas(threads: int) -> None:
     the process (``threadpoolctl``). Beside a CPU device this is what keeps the device's own
     threads at full speed: OpenBLAS's threads keep spinning for a while after each threaded
     product (the host's image shapes of 10^4 particles, the search's ``J^T J``), on the cores
-    the kernels run on. Measured on a 2-vCPU machine, aam-pf at 10^4 particles: its score
-    kernels 18-20 ms each with two BLAS threads, 9.7-10 ms with one (and the same calls replayed
-    back to back, 9.7-10 ms either way)."""
+    the kernels run on, and slow them by half (docs/measurements.md)."""
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(limits=int(threads), user_api="blas")

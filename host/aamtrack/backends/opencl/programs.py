@@ -118,8 +118,7 @@ def build_options(tables: ModelTables | WarpTables | None, variant: KernelVarian
     program cache key. The table sizes (landmarks, pixels, triangles) and the robust error are
     kernel arguments: one program per device serves a model's every table (its pixel subset,
     its pyramid levels of as many modes) and both errors, where each was a build of its own
-    (30-80 ms each even from PoCL's cache, most of it PoCL preprocessing its OpenCL C header
-    to hash the source; 2-vCPU AMD EPYC, PoCL 3.0)."""
+    (tens of milliseconds each even from PoCL's cache; docs/measurements.md)."""
     opts = [f"-DLOCAL_SIZE={local_size}", f"-DAAM_HEADER_HASH=0x{header_hash()}", f"-I{kernel_dir()}", *shared_defines()]
     if isinstance(tables, ModelTables):
         opts.append(f"-DN_MODES={tables.n_modes}")
@@ -131,8 +130,8 @@ def build_options(tables: ModelTables | WarpTables | None, variant: KernelVarian
 class DeviceKernel:
     """Kernel ``name`` of a backend's program ``(filename, options)``, built for each device of
     the backend's context at its first launch there, its scalar arguments declared
-    (:func:`kernel_scalar_dtypes`). A program costs about 30 ms a device to build even from
-    PoCL's cache (2-vCPU AMD EPYC), and most of them run on one of a backend's two devices
+    (:func:`kernel_scalar_dtypes`). A program costs tens of milliseconds a device to build even
+    from PoCL's cache, and most of them run on one of a backend's two devices
     only (the host-thread device for small launches, the threaded one for large), some on
     neither (a pixel subset's sample kernel). Called like a pyopencl kernel, queue first."""
 

@@ -61,8 +61,8 @@ def choose_variant(device, variant: str | None = None) -> KernelVariant:
     ======================================  =================  ==============================
 
     The runs kernel reads its tables as ``float8`` (32-byte aligned rows) in 8-wide vectors:
-    the shape that wins on CPU devices. bench/kernels.py measured 8-byte pair loads 1.2x faster
-    on PoCL 3.1 (LLVM 15) and 4-byte loads 1.15x faster on PyPI's PoCL 3.0 (LLVM 14).
+    the shape that wins on CPU devices; which frame load wins depends on PoCL's LLVM
+    (bench/variants.py, bench/kernels.py; docs/measurements.md).
     """
     if variant is not None and variant not in VARIANTS:
         raise ValueError(f"variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
