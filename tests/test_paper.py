@@ -88,3 +88,13 @@ def test_aam_pf_redetects_an_object_that_moved_while_hidden(moved_while_hidden):
     assert any(r.info.get("redetected") is True for r in res)
     err = errors(res, seq.landmarks)
     assert np.mean(err[84 + 3:] < TRACKED) >= 0.9
+    # its states: seen before the occluder, occluded under it, lost once the global search is due
+    # (from redetect_after frames on), seen again where the search finds it; every state but
+    # seen is reported occluded
+    states = [r.info["state"] for r in res]
+    assert all(r.occluded == (st != "seen") for r, st in zip(res, states))
+    runs = [st for i, st in enumerate(states[40:100]) if i == 0 or st != states[40 + i - 1]]
+    assert runs == ["seen", "occluded", "lost", "seen"]
+    assert states.count("occluded") == 4  # redetect_after - 1, then lost
+    back = states.index("lost") + states[states.index("lost"):].index("seen")
+    assert res[back].info["redetected"] is True

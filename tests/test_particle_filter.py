@@ -218,7 +218,7 @@ def test_redetection_searches_at_the_scale_last_reported(model, sequence):
     for t in range(1, 4):
         r = pf.step(frames[t])
     assert not r.occluded
-    reported = float(pf.last_scale)
+    reported = float(pf.relocator.last_scale)
     np.testing.assert_allclose(reported, pf.p_est[:2] @ [1, 0] + 1, rtol=0.05)
     # the estimate wandered to 0.6 of that scale (as onto a smaller face)
     s = 1 + pf.p_est[0]
@@ -227,10 +227,13 @@ def test_redetection_searches_at_the_scale_last_reported(model, sequence):
     seen = []
     detect = pf.detector.detect
     pf.detector.detect = lambda frame, scale=None, **kw: seen.append(scale) or detect(frame, scale=scale, **kw)
+    pf.relocator.lost_frames = pf.opt.redetect_after - 1
+    assert pf._redetect(be.as_frame(frames[4]), r) is r and seen == []  # not lost long enough
+    pf.relocator.lost_frames += 1
     res = pf._redetect(be.as_frame(frames[4]), r)
     assert seen == [reported]
     assert res.info["redetected"] and not res.occluded
-    assert pf.last_scale == pytest.approx(float(np.hypot(1 + res.pose[0], res.pose[1])))
+    assert pf.relocator.last_scale == pytest.approx(float(np.hypot(1 + res.pose[0], res.pose[1])))
 
 
 @pytest.mark.parametrize("limit, rescored", [(20, 20), (0, 100), (500, 100)])

@@ -49,6 +49,7 @@ and each appearance parameter in units of its training standard deviation.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from enum import Enum
 
 import numpy as np
 
@@ -57,14 +58,36 @@ from .. import shapes as sh
 from ..backends import Backend
 from ..checks import check_memory
 from ..device_model import DeviceModel
-from ..detection import (CheckOptions, Detector, FitCheck, accept_appearance_option, accept_error_option,
-                         redetect_after_option, redetect_every_option, redetection_due, tracking_detector,
-                         verify_option)
+from ..detection import (CheckOptions, FitCheck, accept_appearance_option, accept_error_option, redetect_after_option,
+                         redetect_every_option, verify_option)
 from ..fitting import DEFAULT_MAX_ITER, TRACKING_TOL, Fitter
 from ..model import AppearanceModel, apply_update
 from ..options import COUNT, FRACTION, ITERATIONS, NON_NEGATIVE, ON_OFF, POSITIVE, check_fields, option, with_overrides
 from .base import (FrameResult, Tracker, max_spread_option, occlusion_spread_option, particles_option, resampler_option,
                    rotation_noise_option, scale_noise_option, seed_option, translation_noise_option)
+from .relocation import Relocator
+
+
+class Visibility(Enum):
+    """What aam-pf makes of a frame (:meth:`AAMParticleFilter.state`; decided in one place,
+    ``AAMParticleFilter._judge``).
+
+    - ``SEEN``: most particles fit and the estimate passes the fit check (without
+      verification: most particles fit), or, while most fit badly, the estimate or the best
+      particle passes it after the short search (the occluder is leaving);
+    - ``PARTLY_SEEN``: most particles fit but the estimate fails the check (a partial occluder,
+      or the cloud half on an occluder): reported occluded, the next prediction random-walks;
+    - ``OCCLUDED``: most particles fit badly (the paper's criterion) and nothing passes;
+    - ``LOST``: reported occluded for ``redetect_after`` frames in a row or more: the frames on
+      which the global search is due run it.
+
+    Every state but ``SEEN`` is reported occluded.
+    """
+
+    SEEN = "seen"
+    PARTLY_SEEN = "partly seen"
+    OCCLUDED = "occluded"
+    LOST = "lost"
 
 
 @dataclass(frozen=True)
@@ -74,19 +97,10 @@ class PFOptions:
     The defaults of ``sigma_s`` and ``occlusion_threshold``: ``sigma_s = sqrt(E_ref / 2)``, with
     ``E_ref`` the median error of small perturbations of the training images (so ``rho = log 2``
     there); the threshold is ``rho`` at ``E = 0.8 m``, a normalised correlation of about 0.6
-    with the model texture. ``refine_iterations``: bench/tracking.py measured that refining
-    cuts the median error about 3x for about 20% of the frame rate; with the gradient Jacobian's
-    Levenberg-Marquardt steps one regression iteration before them tracks as three did
-    (bench/real.py every row and seed, the synthetic sequences and the demo the same) at
-    1.05-1.09x the frame rate. ``score_subset`` and
-    ``rescore``: 1 in 8 pixels, then the best fifth on every pixel, tracked bench/real.py's
-    sequences as every pixel did (every row and seed the same but face-distractor's, one false
-    alarm fewer on two seeds), the synthetic ones within seed noise and the demo the same; with
-    the best tenth the demo had one false alarm more. ``rescore_limit``: the best fifth is 2000
-    particles at 10,000 and none fewer below; at 100,000 the best 2000 (a fiftieth) tracked
-    bench/real.py's six sequences as the best fifth did (every column the same) and the
-    synthetic ones within 0.0001 of median error, at 1.6-1.7x the frame rate. Each field's help
-    says the rest; values are checked when the options are made.
+    with the model texture. ``refine_iterations``, ``score_subset``, ``rescore`` and
+    ``rescore_limit`` were chosen where they track bench/real.py's sequences as the slower
+    settings do (docs/measurements.md). Each field's help says the rest; values are checked
+    when the options are made.
     """
 
     n_particles: int = particles_option(1000)
@@ -249,13 +263,10 @@ class AAMParticleFilter(Tracker):
         #: whether the last estimate fits the frame (then the next prediction uses eq. 14)
         self.estimate_fits = True
         self.check = FitCheck(model, CheckOptions(self.opt.accept_error, self.opt.accept_appearance))
-        self._detector: Detector | None = None
-        #: frames in a row reported occluded (re-detection starts after ``redetect_after``)
-        self.lost_frames = 0
-        #: the pose scale of the last estimate reported as the object (set by :meth:`start`): a
-        #: re-detection searches around it (the estimate itself may have wandered onto an
-        #: occluder meanwhile)
-        self.last_scale: float | None = None
+        #: frames reported occluded in a row, the last scale reported as the object, the global search
+        self.relocator = Relocator(self.fitter, self.check, self.opt.redetect_after, self.opt.redetect_every)
+        #: what the last frame was made of (:class:`Visibility`)
+        self.state = Visibility.SEEN
         #: frames in a row, since the last good estimate, on which nothing of the object was
         #: seen (the partial-occlusion weights stop at ``UNSEEN_LIMIT``)
         self.unseen = 0
@@ -471,61 +482,76 @@ class AAMParticleFilter(Tracker):
         self._update_occlusion(meas)
         p_est, c_est, error = self._estimate(frame, meas, weights.w)
         self.estimate_fits = self._estimate_fits(frame, p_est, c_est)
-        reported = self.occluded
         info = {"n_bad": int(np.count_nonzero(meas.bad)), "ess": weights.ess, "degenerate": weights.degenerate,
                 "min_rho": float(meas.rho.min()), "median_rho": median(meas.rho),
                 "n_outside_median": int(median(meas.n_outside))}
-        found = self._found_while_occluded(frame, meas, p_est, c_est) if self.opt.verify and self.occluded else None
-        if found is not None:
-            # the object as trained is seen again: the occlusion is over
-            (p_est, c_est, error), reported, self.estimate_fits = found, False, True
-        elif self.opt.verify and not self.occluded:
-            verdict = self.check(error if error is not None else self._error_of(frame, p_est, c_est), c_est)
-            info.update(error_ratio=verdict.error_ratio, appearance_sd=verdict.appearance_sd)
-            if not verdict.good:
-                # most particles fit, but the estimate is not the object as trained: a partial
-                # occlusion, or the cloud half on an occluder. Report it, and random-walk next
-                # rather than follow the AAM update onto the occluder.
-                reported = True
-                self.estimate_fits = False
+        state, (p_est, c_est, error) = self._judge(frame, meas, p_est, c_est, error, info)
+        self._enter(state, p_est)
         self.p_est, self.c_est = p_est, c_est
         idx = pf.resample(weights.w, self.rng, self.opt.resampler)
         self.P, self.C = np.take(meas.P, idx, axis=0), np.take(meas.C, idx, axis=0)  # 8x fancy indexing's speed
-        self.lost_frames = self.lost_frames + 1 if reported else 0
-        if not self.occluded and not reported:
-            self.unseen = 0  # a good estimate: a partial occlusion from here is followed
-        if not reported:
-            self.last_scale = float(sh.pose_scale(p_est))
-        return FrameResult(self.index, self.model.image_shape(p_est, c_est), reported, error, p_est, c_est, info)
+        info["state"] = self.state.value
+        return FrameResult(self.index, self.model.image_shape(p_est, c_est), self.state is not Visibility.SEEN, error,
+                           p_est, c_est, info)
+
+    def _judge(self, frame, meas: Measurement, p, c, error, info: dict):
+        """The frame's :class:`Visibility` (before ``LOST``, which :meth:`_enter` tells) and the
+        estimate ``(p, c, E or None)`` to report with it."""
+        if self.occluded:
+            found = self._found_while_occluded(frame, meas, p, c) if self.opt.verify else None
+            # the object as trained is seen again: the occlusion is over
+            return (Visibility.OCCLUDED, (p, c, error)) if found is None else (Visibility.SEEN, found)
+        if self.opt.verify:
+            verdict = self.check(error if error is not None else self._error_of(frame, p, c), c)
+            info.update(error_ratio=verdict.error_ratio, appearance_sd=verdict.appearance_sd)
+            if not verdict.good:
+                # most particles fit, but the estimate is not the object as trained
+                return Visibility.PARTLY_SEEN, (p, c, error)
+        return Visibility.SEEN, (p, c, error)
+
+    def _enter(self, state: Visibility, p) -> None:
+        """The transitions: what a frame judged ``state``, its estimate's pose ``p``, changes."""
+        if state is Visibility.SEEN:
+            # the next prediction follows the AAM update (eq. 14)
+            self.estimate_fits = True
+            if not self.occluded:
+                self.unseen = 0  # a good estimate: a partial occlusion from here is followed
+            self.relocator.found(p)
+        else:
+            if state is Visibility.PARTLY_SEEN:
+                # random-walk next rather than follow the AAM update onto the occluder
+                self.estimate_fits = False
+            self.relocator.missed()
+            if 0 < self.opt.redetect_after <= self.relocator.lost_frames:
+                state = Visibility.LOST
+        self.state = state
 
     def _restart(self, fit) -> None:
         """Put the cloud around a fit (the first frame's, or one a search found) and end any
         occlusion."""
         self.p_est, self.c_est = fit.pose, fit.appearance
         self.P, self.C = self._around(fit.pose, fit.appearance)
-        self.occluded, self.occluded_frames, self.estimate_fits, self.lost_frames = False, 0, True, 0
+        self.occluded, self.occluded_frames, self.estimate_fits, self.state = False, 0, True, Visibility.SEEN
         self.unseen = 0
-        self.last_scale = float(sh.pose_scale(fit.pose))
+        self.relocator.found(fit.pose)
 
     def _error_of(self, frame, p, c) -> float:
         return float(self.fitter.residuals(frame, p[None], c[None]).E[0])
 
     # -- re-detection ---------------------------------------------------------------------------------
     @property
-    def detector(self) -> Detector:
-        """The global search (made on first use)."""
-        if self._detector is None:
-            self._detector = tracking_detector(self.fitter, self.check)
-        return self._detector
+    def detector(self):
+        """The global search (:attr:`relocator`'s, made on first use)."""
+        return self.relocator.detector
 
     def _redetect(self, frame, res: FrameResult) -> FrameResult:
-        """Search the whole frame; where the object is found, restart the filter on it."""
-        det = self.detector.detect(frame, scale=self.last_scale)
-        res.info.update(redetected=bool(det.verdict.good), detection_ms=1e3 * det.seconds)
-        if not det.verdict.good:
+        """Where due, search the whole frame; where the object is found, restart the filter on it."""
+        det = self.relocator.relocate(frame, res.info)
+        if det is None:
             return res
         fit = det.fit
         self._restart(fit)
+        res.info["state"] = self.state.value
         return FrameResult(self.index, fit.shape, False, fit.error, fit.pose, fit.appearance, res.info)
 
     # -- the tracker ------------------------------------------------------------------------------
@@ -539,7 +565,4 @@ class AAMParticleFilter(Tracker):
         self.index += 1
         fh = self.backend.as_frame(frame)
         P, C = self._predict(fh)
-        res = self._finish(fh, self._measure(fh, P, C, cloud=True))
-        if redetection_due(self.lost_frames, self.opt.redetect_after, self.opt.redetect_every):
-            res = self._redetect(fh, res)
-        return res
+        return self._redetect(fh, self._finish(fh, self._measure(fh, P, C, cloud=True)))

@@ -32,21 +32,20 @@ import numpy as np
 from .. import shapes as sh
 from ..backends import Backend
 from ..device_model import DeviceModel
-from ..detection import (CheckOptions, Detector, FitCheck, accept_appearance_option, accept_error_option,
-                         redetect_after_option, redetect_every_option, redetection_due, tracking_detector,
-                         verify_option)
+from ..detection import (CheckOptions, FitCheck, accept_appearance_option, accept_error_option, redetect_after_option,
+                         redetect_every_option, verify_option)
 from ..fitting import DEFAULT_MAX_ITER, Fitter
 from ..model import AppearanceModel
 from ..options import ITERATIONS, option, with_overrides
 from .ac import ACOptions, ACTracker
 from .base import FrameResult, Tracker, max_spread_option, occlusion_spread_option
+from .relocation import Relocator
 
 
 #: Each frame's AAM search stops its regression phase at a relative step of 3% and finishes with
 #: four Levenberg-Marquardt steps (the gradient Jacobian's steps converge further than the
-#: regression's small ones): on bench/tracking.py's synthetic sequences, in turns with the
-#: trackers' 1e-4 and two steps, median error 0.0044 / 0.0037 (built-in / hard) against
-#: 0.0058 / 0.0057 at 1.3x the frame rate, every other column the same.
+#: regression's small ones), more precise and faster than the other trackers' 1e-4 and two
+#: steps (bench/tracking.py --trackers ac-aam; docs/measurements.md).
 SEARCH_TOL = 0.03
 SEARCH_LM_STEPS = 4
 
@@ -90,25 +89,24 @@ class ACAAMTracker(Tracker):
         self.backend = self.device.backend
         self.ac = ACTracker(model, self.backend, self.opt)
         self.check = FitCheck(model, CheckOptions(self.opt.accept_error, self.opt.accept_appearance))
-        self._detector: Detector | None = None
         self.index = -1
         self.was_occluded = False
-        self.lost_frames = 0
+        #: frames in a row without a good fit, the last good fit's scale, the global search
+        self.relocator = Relocator(self.fitter, self.check, self.opt.redetect_after, self.opt.redetect_every)
         self.last_good = None  # the last fit that passed the check, (n, 2)
-        self.last_scale = None  # and its pose scale
 
     @property
-    def detector(self) -> Detector:
-        if self._detector is None:
-            self._detector = tracking_detector(self.fitter, self.check)
-        return self._detector
+    def detector(self):
+        """The global search (:attr:`relocator`'s, made on first use)."""
+        return self.relocator.detector
 
     def start(self, frame, init_shape) -> FrameResult:
         self.index = 0
-        self.was_occluded, self.lost_frames = False, 0
+        self.was_occluded = False
         fit = self.fitter.fit_from_shape(frame, init_shape)
         self.ac.reset(fit.shape)
-        self.last_good, self.last_scale = fit.shape, float(sh.pose_scale(fit.pose))
+        self.last_good = fit.shape
+        self.relocator.found(fit.pose)
         return FrameResult(0, fit.shape, False, fit.error, fit.pose, fit.appearance,
                            {"contour": self.ac.curve(self.ac.estimate), "iterations": fit.iterations})
 
@@ -117,8 +115,9 @@ class ACAAMTracker(Tracker):
         if not self.opt.verify:
             return self._paper_step(frame)
         o = self.opt
-        hidden = self.lost_frames > 0
-        spread = min(1.0 + o.occlusion_spread * self.lost_frames, o.max_spread) if hidden else 1.0
+        lost_frames = self.relocator.lost_frames
+        hidden = lost_frames > 0
+        spread = min(1.0 + o.occlusion_spread * lost_frames, o.max_spread) if hidden else 1.0
         X, ac_occluded, info = self.ac.advance(frame, spread=spread, blind=hidden)
         info["contour"] = self.ac.curve(X)
         info["contour_occluded"] = bool(ac_occluded)
@@ -137,21 +136,19 @@ class ACAAMTracker(Tracker):
             # of the last good fit, as wide as the contour's noise has grown
             centre = self.last_good.mean(axis=0)
             radius = 0.5 * spread * float(sh.shape_size(self.last_good))
-            det = self.detector.detect(fh, scale=self.last_scale, centre=centre, radius=radius, candidates=o.restarts)
+            det = self.relocator.search(fh, centre=centre, radius=radius, candidates=o.restarts)
             if det.verdict.good:
                 fit, verdict = det.fit, det.verdict
         info.update(error_ratio=verdict.error_ratio, appearance_sd=verdict.appearance_sd, iterations=fit.iterations)
         if not verdict.good:
-            self.lost_frames += 1
-            if redetection_due(self.lost_frames, o.redetect_after, o.redetect_every):
-                det = self.detector.detect(fh, scale=self.last_scale)
-                info.update(redetected=bool(det.verdict.good), detection_ms=1e3 * det.seconds)
-                if det.verdict.good:
-                    fit, verdict = det.fit, det.verdict
+            self.relocator.missed()
+            det = self.relocator.relocate(fh, info)
+            if det is not None:
+                fit, verdict = det.fit, det.verdict
         if not verdict.good:
             return FrameResult(self.index, None, True, None, None, None, info)
-        self.lost_frames = 0
-        self.last_good, self.last_scale = fit.shape, float(sh.pose_scale(fit.pose))
+        self.last_good = fit.shape
+        self.relocator.found(fit.pose)
         self.ac.reset(fit.shape, keep_template=True)
         return FrameResult(self.index, fit.shape, False, fit.error, fit.pose, fit.appearance, info)
 
