@@ -3,9 +3,10 @@
 another version's folder.
 
 The tracks: film-crowd, street-fast and face-distractor with ``aam-pf`` at the defaults, at
-``--particles 10000`` (film-crowd), ``--particles 300`` (street-fast) and ``--refine 3``
-(face-distractor); ``ac-aam`` at the defaults on all three and at ``--particles 2000``
-(film-crowd); ``aam`` on two; and each tracker with ``--paper`` on film-crowd. A change that
+``--particles 10000`` (film-crowd), ``--particles 300`` (street-fast), ``--refine 3``
+(face-distractor) and ``--error robust`` (film-crowd); ``ac-aam`` at the defaults on all three
+and at ``--particles 2000`` (film-crowd); ``aam`` on two; and each tracker with ``--paper`` on
+film-crowd. A change that
 only reorganises the code must leave every CSV the same byte for byte; where one differs the
 comparison prints the largest point difference (pixels) and whether the occlusion flags agree.
 
@@ -39,6 +40,7 @@ TRACKS = (
     ("film-crowd-aam-pf-10000", "film-crowd", "aam-pf", ("--particles", "10000")),
     ("street-fast-aam-pf-300", "street-fast", "aam-pf", ("--particles", "300")),
     ("face-distractor-aam-pf-refine3", "face-distractor", "aam-pf", ("--refine", "3")),
+    ("film-crowd-aam-pf-robust", "film-crowd", "aam-pf", ("--error", "robust")),
     ("film-crowd-ac-aam", "film-crowd", "ac-aam", ()),
     ("street-fast-ac-aam", "street-fast", "ac-aam", ()),
     ("face-distractor-ac-aam", "face-distractor", "ac-aam", ()),
