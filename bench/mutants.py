@@ -88,6 +88,10 @@ MUTANTS = (
            "return self._result(self.fitter.fit(frame, self.pose, self.appearance))",
            "return self._result(__import__('aamtrack.detection').detection.Detector(self.fitter).detect(frame).fit)",
            ("tests/test_paper.py::test_the_aam_tracker_is_lost_after_the_occlusion",)),
+    Mutant("partly-seen-taken-for-seen", "aam-pf reports an estimate that fails the fit check as the object",
+           "host/aamtrack/trackers/aam_pf.py",
+           "return Visibility.PARTLY_SEEN, (p, c, error)", "return Visibility.SEEN, (p, c, error)",
+           ("tests/test_particle_filter.py::test_an_estimate_that_fails_the_fit_check_is_partly_seen",)),
 )
 
 

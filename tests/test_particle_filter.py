@@ -273,3 +273,19 @@ def test_the_frame_median_is_numpys():
         assert np.isnan(median(x)) and np.isnan(np.median(x))
         x[:] = np.inf
         assert median(x) == np.inf
+
+
+def test_an_estimate_that_fails_the_fit_check_is_partly_seen(model, sequence):
+    """Most particles fit, but the estimate is not the object as trained (here: a fit check no
+    fit passes): the frame is partly seen, reported occluded, and the next prediction
+    random-walks instead of following the AAM update; without verification it is seen."""
+    be = get_backend("opencl")
+    frames = sequence.frames.astype(np.float32)
+    for verify, expected in ((True, "partly seen"), (False, "seen")):
+        pf = AAMParticleFilter(model, be, PFOptions(n_particles=100, seed=0, accept_error=1e-6, verify=verify))
+        pf.start(frames[0], sequence.landmarks[0])
+        for t in range(1, 4):
+            r = pf.step(frames[t])
+            assert r.info["n_bad"] < 50  # most particles fit: not the paper's occlusion
+            assert r.info["state"] == expected and r.occluded == verify
+            assert pf.estimate_fits is not verify
