@@ -6,23 +6,40 @@
 #ifndef AAM_RESIDUALS_H
 #define AAM_RESIDUALS_H
 
+/* A frame as the runs kernels take it (their arguments frame, w, h). */
+typedef struct {
+    __global const float *frame;
+    int w, h;
+} aam_image;
+
+/* A model's texture pixels in triangle runs as the runs kernels take them (their arguments of
+ * these names): made once per work-item, so that the helpers take one argument for eight. */
+typedef struct {
+    int n_pixels, n_tris, run_vectors;
+    __global const int *tri_vert, *tri_run;
+    __global const float *run_ab, *run_model;
+    __global const int *run_dst;
+} aam_runs_model;
+
+#define AAM_IMAGE() {frame, w, h}
+#define AAM_RUNS_MODEL() {n_pixels, n_tris, run_vectors, tri_vert, tri_run, run_ab, run_model, run_dst}
+
 /* The residuals of one shape (aam_residuals_runs' two passes), stored in texture order through
  * run_dst (texture_order) or in run order, AAM_VEC-aligned with 0 in the padding (a search's
  * own buffers: no scatter and gather); returns E (the float32 squares, summed per run and then
  * in aam_real) and counts the samples off the image into *outside. */
 __attribute__((always_inline))
-inline aam_real aam_shape_residuals(__global const float *frame, const int w, const int h,
-                                    __global const float *shape, const float *cc, const int n_pixels,
-                                    const int n_tris, const int run_vectors, __global const int *tri_vert,
-                                    __global const int *tri_run, __global const float *run_ab,
-                                    __global const float *run_model, __global const int *run_dst,
-                                    __global float *out, const bool texture_order, int *outside)
+inline aam_real aam_shape_residuals(const aam_image im, const aam_runs_model rm, __global const float *shape,
+                                    const float *cc, __global float *out, const bool texture_order, int *outside)
 {
+    __global const float *frame = im.frame;
+    const int w = im.w, h = im.h, n_pixels = rm.n_pixels, n_tris = rm.n_tris, run_vectors = rm.run_vectors;
+    __global const int *tri_vert = rm.tri_vert, *tri_run = rm.tri_run;
     const float wm = (float)(w - 1), hm = (float)(h - 1);
-    __global const aam_floatv *ra = (__global const aam_floatv *)run_ab;
+    __global const aam_floatv *ra = (__global const aam_floatv *)rm.run_ab;
     __global const aam_floatv *rb = ra + run_vectors;
-    __global const aam_floatv *rmod = (__global const aam_floatv *)run_model;
-    __global const aam_intv *dst = (__global const aam_intv *)run_dst;
+    __global const aam_floatv *rmod = (__global const aam_floatv *)rm.run_model;
+    __global const aam_intv *dst = (__global const aam_intv *)rm.run_dst;
     __global aam_floatv *outv = (__global aam_floatv *)out;
     float ox, oy, ux, uy, vx, vy;
     /* Pass 1: the samples (minus one of them, against cancellation) stored, and their exact

@@ -320,8 +320,9 @@ __kernel void aam_residuals_runs(__global const float *frame, const int w, const
     for (int k = 0; k < N_MODES; ++k)
         cc[k] = c[(size_t)pid * N_MODES + k];
     int outside = 0;
-    const aam_real E = aam_shape_residuals(frame, w, h, shapes + (size_t)pid * 2 * n_points, cc, n_pixels, n_tris,
-                                           run_vectors, tri_vert, tri_run, run_ab, run_model, run_dst,
+    const aam_image im = AAM_IMAGE();
+    const aam_runs_model rm = AAM_RUNS_MODEL();
+    const aam_real E = aam_shape_residuals(im, rm, shapes + (size_t)pid * 2 * n_points, cc,
                                            r_out + (size_t)pid * n_pixels, true, &outside);
     E_out[pid] = (float)E;
     n_outside[pid] = outside;

@@ -2,7 +2,7 @@
  * aam_search.cl: the AAM search on the device (CPU devices): aam_search_runs does a search's
  * whole regression phase (eqs. 5, 6 with step damping) and its Levenberg-Marquardt steps in one
  * work-item per state, aam_jacobian_runs the steps' Jacobian from the image gradient. The
- * reference is aamtrack.backends.numpy_backend's search; the tables are the score kernel's
+ * reference is aamtrack.backends.host_search.reference_search; the tables are the score kernel's
  * (aam_runs.h, aam_residuals.h), built with the same options.
  */
 #include "aam_common.h"
@@ -41,19 +41,22 @@ inline void aam_take_state(aam_real *p, aam_real *c, float *cc, const aam_real *
     }
 }
 
+/* A model's shape part as the search kernels take it (their arguments of these names; limit:
+ * each appearance parameter's clip). */
+typedef struct {
+    int n_points;
+    __global const float *mean_shape, *shape_basis, *limit;
+} aam_shape_model;
+
 /* A search's candidate: the state p o (f step_p) (aamtrack.shapes.compose_poses) and
  * clip(c + f step_c) into q, cn and cf (cn's float32 copy, what shapes and model textures are
  * made of), its image shape made in `shape` and its residuals in r (run order); returns its E
  * and counts its samples off the image into *outside. The regression's damped steps (f the
  * damping factor, step = R r) and the Levenberg-Marquardt steps (f = 1, step = x) alike. */
 __attribute__((always_inline))
-inline aam_real aam_candidate(__global const float *frame, const int w, const int h, const aam_real *p,
-                              const aam_real *c, const aam_real f, const aam_real *step, __global const float *limit,
-                              __global const float *mean_shape, __global const float *shape_basis, const int n_points,
-                              const int n_pixels, const int n_tris, const int run_vectors, __global const int *tri_vert,
-                              __global const int *tri_run, __global const float *run_ab, __global const float *run_model,
-                              __global const int *run_dst, __global float *shape, aam_real *q, aam_real *cn, float *cf,
-                              __global float *r, int *outside)
+inline aam_real aam_candidate(const aam_image im, const aam_runs_model rm, const aam_shape_model sm, const aam_real *p,
+                              const aam_real *c, const aam_real f, const aam_real *step, __global float *shape,
+                              aam_real *q, aam_real *cn, float *cf, __global float *r, int *outside)
 {
     const aam_real s1 = 1 + p[0], b1 = p[1], s2 = 1 + f * step[0], b2 = f * step[1];
     const aam_real t2 = f * step[2], t3 = f * step[3];
@@ -62,13 +65,12 @@ inline aam_real aam_candidate(__global const float *frame, const int w, const in
     q[2] = s1 * t2 - b1 * t3 + p[2];
     q[3] = b1 * t2 + s1 * t3 + p[3];
     for (int k = 0; k < N_MODES; ++k) {
-        const aam_real lim = limit[k], v = c[k] + f * step[4 + k];
+        const aam_real lim = sm.limit[k], v = c[k] + f * step[4 + k];
         cn[k] = v < -lim ? -lim : (v > lim ? lim : v);
         cf[k] = (float)cn[k];
     }
-    aam_make_shape(q, cf, mean_shape, shape_basis, n_points, shape);
-    return (float)aam_shape_residuals(frame, w, h, shape, cf, n_pixels, n_tris, run_vectors, tri_vert, tri_run, run_ab,
-                                      run_model, run_dst, r, false, outside);
+    aam_make_shape(q, cf, sm.mean_shape, sm.shape_basis, sm.n_points, shape);
+    return (float)aam_shape_residuals(im, rm, shape, cf, r, false, outside);
 }
 
 #define AAM_N_PARAMS (4 + N_MODES)
@@ -98,13 +100,15 @@ inline void aam_triangle_map(__global const float *shape, __global const int *tr
  * the mean and 1 / sd of t0 (0 for a flat texture, which is returned as true), each row's mean
  * mj and its mean against the standardised t0, gj. s and b: the pose's 1 + p0 and p1. */
 __attribute__((always_inline))
-inline bool aam_jacobian_raw(__global const float *frame, const int w, const int h, __global const float *shape,
+inline bool aam_jacobian_raw(const aam_image im, const aam_runs_model rm, __global const float *shape,
                              __global const float *ref, __global const float *shape_basis, const int n_points,
-                             const int n_pixels, const int n_tris, const int run_vectors, __global const int *tri_vert,
-                             __global const int *tri_run, __global const float *run_ab, const float s, const float b,
-                             const float step, __global aam_floatv *scr, const int stride, float *mean, float *inv_sd,
-                             float *mj, float *gj)
+                             const float s, const float b, const float step, __global aam_floatv *scr, const int stride,
+                             float *mean, float *inv_sd, float *mj, float *gj)
 {
+    __global const float *frame = im.frame;
+    const int w = im.w, h = im.h, n_pixels = rm.n_pixels, n_tris = rm.n_tris, run_vectors = rm.run_vectors;
+    __global const int *tri_vert = rm.tri_vert, *tri_run = rm.tri_run;
+    __global const float *run_ab = rm.run_ab;
     const int K = AAM_N_PARAMS;
     const float inv_2step = 0.5f / step;
     const float wm = (float)(w - 1), hm = (float)(h - 1);
@@ -310,6 +314,9 @@ __kernel void aam_search_runs(__global const float *frame, const int w, const in
     const int pid = get_global_id(0);
     if (pid >= n)
         return;
+    const aam_image im = AAM_IMAGE();
+    const aam_runs_model rm = AAM_RUNS_MODEL();
+    const aam_shape_model sm = {n_points, mean_shape, shape_basis, limit};
     const int run_pixels = run_vectors * AAM_VEC;
     __global float *shape = shape_scratch + (size_t)pid * 4 * n_points;
     __global float *ref = shape + 2 * n_points;
@@ -328,8 +335,7 @@ __kernel void aam_search_runs(__global const float *frame, const int w, const in
     }
     aam_make_shape(p, cc, mean_shape, shape_basis, n_points, shape);
     int outside = 0;
-    aam_real E = (float)aam_shape_residuals(frame, w, h, shape, cc, n_pixels, n_tris, run_vectors, tri_vert, tri_run,
-                                            run_ab, run_model, run_dst, r_cur, false, &outside);
+    aam_real E = (float)aam_shape_residuals(im, rm, shape, cc, r_cur, false, &outside);
     hist[0] = (float)E;
     int it = 0, n_steps = 0, done = 0;
     __global const aam_floatv *rupd = (__global const aam_floatv *)run_update;
@@ -355,9 +361,7 @@ __kernel void aam_search_runs(__global const float *frame, const int w, const in
             aam_real q[4], cn[N_MODES];
             float cf[N_MODES];
             int out_new = 0;
-            const aam_real E_new = aam_candidate(frame, w, h, p, c, damping[d], delta, limit, mean_shape, shape_basis,
-                                                 n_points, n_pixels, n_tris, run_vectors, tri_vert, tri_run, run_ab,
-                                                 run_model, run_dst, shape, q, cn, cf, r_new, &out_new);
+            const aam_real E_new = aam_candidate(im, rm, sm, p, c, damping[d], delta, shape, q, cn, cf, r_new, &out_new);
             if (E_new < E) {
                 found = true;
                 rel = (E - E_new) / (E > 1e-300 ? E : 1e-300);
@@ -387,9 +391,8 @@ __kernel void aam_search_runs(__global const float *frame, const int w, const in
         aam_make_shape(p, cc, mean_shape, shape_basis, n_points, shape);
         aam_make_shape(zero_pose, cc, mean_shape, shape_basis, n_points, ref);
         float mean, inv_sd, mj[AAM_N_PARAMS], gj[AAM_N_PARAMS];
-        const bool flat = aam_jacobian_raw(frame, w, h, shape, ref, shape_basis, n_points, n_pixels, n_tris, run_vectors,
-                                           tri_vert, tri_run, run_ab, (float)(1 + p[0]), (float)p[1], step, jac, stride,
-                                           &mean, &inv_sd, mj, gj);
+        const bool flat = aam_jacobian_raw(im, rm, shape, ref, shape_basis, n_points, (float)(1 + p[0]), (float)p[1], step,
+                                           jac, stride, &mean, &inv_sd, mj, gj);
         /* J standardised in place (0 in the padding), and J r */
         aam_real g[AAM_N_PARAMS];
         for (int j = 0; j < AAM_N_PARAMS; ++j)
@@ -441,9 +444,7 @@ __kernel void aam_search_runs(__global const float *frame, const int w, const in
             aam_real q[4], cn[N_MODES];
             float cf[N_MODES];
             int out_new = 0;
-            const aam_real E_new = aam_candidate(frame, w, h, p, c, 1, x, limit, mean_shape, shape_basis, n_points,
-                                                 n_pixels, n_tris, run_vectors, tri_vert, tri_run, run_ab, run_model,
-                                                 run_dst, shape, q, cn, cf, r_new, &out_new);
+            const aam_real E_new = aam_candidate(im, rm, sm, p, c, 1, x, shape, q, cn, cf, r_new, &out_new);
             any_nan = any_nan || !(E_new == E_new);
             if (E_new < best_E) {
                 best_E = E_new;
@@ -491,7 +492,8 @@ __kernel void aam_search_runs(__global const float *frame, const int w, const in
 }
 /*
  * \brief A search's Jacobian from the image gradient, one work-item per state (CPU devices):
- * aamtrack.backends.base.Backend._jacobian on the device, J^T [4 + N_MODES][n_pixels] per state.
+ * aamtrack.backends.host_search.reference_jacobian on the device, J^T [4 + N_MODES][n_pixels]
+ * per state.
  *
  * Pass 1, per vector of run pixels: the texture t0 at the state's shape and at the shape
  * shifted by +-step in x and in y; the gradient (Ix, Iy) = differences / (2 step) turned into
@@ -523,6 +525,8 @@ __kernel void aam_jacobian_runs(__global const float *frame, const int w, const 
     if (pid >= n)
         return;
     const int K = AAM_N_PARAMS, S = 1 + AAM_N_PARAMS;  /* rows of J; slots per vector in the scratch: t0, then J */
+    const aam_image im = AAM_IMAGE();
+    const aam_runs_model rm = AAM_RUNS_MODEL();
     __global float *shape = shape_scratch + (size_t)pid * 4 * n_points;
     __global float *ref = shape + 2 * n_points;
     __global aam_floatv *scr = (__global aam_floatv *)jac_scratch + (size_t)pid * run_vectors * S;
@@ -535,9 +539,8 @@ __kernel void aam_jacobian_runs(__global const float *frame, const int w, const 
     const aam_real zero_pose[4] = {0, 0, 0, 0};
     aam_make_shape(zero_pose, cc, mean_shape, shape_basis, n_points, ref);
     float mean, inv_sd, mj[AAM_N_PARAMS], gj[AAM_N_PARAMS];
-    const bool flat = aam_jacobian_raw(frame, w, h, shape, ref, shape_basis, n_points, n_pixels, n_tris, run_vectors,
-                                       tri_vert, tri_run, run_ab, (float)(1 + p[0]), (float)p[1], step, scr, S, &mean,
-                                       &inv_sd, mj, gj);
+    const bool flat = aam_jacobian_raw(im, rm, shape, ref, shape_basis, n_points, (float)(1 + p[0]), (float)p[1], step,
+                                       scr, S, &mean, &inv_sd, mj, gj);
     /* Pass 2 */
     __global const aam_floatv *rmod = (__global const aam_floatv *)run_model;
     __global const aam_intv *dst = (__global const aam_intv *)run_dst;
