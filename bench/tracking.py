@@ -37,39 +37,24 @@ from aamtrack.video import FrameSource  # noqa: E402
 
 
 class Timed:
-    """Wraps a backend and accumulates the seconds spent in ``score``."""
+    """Accumulates the seconds a backend spends in ``score`` and ``edge_search``: the backend's
+    own methods wrapped on the instance (``backend``: the backend itself, which the trackers
+    take, a :class:`~aamtrack.device_model.DeviceModel` accepting nothing else)."""
 
     def __init__(self, backend):
-        self.b = backend
-        self.name = backend.name
+        self.backend = backend
         self.score_s = 0.0
+        for name in ("score", "edge_search"):
+            setattr(backend, name, self._timed(getattr(backend, name)))
 
-    def __getattr__(self, k):
-        return getattr(self.b, k)
-
-    def prepare(self, tables):
-        return self.b.prepare(tables)
-
-    def upload(self, frame):
-        return self.b.upload(frame)
-
-    def sample(self, *a):
-        return self.b.sample(*a)
-
-    def upload_edges(self, e):
-        return self.b.upload_edges(e)
-
-    def edge_search(self, *a):
-        t = time.perf_counter()
-        r = self.b.edge_search(*a)
-        self.score_s += time.perf_counter() - t
-        return r
-
-    def score(self, *a):
-        t = time.perf_counter()
-        r = self.b.score(*a)
-        self.score_s += time.perf_counter() - t
-        return r
+    def _timed(self, call):
+        def timed(*a, **kw):
+            t = time.perf_counter()
+            try:
+                return call(*a, **kw)
+            finally:
+                self.score_s += time.perf_counter() - t
+        return timed
 
 
 def make_tracker(kind, model, backend, n, seed=0, **kw):
@@ -174,7 +159,7 @@ def speed(files, model, particles, seconds, backends=("opencl", "numpy"), kinds=
 
             def reset(be=be):
                 be.score_s = 0.0
-            r = cold_and_warm(lambda: make_tracker(kind, model, be, n, **extra), files, model.n_points, n_frames,
+            r = cold_and_warm(lambda: make_tracker(kind, model, be.backend, n, **extra), files, model.n_points, n_frames,
                               seconds, reset)
             label = kind + "".join(f" {k}={v}" for k, v in (pf_options or {}).items() if kind == "aam-pf")
             share = be.score_s / r["seconds"]  # the warm passes' (the cold pass's where it is the only one)
