@@ -5,7 +5,7 @@ A :class:`Scene` describes the sequence: the object (a :class:`Layer` cut from a
 photograph with a soft alpha mask, and its landmarks in the layer's pixels), its motion
 (:class:`Keyframes` of centre, scale and angle, plus a small smooth non-rigid deformation), the
 background (one image, or video frames), occluders (layers moving along keyframes of their own),
-camera shake, exposure drift and sensor noise. :func:`render` draws it:
+camera shake, exposure drift, a moving shadow edge and sensor noise. :func:`render` draws it:
 
 - every moving layer is motion-blurred by averaging sub-frame renderings over the exposure
   interval ``[t - 0.5, t + 0.5]`` (as many as the layer moves pixels in that interval, at most
@@ -81,6 +81,43 @@ def photo_layer(image: np.ndarray, shape: str = "rect", feather: float = 2.0) ->
     return Layer(img, alpha)
 
 
+def planar_layer(image: np.ndarray, size: float, feather: float = 1.5) -> tuple[Layer, np.ndarray]:
+    """A flat printed object (a poster) from a photograph: scaled so that ``sqrt(area)`` is
+    ``size`` pixels, with a rectangular alpha. Its 12 landmarks ``(12, 2)`` (x, y layer pixels):
+    8 on the outline, clockwise from the top-left corner (corners and edge midpoints; the contour
+    ``0-7:closed``), then 4 inside, each a third of the way from a corner to the centre."""
+    img = _bgr(image)
+    h, w = img.shape[:2]
+    s = size / float(np.sqrt(w * h))
+    img = cv2.resize(img, (int(round(w * s)), int(round(h * s))), interpolation=cv2.INTER_AREA)
+    h, w = img.shape[:2]
+    pad = 4  # a margin of background so that the outline's edge is inside the layer
+    out = np.zeros((h + 2 * pad, w + 2 * pad, 3), np.float32)
+    out[pad:pad + h, pad:pad + w] = img
+    alpha = np.zeros(out.shape[:2], np.float32)
+    alpha[pad:pad + h, pad:pad + w] = 1.0
+    if feather > 0:
+        alpha = cv2.GaussianBlur(alpha, (0, 0), feather)
+    x0, y0, x1, y1 = pad, pad, pad + w - 1, pad + h - 1
+    xm, ym = (x0 + x1) / 2, (y0 + y1) / 2
+    outline = [(x0, y0), (xm, y0), (x1, y0), (x1, ym), (x1, y1), (xm, y1), (x0, y1), (x0, ym)]
+    inner = [(x0 + (xm - x0) * 2 / 3, y0 + (ym - y0) * 2 / 3), (x1 - (x1 - xm) * 2 / 3, y0 + (ym - y0) * 2 / 3),
+             (x1 - (x1 - xm) * 2 / 3, y1 - (y1 - ym) * 2 / 3), (x0 + (xm - x0) * 2 / 3, y1 - (y1 - ym) * 2 / 3)]
+    return Layer(out, alpha), np.array(outline + inner, dtype=np.float64)
+
+
+def shadow_mask(size, position: float, depth: float, angle: float = 20.0, softness: float = 10.0) -> np.ndarray:
+    """A shadow's edge across the frame: the light's factor ``(h, w) float32``, 1 on the lit side
+    and ``1 - depth`` in the shadow, which lies beyond a straight edge at ``position`` (a fraction
+    of the frame's width along the edge's normal, ``angle`` degrees from the x axis) with a
+    logistic penumbra of ``softness`` pixels."""
+    w, h = size
+    a = np.deg2rad(angle)
+    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
+    d = (x * np.cos(a) + y * np.sin(a) - position * w) / softness
+    return (1.0 - depth / (1.0 + np.exp(-np.clip(d, -30, 30)))).astype(np.float32)
+
+
 def face_layer(image: np.ndarray, points: np.ndarray, size: float, margin: float = 1.3) -> tuple[Layer, np.ndarray]:
     """Cut a landmarked face out of a photograph: scaled so that ``sqrt(bbox area)`` of
     ``points (n, 2)`` (x, y pixels) is ``size`` pixels, with a soft elliptical alpha around the
@@ -134,7 +171,10 @@ class Scene:
     occluders : the occluders, drawn in order over the object.
     deformation : amplitude of the smooth non-rigid deformation, in object sizes.
     shake : std of the camera shake (a low-pass random walk of the whole frame), pixels.
-    exposure : Keyframes of (gain, offset) applied to the frame; ``None``: none.
+    exposure : Keyframes of (gain, offset) applied to the frame; ``None``: none (bright parts
+        clip at 255 where the gain is above 1).
+    shadow : Keyframes of (edge position, depth) of a shadow over the whole scene
+        (:func:`shadow_mask`: the position a fraction of the frame's width); ``None``: none.
     noise : std of the sensor noise, grey levels. seed : the shake's and noise's seed.
     training_frames : the frames whose landmarks are given for training (``None``: six frames
         spread over those the occluders leave wholly visible). contour : the model's contour spec.
@@ -150,6 +190,7 @@ class Scene:
     deformation: float = 0.015
     shake: float = 0.0
     exposure: Keyframes | None = None
+    shadow: Keyframes | None = None
     noise: float = 2.0
     seed: int = 0
     training_frames: tuple | None = None
@@ -276,6 +317,9 @@ def render(scene: Scene) -> SyntheticSequence:
             frame = frame * (1 - oa[:, :, None]) + ocol
             covered = 1 - (1 - covered) * (1 - oa)
         occ[t] = float(np.sum(covered * hull) / max(np.sum(hull), 1.0))
+        if scene.shadow is not None:  # cast on the whole scene, occluders included
+            position, depth = scene.shadow.at(t)
+            frame = frame * shadow_mask((w, h), position, depth)[:, :, None]
         if scene.shake > 0:
             S = np.array([[1, 0, shake[t, 0]], [0, 1, shake[t, 1]]])
             frame = cv2.warpAffine(frame.astype(np.float32), S, (w, h), flags=cv2.INTER_LINEAR,

@@ -9,12 +9,15 @@ written as an MJPG video with 6 annotated training frames, a model is trained on
 ``aamtrack train --contour 0-16:open`` and each tracker runs with its defaults, as a user would
 run it, once per tracker seed.
 
-Between them the six sequences cover: busily textured occluders (a baboon, a circuit board, starry
+Between them the first six sequences cover: busily textured occluders (a baboon, a circuit board, starry
 night, fruits), an occluder the model can partly fit (another face), full occlusions of 15-25
 frames while the object moves more than 15% of its size, partial occlusions of 30-60%, fast
 motion (5-9 pixels a frame) with motion blur, exposure drift, camera shake, cluttered static
 backgrounds and moving ones (pedestrians, trees, an animated film), and the 68-point face with
-its open jaw contour.
+its open jaw contour. Four more show light taken for occlusion: a printed poster (12 points, not
+a face) under a gain from x0.5 to x1.5 that clips its highlights and a shadow edge sweeping
+across it, with its controls (the same with no occluder, where every alarm is false, and the
+same with steady light), and a face under the same light, moving fast over a circuit board.
 
 The table, per sequence, tracker and seed (see ``aamtrack.evaluation.real_scores``): tracked
 (RMS point error / sqrt(GT bbox area) < 0.10) on the visible frames and (the worst) after each
@@ -219,8 +222,56 @@ def film_crowd():
     return cp.Scene(SIZE, FRAMES, layer, pts, pose, load_video("Megamind.avi"), occ, noise=2.5, name="film-crowd")
 
 
+#: the light of the poster scenes: the gain from x0.5 to x1.5 (the bright parts clip) and back
+POSTER_LIGHT = keys((0, 0.5, 0), (35, 1.0, 0), (65, 1.5, 0), (95, 0.8, 0), (119, 1.3, 0))
+#: ... and a shadow edge sweeping across the frame twice, to and fro
+POSTER_SHADOW = keys((0, 1.1, 0.55), (40, -0.1, 0.55), (80, 1.1, 0.55), (119, -0.1, 0.55))
+
+
+def poster(occluded: bool = True, light: bool = True, name: str = "poster-light"):
+    """A printed poster (graf1.png, 12 points: 8 on its outline, 4 inside; not a face) moving
+    6-15 px a frame (median 9.6) with motion blur, skewing a little, over the pedestrians of
+    vtest.avi; the
+    light's gain from x0.5 to x1.5 (bright parts clip) and a shadow edge sweeping across it
+    twice (:data:`POSTER_LIGHT`, :data:`POSTER_SHADOW`); a 20-frame full occlusion by a photograph
+    of similar texture (graf3.png). ``occluded=False``: no occluder (every alarm is false);
+    ``light=False``: steady light, no shadow."""
+    layer, pts = cp.planar_layer(photo("graf1.png"), OBJECT)
+    pose = keys((0, 120, 130, 1.0, 0), (10, 200, 120, 1.0, 5), (20, 290, 160, 1.05, -3), (30, 360, 230, 1.0, 2),
+                (40, 280, 250, 0.95, 0), (50, 190, 210, 1.0, -4), (60, 120, 150, 1.05, 3), (70, 190, 140, 1.0, 0),
+                (80, 270, 170, 1.0, -3), (90, 350, 200, 0.95, 2), (100, 270, 240, 1.0, 0), (110, 190, 200, 1.0, 3),
+                (119, 130, 160, 1.0, 0))
+    similar = cp.photo_layer(photo("graf3.png", width=150))
+    occ = (cp.Occluder(similar, beside(pose, [(40, -600, 0), (50, -300, 0), (57, 0, 0), (79, 0, 0), (86, 300, 0),
+                                              (96, 600, 0)])),) if occluded else ()
+    return cp.Scene(SIZE, FRAMES, layer, pts, pose, load_video("vtest.avi"), occ, deformation=0.01, noise=2.5,
+                    exposure=POSTER_LIGHT if light else None, shadow=POSTER_SHADOW if light else None,
+                    contour="0-7:closed", name=name)
+
+
+def face_shadow():
+    """A face (einstein) moving 6-15 px a frame with motion blur over a high-contrast
+    circuit board (board.jpg); a shadow edge sweeps across it twice while the gain clips the
+    highlights (:data:`POSTER_LIGHT`, :data:`POSTER_SHADOW`); a photograph (HappyFish.jpg)
+    covers about 40% of it, then all of it for about 15 frames."""
+    layer, pts = face("einstein")
+    pose = keys((0, 130, 150, 1.0, 0), (10, 210, 140, 1.0, 4), (20, 300, 170, 1.05, -3), (30, 360, 220, 1.0, 2),
+                (40, 290, 240, 0.95, 0), (50, 200, 200, 1.0, -4), (60, 130, 160, 1.05, 3), (70, 200, 150, 1.0, 0),
+                (80, 280, 180, 1.0, -3), (90, 350, 210, 0.95, 2), (100, 280, 230, 1.0, 0), (110, 200, 190, 1.0, 3),
+                (119, 140, 160, 1.0, 0))
+    fish = cp.photo_layer(photo("HappyFish.jpg", width=170))
+    occ = (cp.Occluder(fish, beside(pose, [(10, 0, 600), (18, 0, 260), (25, 0, 75), (31, 0, 75), (38, 0, 260),
+                                           (46, 0, 600)])),
+           cp.Occluder(fish, beside(pose, [(60, 600, 0), (68, 300, 0), (75, 0, 0), (88, 0, 0), (95, -300, 0),
+                                           (103, -600, 0)])))
+    return cp.Scene(SIZE, FRAMES, layer, pts, pose, photo("board.jpg"), occ, noise=2.5, exposure=POSTER_LIGHT,
+                    shadow=POSTER_SHADOW, name="face-shadow")
+
+
 SCENES = {"street-fast": street_fast, "face-distractor": face_distractor, "brick-disc": brick_disc,
-          "tree-baboon": tree_baboon, "drift-shake": drift_shake, "film-crowd": film_crowd}
+          "tree-baboon": tree_baboon, "drift-shake": drift_shake, "film-crowd": film_crowd,
+          "poster-light": poster, "poster-light-clear": lambda: poster(occluded=False, name="poster-light-clear"),
+          "poster-steady": lambda: poster(light=False, name="poster-steady"), "face-shadow": face_shadow}
 
 
 def sequence(name: str) -> Path:
