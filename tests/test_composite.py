@@ -87,3 +87,26 @@ def test_real_scores_on_a_hand_made_track():
     assert s["precision"] == pytest.approx(4 / 6) and s["recall"] == 1.0
     assert s["f1"] == pytest.approx(2 * 4 / (6 + 4))
     assert s["false_alarms"] == 1 and s["estimated_when_full"] == 0 and s["no_estimate"] == 6
+
+
+def test_planar_layer_points_lie_on_and_inside_its_outline():
+    """A poster's 12 landmarks: 8 on the rectangle's outline in order (corners and edge
+    midpoints), 4 inside; the layer's sqrt(area) is the size asked for; the alpha is 1 inside."""
+    img = np.random.default_rng(3).uniform(0, 255, size=(90, 160, 3)).astype(np.uint8)
+    layer, pts = cp.planar_layer(img, 80.0)
+    lo, hi = pts[:8].min(axis=0), pts[:8].max(axis=0)
+    assert np.sqrt(np.prod(hi - lo + 1)) == pytest.approx(80.0, abs=1.0)
+    on_edge = np.isclose(pts[:8, 0], lo[0]) | np.isclose(pts[:8, 0], hi[0]) | np.isclose(pts[:8, 1], lo[1]) | \
+        np.isclose(pts[:8, 1], hi[1])
+    assert on_edge.all() and np.all((pts[8:] > lo) & (pts[8:] < hi))
+    assert np.allclose(pts[[0, 2, 4, 6]], [lo, [hi[0], lo[1]], hi, [lo[0], hi[1]]])
+    inner = layer.alpha[int(lo[1]) + 5:int(hi[1]) - 5, int(lo[0]) + 5:int(hi[0]) - 5]  # past the 1.5 px feather
+    assert inner.min() > 0.99 and layer.alpha[0, 0] < 0.01
+
+
+def test_shadow_mask_darkens_beyond_its_edge_by_its_depth():
+    m = cp.shadow_mask((200, 100), 0.5, 0.6, angle=0.0, softness=5.0)
+    assert m.shape == (100, 200) and m.dtype == np.float32
+    assert np.allclose(m[:, :60], 1.0, atol=1e-3) and np.allclose(m[:, 140:], 0.4, atol=1e-3)
+    assert m[50, 100] == pytest.approx(0.7, abs=0.01)  # half the depth at the edge
+    assert np.all(np.diff(m[50]) <= 0)
