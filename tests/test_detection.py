@@ -124,6 +124,33 @@ def test_fit_check_limits(model):
         DetectionOptions(n_scales=0)
 
 
+def test_a_fit_raised_by_light_passes_where_few_of_its_pixels_are_outliers(model):
+    """Above accept_error but below accept_light, a fit passes where at most accept_outliers of
+    its pixels have |r| > 1 (light spreads its error thin), not where more do (an occluder's
+    region), nor without its residual, nor with accept_light 0; the appearance limit holds."""
+    check = FitCheck(model)
+    m, k = model.n_pixels, model.n_modes
+    rng = np.random.default_rng()
+    thin = rng.uniform(-0.9, 0.9, m)  # every pixel a little off
+    region = thin.copy()
+    region[rng.choice(m, int(0.2 * m), replace=False)] = 2.0  # a fifth of them far off
+    E = 0.8 * check.e_ref
+    v = check(E, np.zeros(k), thin)
+    assert v.good and v.outliers == 0.0 and v.error_ratio == pytest.approx(0.8)
+    v = check(E, np.zeros(k), region)
+    assert not v.good and v.outliers == pytest.approx(0.2, abs=1.0 / m)
+    assert not check(E, np.zeros(k)).good  # no residual: the error alone
+    assert not check(1.2 * check.e_ref, np.zeros(k), thin).good  # beyond accept_light
+    assert not check(E, 2.5 * model.appearance_sd, thin).good
+    assert not FitCheck(model, CheckOptions(accept_light=0.0))(E, np.zeros(k), thin).good
+    edge = thin.copy()
+    edge[:int(0.12 * m)] = 2.0
+    assert check(E, np.zeros(k), edge).good  # exactly the share allowed
+    assert np.isnan(check(0.1 * check.e_ref, np.zeros(k), region).outliers)  # passed by E: not looked at
+    with pytest.raises(InputError):
+        CheckOptions(accept_outliers=0)
+
+
 def test_the_check_of_one_fit_is_the_check_of_many(model):
     check = FitCheck(model)
     rng = np.random.default_rng()

@@ -282,7 +282,8 @@ def test_an_estimate_that_fails_the_fit_check_is_partly_seen(model, sequence):
     be = get_backend("opencl")
     frames = sequence.frames.astype(np.float32)
     for verify, expected in ((True, "partly seen"), (False, "seen")):
-        pf = AAMParticleFilter(model, be, PFOptions(n_particles=100, seed=0, accept_error=1e-6, verify=verify))
+        pf = AAMParticleFilter(model, be, PFOptions(n_particles=100, seed=0, accept_error=1e-6, accept_light=0.0,
+                                                    verify=verify))
         pf.start(frames[0], sequence.landmarks[0])
         for t in range(1, 4):
             r = pf.step(frames[t])

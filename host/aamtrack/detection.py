@@ -40,7 +40,7 @@ from .backends import Backend
 from .device_model import rescore_rows
 from .fitting import FitResult, Fitter
 from .model import AppearanceModel
-from .options import AT_LEAST_ONE, COUNT, ITERATIONS, NON_NEGATIVE, ON_OFF, POSITIVE, check_fields, option
+from .options import AT_LEAST_ONE, COUNT, FRACTION, ITERATIONS, NON_NEGATIVE, ON_OFF, POSITIVE, check_fields, option
 
 
 def verify_option():
@@ -67,12 +67,30 @@ def accept_appearance_option():
                   "deviations", POSITIVE, metavar="SD", flag="--accept-appearance")
 
 
+def accept_light_option():
+    return option(1.0, "... or, where light, a shadow or blur raised it, below this fraction, where at most "
+                  "--accept-outliers of its pixels are outliers (0: off)", NON_NEGATIVE, metavar="F",
+                  flag="--accept-light")
+
+
+def accept_outliers_option():
+    return option(0.12, "the share of a fit's pixels that may be outliers (|r| > 1) for --accept-light",
+                  FRACTION, metavar="F", flag="--accept-outliers")
+
+
+#: A residual beyond this (standardised grey levels) is an outlier: about 2.5 times the spread of
+#: a good fit's residuals (bench/light.py).
+OUTLIER_RESIDUAL = 1.0
+
+
 @dataclass(frozen=True)
 class CheckOptions:
     """Limits of :class:`FitCheck`."""
 
     accept_error: float = accept_error_option()
     accept_appearance: float = accept_appearance_option()
+    accept_light: float = accept_light_option()
+    accept_outliers: float = accept_outliers_option()
 
     def __post_init__(self):
         check_fields(self)
@@ -80,12 +98,14 @@ class CheckOptions:
 
 @dataclass(frozen=True)
 class Verdict:
-    """A fit's verification: ``good``; ``error_ratio`` (``E / E_ref``) and ``appearance_sd``
-    (RMS of ``c / sd``)."""
+    """A fit's verification: ``good``; ``error_ratio`` (``E / E_ref``), ``appearance_sd``
+    (RMS of ``c / sd``) and ``outliers`` (the share of its pixels with ``|r| >``
+    :data:`OUTLIER_RESIDUAL`; NaN where not looked at)."""
 
     good: bool
     error_ratio: float
     appearance_sd: float
+    outliers: float = float("nan")
 
 
 class FitCheck:
@@ -96,12 +116,21 @@ class FitCheck:
         self.opt = options or CheckOptions()
         self.e_ref = model.reference_error
 
-    def __call__(self, error: float, appearance: np.ndarray) -> Verdict:
+    def __call__(self, error: float, appearance: np.ndarray, residual: np.ndarray | None = None) -> Verdict:
+        """The verdict of one fit: its ``E``, appearance ``(k,)`` and, where known, its residual
+        ``(m,)``, which lets a fit whose ``E`` is above ``accept_error`` (but below
+        ``accept_light``) pass where few of its pixels are outliers: light, a shadow or blur
+        raise the error of every pixel a little, an occluder that of its own pixels a lot."""
         # :meth:`_check` of one fit, in scalars (a tracker checks a fit every frame)
         ratio = float(error) / self.e_ref
         app = float(np.sqrt(np.mean((np.asarray(appearance, dtype=np.float64) / self.model.appearance_sd) ** 2)))
-        good = math.isfinite(ratio) and ratio < self.opt.accept_error and app <= self.opt.accept_appearance
-        return Verdict(bool(good), ratio, app)
+        plausible = math.isfinite(ratio) and app <= self.opt.accept_appearance
+        good = plausible and ratio < self.opt.accept_error
+        outliers = float("nan")
+        if plausible and not good and residual is not None and ratio < self.opt.accept_light:
+            outliers = float(np.mean(np.abs(residual) > OUTLIER_RESIDUAL))
+            good = outliers <= self.opt.accept_outliers
+        return Verdict(bool(good), ratio, app, outliers)
 
     def passes(self, E: np.ndarray, C: np.ndarray) -> np.ndarray:
         """The check of many fits at once: ``E (K,)``, ``C (K, k)`` -> ``(K,) bool``."""
@@ -114,7 +143,7 @@ class FitCheck:
         return np.isfinite(ratio) & (ratio < self.opt.accept_error) & (app <= self.opt.accept_appearance), ratio, app
 
     def fit(self, fit: FitResult) -> Verdict:
-        return self(fit.error, fit.appearance)
+        return self(fit.error, fit.appearance, fit.residual)
 
 
 @dataclass(frozen=True)

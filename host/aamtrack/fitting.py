@@ -78,6 +78,7 @@ class FitResult:
     used. converged : whether it stopped because no damped step lowered the objective (or the
     decrease fell below ``tol``). n_outside : texture samples that fell off the image.
     history : the objective (``E``, or the robust error) after each accepted step.
+    residual : the final residual ``r (m,)`` in the backend's precision (``None`` where not kept).
     """
 
     shape: np.ndarray
@@ -88,6 +89,7 @@ class FitResult:
     converged: bool
     n_outside: int
     history: list = field(default_factory=list)
+    residual: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -227,7 +229,8 @@ class Fitter:
                                          lambda Pk, Ck: self.residuals(frame, Pk, Ck), self._update, P, C, res,
                                          host_lm_steps, LM_DAMPING, np.float32, self.objective)
             history += taken
-        return FitResult(m.image_shape(P[0], C[0]), P[0], C[0], float(res.E[0]), it, converged, int(res.n_outside[0]), history)
+        return FitResult(m.image_shape(P[0], C[0]), P[0], C[0], float(res.E[0]), it, converged, int(res.n_outside[0]),
+                         history, res.r[0])
 
     def jacobian_t(self, frame, P: np.ndarray, C: np.ndarray) -> np.ndarray:
         """``J^T (K, m)`` in the backend's precision (float32 on OpenCL), ``K = 4 + k``: the

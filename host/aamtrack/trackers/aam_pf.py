@@ -58,8 +58,8 @@ from .. import shapes as sh
 from ..backends import Backend
 from ..checks import check_memory
 from ..device_model import DeviceModel
-from ..detection import (CheckOptions, FitCheck, accept_appearance_option, accept_error_option, redetect_after_option,
-                         redetect_every_option, verify_option)
+from ..detection import (CheckOptions, FitCheck, accept_appearance_option, accept_error_option, accept_light_option,
+                         accept_outliers_option, redetect_after_option, redetect_every_option, verify_option)
 from ..fitting import DEFAULT_MAX_ITER, TRACKING_TOL, Fitter
 from ..model import AppearanceModel, apply_update
 from ..options import COUNT, FRACTION, ITERATIONS, NON_NEGATIVE, ON_OFF, POSITIVE, check_fields, option, with_overrides
@@ -138,6 +138,8 @@ class PFOptions:
     verify: bool = verify_option()
     accept_error: float = accept_error_option()
     accept_appearance: float = accept_appearance_option()
+    accept_light: float = accept_light_option()
+    accept_outliers: float = accept_outliers_option()
     partial_weights: bool = option(True, "when every particle fits badly, weigh them by the robust error where the "
                                    "best still has most of its pixels fitting (a partial occlusion; off: uniform "
                                    "weights, the paper's)", choices=ON_OFF)
@@ -262,7 +264,8 @@ class AAMParticleFilter(Tracker):
         self.occluded_frames = 0
         #: whether the last estimate fits the frame (then the next prediction uses eq. 14)
         self.estimate_fits = True
-        self.check = FitCheck(model, CheckOptions(self.opt.accept_error, self.opt.accept_appearance))
+        self.check = FitCheck(model, CheckOptions(self.opt.accept_error, self.opt.accept_appearance,
+                                                  self.opt.accept_light, self.opt.accept_outliers))
         #: frames reported occluded in a row, the last scale reported as the object, the global search
         self.relocator = Relocator(self.fitter, self.check, self.opt.redetect_after, self.opt.redetect_every)
         #: what the last frame was made of (:class:`Visibility`)
@@ -270,6 +273,8 @@ class AAMParticleFilter(Tracker):
         #: frames in a row, since the last good estimate, on which nothing of the object was
         #: seen (the partial-occlusion weights stop at ``UNSEEN_LIMIT``)
         self.unseen = 0
+        #: the residual ``(m,)`` of this frame's refined estimate (``None``: not refined)
+        self._residual = None
 
     @property
     def prepared(self):
@@ -440,13 +445,14 @@ class AAMParticleFilter(Tracker):
         est = pf.weighted_mean(x, w) if self.opt.estimate == "mean" else pf.best_particle(x, w)
         p, c = est[:4], est[4:]
         error = None
+        self._residual = None  # the refined estimate's, for the fit check
         if self.opt.refine_iterations > 0 and not self.occluded:
             fit = self.fitter.fit(frame, p, c, max_iter=self.opt.refine_iterations)
-            p, c, error = fit.pose, fit.appearance, fit.error
+            p, c, error, self._residual = fit.pose, fit.appearance, fit.error, fit.residual
         scale = sh.pose_scale(p)
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(c)) and scale > 1e-6) and self.p_est is not None:
             # every particle was implausible and the estimate degenerated: keep the last one
-            p, c, error = self.p_est, self.c_est, None
+            p, c, error, self._residual = self.p_est, self.c_est, None, None
         return p, c, error
 
     def _estimate_fits(self, frame, p, c) -> bool:
@@ -470,10 +476,10 @@ class AAMParticleFilter(Tracker):
             p, c = meas.P[best], meas.C[best]
         if self.opt.refine_iterations > 0:
             fit = self.fitter.fit(frame, p, c, max_iter=self.opt.refine_iterations)
-            p, c, error = fit.pose, fit.appearance, fit.error
+            p, c, error, residual = fit.pose, fit.appearance, fit.error, fit.residual
         else:
-            error = self._error_of(frame, p, c)
-        return (p, c, error) if self.check(error, c).good else None
+            error, residual = self._error_of(frame, p, c)
+        return (p, c, error) if self.check(error, c, residual).good else None
 
     def _finish(self, frame, meas: Measurement) -> FrameResult:
         if self.occluded:
@@ -502,8 +508,9 @@ class AAMParticleFilter(Tracker):
             # the object as trained is seen again: the occlusion is over
             return (Visibility.OCCLUDED, (p, c, error)) if found is None else (Visibility.SEEN, found)
         if self.opt.verify:
-            verdict = self.check(error if error is not None else self._error_of(frame, p, c), c)
-            info.update(error_ratio=verdict.error_ratio, appearance_sd=verdict.appearance_sd)
+            checked, residual = (error, self._residual) if error is not None else self._error_of(frame, p, c)
+            verdict = self.check(checked, c, residual)
+            info.update(error_ratio=verdict.error_ratio, appearance_sd=verdict.appearance_sd, outliers=verdict.outliers)
             if not verdict.good:
                 # most particles fit, but the estimate is not the object as trained
                 return Visibility.PARTLY_SEEN, (p, c, error)
@@ -535,8 +542,10 @@ class AAMParticleFilter(Tracker):
         self.unseen = 0
         self.relocator.found(fit.pose)
 
-    def _error_of(self, frame, p, c) -> float:
-        return float(self.fitter.residuals(frame, p[None], c[None]).E[0])
+    def _error_of(self, frame, p, c) -> tuple[float, np.ndarray]:
+        """``E`` and the residual ``(m,)`` of one state."""
+        res = self.fitter.residuals(frame, p[None], c[None])
+        return float(res.E[0]), res.r[0]
 
     # -- re-detection ---------------------------------------------------------------------------------
     @property
