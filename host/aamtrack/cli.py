@@ -197,7 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "every image in a folder that has one")
     p.add_argument("-o", "--output", required=True, metavar="MODEL.npz")
     p.add_argument("--contour", default=None, metavar="SPEC",
-                   help="the outline points and whether the outline is closed, e.g. 0-13:closed or 0-16:open; default all points, closed")
+                   help="the outline points and whether the outline is closed, e.g. 0-13:closed or 0-16:open; default all "
+                        "points, closed (68 points: the iBUG jaw, 0-16:open); a closed outline must not cross itself")
     p.add_argument("--triangles", default=None, metavar="FILE",
                    help="a given triangulation: one triangle a line, three 0-based landmark indices "
                         "(default: the Delaunay triangulation of the mean shape)")
@@ -265,7 +266,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--template", default=None, metavar="FILE.pts",
                    help="as many landmarks as this file has; its shape is drawn as a guide on empty frames")
     p.add_argument("--contour", default=None, metavar="SPEC",
-                   help="the outline drawn on the page, e.g. 0-13:closed or 0-16:open (default all points, closed)")
+                   help="the outline drawn on the page, e.g. 0-13:closed or 0-16:open (default all points, closed; 68 "
+                        "points: the iBUG jaw, 0-16:open)")
     p.add_argument("--port", type=_arg_type(Kind(True, lambda v: 0 <= v <= 65535, "a port number")), default=0,
                    help="the port on 127.0.0.1 (default: a free one)")
     p.add_argument("--no-browser", action="store_true", help="print the address only, do not open a browser")

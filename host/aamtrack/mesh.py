@@ -100,6 +100,37 @@ def warp_positions(shapes: np.ndarray, pixel_vertices: np.ndarray, pixel_weights
     return np.einsum("nmkd,mk->nmd", shapes[:, pixel_vertices, :], w)
 
 
+def outline_crossing(points: np.ndarray, outline) -> tuple[int, int, int, int] | None:
+    """Where the closed polygon through ``points (n, 2)`` at the ``outline`` indices, in order,
+    crosses itself: the landmark indices ``(a, b, c, d)`` of the first two of its edges ``a-b``
+    and ``c-d`` that cross or touch, or ``None`` where it is a simple polygon (edges that share
+    a corner do not count)."""
+    idx = list(outline)
+    p = np.asarray(points, dtype=np.float64)[idx]
+    n = len(p)
+    a, b = p, np.roll(p, -1, axis=0)  # edge i runs from a[i] to b[i]
+
+    def orient(u, v, w):
+        return np.sign((v[..., 0] - u[..., 0]) * (w[..., 1] - u[..., 1]) - (v[..., 1] - u[..., 1]) * (w[..., 0] - u[..., 0]))
+
+    def on_segment(u, v, w):  # w, collinear with u-v, within its box
+        return np.all((np.minimum(u, v) <= w) & (w <= np.maximum(u, v)), axis=-1)
+
+    for i in range(n - 2):
+        js = np.arange(i + 2, n if i > 0 else n - 1)  # not the edges beside edge i
+        if js.size == 0:
+            continue
+        ai, bi, aj, bj = a[i], b[i], a[js], b[js]
+        o1, o2, o3, o4 = orient(ai, bi, aj), orient(ai, bi, bj), orient(aj, bj, ai), orient(aj, bj, bi)
+        hit = (o1 * o2 < 0) & (o3 * o4 < 0)
+        hit |= ((o1 == 0) & on_segment(ai, bi, aj)) | ((o2 == 0) & on_segment(ai, bi, bj))
+        hit |= ((o3 == 0) & on_segment(aj, bj, ai)) | ((o4 == 0) & on_segment(aj, bj, bi))
+        if hit.any():
+            j = int(js[np.argmax(hit)])
+            return idx[i], idx[(i + 1) % n], idx[j], idx[(j + 1) % n]
+    return None
+
+
 def drop_outside(points: np.ndarray, triangles: np.ndarray, outline: np.ndarray) -> np.ndarray:
     """Keep the triangles whose centroid lies inside the closed polygon through ``outline`` indices."""
     poly = np.asarray(points, dtype=np.float32)[outline].reshape(-1, 1, 2)

@@ -12,6 +12,7 @@ Hoffmann, Herbst, Hunter, "Occlusions and Active Appearance Models", VISAPP 2007
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -21,6 +22,12 @@ from .backends.base import ModelTables, SearchTables, WarpTables
 from .errors import InputError
 from .mesh import TextureTable
 from .texture import standardise
+
+log = logging.getLogger(__name__)
+
+#: The outline of a 68-point iBUG face where none is named: its jaw line, open at the top.
+IBUG68_POINTS = 68
+IBUG68_OUTLINE = "0-16:open"
 
 
 @dataclass(frozen=True)
@@ -32,8 +39,14 @@ class ContourSpec:
 
     @classmethod
     def parse(cls, spec: str | None, n_points: int) -> "ContourSpec":
-        """Parse ``"0-13:closed"``, ``"0-16:open"`` or ``"0,2,5-9:open"``; ``None`` is all points, closed."""
+        """Parse ``"0-13:closed"``, ``"0-16:open"`` or ``"0,2,5-9:open"``. ``None``: all points in
+        order, closed; but for 68 points (the iBUG face, whose points in index order cross
+        themselves) the jaw, :data:`IBUG68_OUTLINE`, said in a warning."""
         if spec is None or spec == "":
+            if n_points == IBUG68_POINTS:
+                log.warning("68 landmarks and no contour named: taking the iBUG jaw, %s, as the outline "
+                            "(--contour or contour= names another)", IBUG68_OUTLINE)
+                return cls.parse(IBUG68_OUTLINE, n_points)
             return cls(tuple(range(n_points)), True)
         body, _, kind = str(spec).partition(":")
         kind = kind.strip().lower() or "closed"

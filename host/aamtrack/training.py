@@ -28,7 +28,8 @@ from . import shapes as sh
 from .backends import Backend, NumpyBackend, WarpTables
 from .checks import as_frame, as_points, check_memory
 from .errors import InputError
-from .mesh import build_texture_table, check_triangles, delaunay, drop_outside, orient_counter_clockwise
+from .mesh import (build_texture_table, check_triangles, delaunay, drop_outside, orient_counter_clockwise,
+                   outline_crossing)
 from .model import AppearanceModel, ContourSpec
 from .options import COUNT, FRACTION, NON_NEGATIVE, POSITIVE, SEED, check_fields, option
 from .texture import standardise
@@ -170,7 +171,9 @@ def train(images, landmarks, options: TrainingOptions | None = None, contour: st
     images : sequence of ``(rows, cols)`` grey or ``(rows, cols, 3)`` BGR images.
     landmarks : sequence of ``(n, 2)`` (x, y) 0-based pixel landmarks, one per image.
     options : :class:`TrainingOptions`.
-    contour : outline spec (``"0-13:closed"``) or :class:`ContourSpec`; default all points, closed.
+    contour : outline spec (``"0-13:closed"``) or :class:`ContourSpec`; default all points, closed
+        (68 points: the iBUG jaw, :data:`aamtrack.model.IBUG68_OUTLINE`). A closed outline that
+        crosses itself on the mean shape is an :class:`~aamtrack.errors.InputError`.
     names : names of the images for error messages.
     progress : optional callable ``progress(done, total)`` for the perturbation stage.
     backend : the backend that samples the training textures (default: the NumPy reference,
@@ -227,6 +230,13 @@ def _train_level(frames, pts, opt: TrainingOptions, spec: ContourSpec, given, ba
         else:
             tris = delaunay(mean_shape)
             if spec.closed:
+                crossing = outline_crossing(mean_shape, spec.indices)
+                if crossing is not None:
+                    a, b, c, d = crossing
+                    raise InputError(f"the closed outline {spec} crosses itself on the mean training shape (its "
+                                     f"edges {a}-{b} and {c}-{d}): name the outline's landmarks in order around the "
+                                     "object with --contour / contour= (\"0-13:closed\"; an iBUG face's jaw: "
+                                     "\"0-16:open\")")
                 tris = drop_outside(mean_shape, tris, np.array(spec.indices))
         if len(tris) == 0:
             raise InputError("the outline leaves no triangle of the mesh: check the landmark order and the contour spec")
