@@ -91,3 +91,11 @@ def test_outline_crossing_finds_the_edges_that_cross():
     assert outline_crossing(ring, order) is not None
     touching = np.array([[0, 0], [2, 0], [1, 0], [1, 1]], float)  # the third corner on the first edge
     assert outline_crossing(touching, [0, 1, 2, 3]) is not None
+
+
+def test_annotate_takes_the_same_default_for_68_points(sequence_files, tmp_path, caplog):
+    from aamtrack.annotate import Annotation
+    with caplog.at_level(logging.WARNING):
+        ann = Annotation.create(tmp_path / "ann", sequence_files["video"], 2, n_points=68)
+    assert str(ann.contour) == str(ContourSpec.parse(IBUG68_OUTLINE, 68)) and IBUG68_OUTLINE in caplog.text
+    assert Annotation.create(tmp_path / "ann14", sequence_files["video"], 2, n_points=14).contour.closed
