@@ -3,6 +3,7 @@ browser (headless Chromium through selenium; skipped where either is missing).""
 
 import http.client
 import json
+import logging
 import os
 import shutil
 import threading
@@ -293,3 +294,68 @@ def test_the_command_serves_until_ctrl_c_with_everything_saved(tmp_path, sequenc
     assert "0 of 3 frames complete" in err and "aamtrack train" in err
     np.testing.assert_allclose(read_pts(out / f"{name}.pts"), [[40.0, 50.0]])
     assert len(list(out.glob("frame_*.png"))) == 3
+
+
+def raw_request(server, data: bytes) -> bytes:
+    """Send ``data`` as it is on a new connection; the server's reply, whole."""
+    import socket
+    with socket.create_connection(("127.0.0.1", server.server_address[1]), timeout=30) as s:
+        s.sendall(data)
+        s.shutdown(socket.SHUT_WR)
+        out = b""
+        while chunk := s.recv(65536):
+            out += chunk
+    return out
+
+
+def test_hostile_bodies_get_a_400_and_the_server_goes_on(served, caplog):
+    """A coordinate of 400 digits, a frame index of 5000 digits (over Python's limit for int
+    parsing), 30,000 nested arrays within the size limit, a Content-Length of non-ASCII digits,
+    a write from another origin: each gets its 4xx answer, nothing is written, no traceback."""
+    ann, server = served
+    name = sorted(ann.frames)[0]
+    port = server.server_address[1]
+    path = f"/api/frames/{name}/point"
+    with caplog.at_level(logging.ERROR):
+        assert request(server, "POST", path, {"index": 0, "point": [int("9" * 400), 5]})[0] == 400
+        assert request(server, "POST", path, raw=b'{"index": ' + b"9" * 5000 + b', "point": [1, 1]}')[0] == 400
+        assert request(server, "POST", path, raw=b"[" * 30000 + b"]" * 30000)[0] == 400
+        head = (f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nX-Annotate-Token: {server.token}\r\n"
+                "Content-Type: application/json\r\n").encode()
+        reply = raw_request(server, head + "Content-Length: ²\r\n\r\n{}".encode())
+        assert reply.startswith(b"HTTP/1.1 4"), reply[:80]
+        assert request(server, "POST", path, {"index": 0, "point": [1, 1]}, headers={"Origin": "http://evil.example"})[0] == 403
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
+    assert all(p is None for p in ann.frames[name]["points"])
+    status, _ = request(server, "POST", path, {"index": 0, "point": [2, 3]}, headers={"Origin": f"http://127.0.0.1:{port}"})
+    assert status == 200 and ann.frames[name]["points"][0] == [2.0, 3.0]
+    request(server, "PUT", f"/api/frames/{name}/points", {"points": [None] * ann.n_points})
+
+
+def test_the_page_cannot_be_framed_and_takes_a_burst_of_connections(served):
+    ann, server = served
+    c = http.client.HTTPConnection("127.0.0.1", server.server_address[1], timeout=30)
+    c.request("GET", "/", headers={"Host": f"127.0.0.1:{server.server_address[1]}"})
+    r = c.getresponse()
+    r.read()
+    c.close()
+    assert r.getheader("X-Frame-Options") == "DENY" and "frame-ancestors 'none'" in r.getheader("Content-Security-Policy")
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(40) as pool:
+        codes = list(pool.map(lambda _: request(server, "GET", "/api/state", token=False)[0], range(40)))
+    assert codes == [200] * 40
+
+
+def test_a_client_that_goes_away_is_not_an_error(served, caplog):
+    ann, server = served
+    with caplog.at_level(logging.DEBUG):
+        try:
+            raise BrokenPipeError(32, "Broken pipe")
+        except BrokenPipeError:
+            server.handle_error(None, ("127.0.0.1", 1))
+        try:
+            raise KeyError("a bug")
+        except KeyError:
+            server.handle_error(None, ("127.0.0.1", 2))
+    errors = [r for r in caplog.records if r.levelno >= logging.ERROR]
+    assert len(errors) == 1 and "127.0.0.1" in errors[0].getMessage()

@@ -275,8 +275,11 @@ class Annotation:
             raise InputError("a point is [x, y] or null")
         x, y = p
         if isinstance(x, bool) or isinstance(y, bool) or not all(isinstance(v, (int, float)) for v in (x, y)):
-            raise InputError(f"point coordinates must be numbers, got {p!r}")
-        x, y = float(x), float(y)
+            raise InputError(f"point coordinates must be numbers, got {str(p)[:80]}")
+        try:
+            x, y = float(x), float(y)
+        except OverflowError:  # an integer of hundreds of digits
+            raise InputError("point coordinates must be finite") from None
         w, h = self.frames[name]["size"]
         if not (math.isfinite(x) and math.isfinite(y)):
             raise InputError("point coordinates must be finite")
@@ -289,7 +292,7 @@ class Annotation:
         with self.lock:
             name = self.check_name(name)
             if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < self.n_points:
-                raise InputError(f"point index {index!r} out of range (0 .. {self.n_points - 1})")
+                raise InputError(f"point index {str(index)[:40]!r} out of range (0 .. {self.n_points - 1})")
             self.frames[name]["points"][index] = self._check_point(name, point)
             self._save(name)
             return self.frame(name)
@@ -422,6 +425,9 @@ class Handler(http.server.BaseHTTPRequestHandler):
         self.send_header("Content-Length", str(len(body)))
         self.send_header("Cache-Control", "no-store")
         self.send_header("X-Content-Type-Options", "nosniff")
+        # no other site may frame the page (clickjacking)
+        self.send_header("X-Frame-Options", "DENY")
+        self.send_header("Content-Security-Policy", "frame-ancestors 'none'")
         self.end_headers()
         self.wfile.write(body)
 
@@ -436,11 +442,19 @@ class Handler(http.server.BaseHTTPRequestHandler):
         port = self.server.server_address[1]
         return host in (f"127.0.0.1:{port}", f"localhost:{port}")
 
+    def _origin_ok(self) -> bool:
+        """A write's ``Origin``, where the browser sends one, is the page's own."""
+        origin = self.headers.get("Origin")
+        port = self.server.server_address[1]
+        return origin is None or origin.strip().lower() in (f"http://127.0.0.1:{port}", f"http://localhost:{port}")
+
     def _body(self):
         """The JSON body, or ``None`` after an error reply."""
-        length = self.headers.get("Content-Length")
-        if length is None or not length.isdigit():
-            self._error(411, "a Content-Length is needed")
+        length = (self.headers.get("Content-Length") or "").strip()
+        # ASCII digits only: str.isdigit takes '²', which int() refuses
+        if not (0 < len(length) <= 12 and length.isascii() and length.isdigit()):
+            self.close_connection = True
+            self._error(411 if not length else 400, "a Content-Length of decimal digits is needed")
             return None
         n = int(length)
         if n > MAX_BODY:
@@ -450,8 +464,11 @@ class Handler(http.server.BaseHTTPRequestHandler):
         raw = self.rfile.read(n)
         try:
             return json.loads(raw.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as e:
-            self._error(400, f"the body is not JSON ({e})")
+        except (UnicodeDecodeError, ValueError) as e:  # ValueError: JSON, or an integer over Python's digit limit
+            self._error(400, f"the body is not JSON ({str(e)[:200]})")
+            return None
+        except RecursionError:
+            self._error(400, "the body is nested too deeply")
             return None
 
     # -- routes -------------------------------------------------------------------------------------
@@ -486,6 +503,8 @@ class Handler(http.server.BaseHTTPRequestHandler):
             return self._error(403, "unknown host")
         if not secrets.compare_digest(self.headers.get("X-Annotate-Token", ""), self.server.token):
             return self._error(403, "a change needs the page's token")
+        if not self._origin_ok():
+            return self._error(403, "a change must come from the page itself")
         body = self._body()
         if body is None:
             return None
@@ -509,11 +528,28 @@ class Handler(http.server.BaseHTTPRequestHandler):
                 return self._json(200, ann.add_frame(body.get("index")))
         except InputError as e:
             return self._error(400, str(e))
+        except ConnectionError:
+            raise
+        except Exception:  # a bug: the client still gets an answer, the log the traceback
+            log.exception("annotate: %s %s failed", self.command, path)
+            return self._error(500, "internal error (the server's log has the details)")
         return self._error(404, "no such action")
 
 
 class Server(http.server.ThreadingHTTPServer):
     daemon_threads = True
+    #: pending connections the socket holds (the standard library's 5 reset a burst of 40)
+    request_queue_size = 64
+
+    def handle_error(self, request, client_address):
+        """A client that went away (a reload while a proposal was being made) is not an error;
+        anything else is logged with its traceback, and the server goes on."""
+        import sys
+
+        if isinstance(sys.exc_info()[1], ConnectionError):
+            log.debug("annotate: %s went away", client_address)
+            return
+        log.exception("annotate: a request from %s failed", client_address)
 
     def __init__(self, annotation: Annotation, port: int = 0):
         super().__init__(("127.0.0.1", int(port)), Handler)
