@@ -1170,6 +1170,51 @@ def test_the_variant_is_chosen_by_measurement_and_cached(device, tmp_path, monke
     assert not OpenCLBackend(device=device).autotune
 
 
+def test_a_cache_lock_held_elsewhere_is_waited_for_a_bounded_time(device, tmp_path, monkeypatch, caplog):
+    """Another process holding the tuning cache's lock (one stopped with Ctrl-Z while it
+    measured) delays a prepare by at most LOCK_WAIT_SECONDS, said in warnings; the rule's
+    variant is taken, nothing is written to the cache, and the results are the same bits."""
+    import logging
+    import subprocess
+    import sys
+    import time as _time
+
+    from aamtrack.backends import tuning
+    from aamtrack.backends.opencl import interchangeable_variants
+
+    monkeypatch.setenv("AAMTRACK_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv("AAMTRACK_AUTOTUNE", raising=False)
+    rule = OpenCLBackend(device=device, autotune=False)
+    if len(interchangeable_variants(rule.device, rule.variant)) < 2:
+        pytest.skip("nothing to tune on this device")
+    lock = tuning.cache_path().with_name(tuning.cache_path().name + ".lock")
+    lock.parent.mkdir(parents=True)
+    holder = subprocess.Popen([sys.executable, "-c", "import fcntl, sys, time; f = open(sys.argv[1], 'a'); "
+                               "fcntl.flock(f, fcntl.LOCK_EX); print('held', flush=True); time.sleep(60)", str(lock)],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        monkeypatch.setattr(tuning, "LOCK_WAIT_SECONDS", 1.5)
+        monkeypatch.setattr(tuning, "LOCK_NOTICE_SECONDS", 0.5)
+        rng = np.random.default_rng(78)
+        tables, frame, shapes, c = random_score_case(rng, 200)
+        be = OpenCLBackend(device=device)
+        t0 = _time.monotonic()
+        with caplog.at_level(logging.WARNING):
+            h = be.prepare(tables)
+        waited = _time.monotonic() - t0
+    finally:
+        holder.kill()
+        holder.wait()
+    assert 1.5 <= waited < 10 and "waiting for" in caplog.text and "going on without the cache" in caplog.text
+    assert h.data.variant == be.variant and be.tuning["source"] == "rule" and not tuning.cache_path().exists()
+    np.testing.assert_array_equal(be.score(h, be.upload(frame), shapes, c, 5.0).E,
+                                  rule.score(rule.prepare(tables), rule.upload(frame), shapes, c, 5.0).E)
+    t0 = _time.monotonic()
+    be.prepare(tables)  # decided for this size already: no second wait
+    assert _time.monotonic() - t0 < 1.0
+
+
 @pytest.mark.parametrize("op", ["score", "robust", "sample", "residuals", "search"])
 def test_the_runs_load_variants_give_the_same_bits(device, op):
     """The runs kernel's two ways of loading the frame (8-byte pairs, 4-byte loads) compute the

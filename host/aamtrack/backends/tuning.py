@@ -59,23 +59,54 @@ def tuning_key(device, source_hash: str, n_pixels: int, n_modes: int, n_particle
                        source_hash[:16], size_class(n_pixels, n_modes, n_particles)))
 
 
+#: Seconds a process waits for the cache's lock (another process measuring, or one stopped
+#: while it held it) before it goes on without the cache.
+LOCK_WAIT_SECONDS = 20.0
+#: ... and after how long it says that it is waiting.
+LOCK_NOTICE_SECONDS = 2.0
+
+
 @contextmanager
-def locked():
+def locked(wait: float | None = None):
     """Hold the cache's lock file: one process on a machine measures at a time, and the others
     then read its choice, so that processes sharing the cache run the same variant (their
-    results then agree to the bit). Where locking is not available it only yields."""
+    results then agree to the bit). Yields whether the lock is held: ``False`` where locking is
+    not available, or where another process held it for ``wait`` seconds
+    (:data:`LOCK_WAIT_SECONDS`; said in warnings, after :data:`LOCK_NOTICE_SECONDS` and at the
+    end): the caller then goes on without the cache."""
+    import logging
+
+    log = logging.getLogger(__name__)
+    wait = LOCK_WAIT_SECONDS if wait is None else float(wait)
     path = cache_path()
+    lock = path.with_name(path.name + ".lock")
     try:
         import fcntl
 
         path.parent.mkdir(parents=True, exist_ok=True)
-        fh = open(path.with_name(path.name + ".lock"), "a")
+        fh = open(lock, "a")
     except (ImportError, OSError):
-        yield
+        yield False
         return
     try:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        yield
+        t0, said = time.monotonic(), False
+        while True:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                waited = time.monotonic() - t0
+                if waited >= wait:
+                    log.warning("the kernel variant cache's lock %s has been held by another process for %.0f s; "
+                                "going on without the cache", lock, waited)
+                    yield False
+                    return
+                if not said and waited >= LOCK_NOTICE_SECONDS:
+                    log.warning("waiting for the kernel variant cache's lock %s (another process holds it; at most "
+                                "%.0f s)", lock, wait)
+                    said = True
+                time.sleep(0.05)
+        yield True
     finally:
         fh.close()  # releases the lock
 

@@ -226,9 +226,13 @@ class OpenCLBackend(Backend):
         entry = self.tunings.get(key)
         if entry is None:
             names = interchangeable_variants(self.device, self.variant)
-            with tuning.locked():  # another process measuring the same key: wait for its choice
-                entry = tuning.read_cache().get(key)
-                if tuning.valid_entry(entry, names):
+            with tuning.locked() as held:  # another process measuring the same key: wait for its choice
+                entry = tuning.read_cache().get(key) if held else None
+                if not held:
+                    # no cache to share: the rule's variant (it computes the same bits as any the
+                    # other processes would choose), for every model of this size in this process
+                    entry, source = {"variant": self.variant.name, "times_ms": {}}, "rule"
+                elif tuning.valid_entry(entry, names):
                     source = "cache"
                 else:
                     if entry is not None:
@@ -240,6 +244,8 @@ class OpenCLBackend(Backend):
                     tuning.write_cache(key, entry)
                     source = "measured"
             entry = self.tunings[key] = {**entry, "source": source, "key": key}
+        if entry["source"] == "rule":
+            return self.variant
         best = choose_variant(self.device, entry["variant"])
         times = ", ".join(f"{k} {t:.2f} ms" for k, t in entry["times_ms"].items())
         return KernelVariant(best.kernel, best.pair_loads, f"the fastest measured here ({times}; {entry['source']})")
