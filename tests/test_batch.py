@@ -7,6 +7,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -250,3 +251,71 @@ def test_a_worker_builds_its_backend_and_loads_its_model_once(clips, model_file,
     assert len({r["worker"] for r in rows}) == 1
     (n_backends, n_models, _), = caches.values()
     assert (n_backends, n_models) == (1, 1)  # three videos, one OpenCL context, one model load
+
+
+def read_only_folder(tmp_path):
+    """A folder this process cannot write in: a mode-0500 folder where permissions bind (not as
+    root), else a read-only file system's folder; ``None`` where there is neither."""
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    for cand in (ro, "/proc/self", "/sys/kernel"):
+        try:
+            (Path(cand) / ".probe").write_text("")
+            (Path(cand) / ".probe").unlink()
+        except OSError:
+            return Path(cand)
+    return None
+
+
+def test_bad_cells_and_outputs_are_refused_before_any_work(clips, model_file, tmp_path, capsys):
+    """A manifest row with more cells than the header, or a NUL byte in a path, names its
+    line; a video called summary does not overwrite the batch's summary; an output folder that
+    cannot be written is found before any video is tracked (batch and track, exit 2)."""
+    bad = {
+        "video,init,model\nx.avi,x.pts,m.npz,aam-pf,500\n": "line 2: 2 more cell",
+        "video,init,model\nx\x00.avi,x.pts,m.npz\n": "line 2: video holds a NUL byte",
+    }
+    for text, message in bad.items():
+        m = tmp_path / "bad.csv"
+        m.write_text(text)
+        with pytest.raises(InputError, match=message):
+            read_manifest(m)
+    assert main(["batch", str(tmp_path / "bad.csv"), "-o", str(tmp_path / "o")]) == 2
+    assert "NUL byte" in capsys.readouterr().err
+    names = [j.name for j in jobs_from_videos([tmp_path / "summary.avi", tmp_path / "Report.avi"], model_file, "auto")]
+    assert names == ["summary_video", "Report_video"]
+    ro = read_only_folder(tmp_path)
+    if ro is None:
+        pytest.skip("no folder here that this process cannot write")
+    assert main(["batch", str(clips / "clip0.avi"), "-m", str(model_file), "--init-dir", str(clips), "-o", str(ro)]) == 2
+    assert "cannot write" in capsys.readouterr().err
+    assert main(["track", str(clips / "clip0.avi"), "-m", str(model_file), "--init", str(clips / "clip0.pts"),
+                 "-o", str(ro / "clip0.csv")]) == 2
+    assert "cannot write" in capsys.readouterr().err
+
+
+def test_a_scheduler_address_that_does_not_answer_is_a_clear_error(clips, model_file, tmp_path, capsys):
+    import socket
+    with socket.socket() as s:  # a port where nothing listens
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    base = ["batch", str(clips / "clip0.avi"), "-m", str(model_file), "--init-dir", str(clips), "-o", str(tmp_path / "o")]
+    t0 = time.monotonic()
+    assert main(base + ["--scheduler", f"tcp://127.0.0.1:{port}"]) == 2
+    assert time.monotonic() - t0 < 10 and "no scheduler answered" in capsys.readouterr().err
+    assert main(base + ["--scheduler", "foo://127.0.0.1:8786"]) == 2
+    err = capsys.readouterr().err
+    assert "not an address" in err and "internal error" not in err
+
+
+def test_more_workers_than_cores_are_capped_and_the_dashboard_is_local(caplog):
+    from aamtrack.batch import cores, local_cluster
+    with caplog.at_level("WARNING"):
+        cluster, how = local_cluster(1000)
+    try:
+        assert len(cluster.workers) == cores() and "capped" in how and "--workers 1000" in caplog.text
+        assert cluster.scheduler.http_server is None or all(
+            s.getsockname()[0] == "127.0.0.1" for s in cluster.scheduler.http_server._sockets.values())
+    finally:
+        cluster.close()

@@ -155,10 +155,17 @@ def read_manifest(path, tracker: str = "aam") -> list[Job]:
     base = path.parent
     jobs = []
     for i, raw in enumerate(rows, start=2):
+        where = f"{path} line {i}"
+        extra = [v for v in (raw.get(None) or []) if v.strip()]
+        if extra:  # csv puts the cells past the header's under None
+            raise InputError(f"{where}: {len(extra)} more cell(s) than the header's {len(columns)} columns "
+                             f"({', '.join(repr(v) for v in extra[:3])}); name their columns in the header")
         row = {k.strip(): (v or "").strip() for k, v in raw.items() if k is not None}
         if not any(row.values()):
             continue  # a blank line
-        where = f"{path} line {i}"
+        for c, v in row.items():
+            if "\x00" in v:
+                raise InputError(f"{where}: {c} holds a NUL byte")
         for c in REQUIRED_COLUMNS:
             if not row.get(c):
                 raise InputError(f"{where}: empty {c}")
@@ -185,10 +192,17 @@ def jobs_from_videos(videos, model, init_dir, tracker: str = "aam") -> list[Job]
     return unique_names(jobs)
 
 
+#: Output stems of the batch itself: a video of such a stem gets ``_video`` after it.
+RESERVED_NAMES = ("summary", "report")
+
+
 def unique_names(jobs: list[Job]) -> list[Job]:
     """The jobs with output stems that do not collide: two videos of the same stem in different
     folders get the folder's name in front (``a/clip.avi``, ``b/clip.avi`` -> ``a_clip``,
-    ``b_clip``); the same video twice is an error (one output would overwrite the other)."""
+    ``b_clip``); a video named like the batch's own outputs (:data:`RESERVED_NAMES`) gets
+    ``_video`` after it (``summary.avi`` -> ``summary_video.csv``, not ``summary.csv``); the same
+    video twice is an error (one output would overwrite the other)."""
+    jobs = [replace(j, name=f"{j.name}_video") if j.name.lower() in RESERVED_NAMES else j for j in jobs]
     seen: dict = {}
     for j in jobs:
         seen.setdefault(j.name, []).append(j)
@@ -409,16 +423,39 @@ def local_cluster(workers: int | None = None, **kwargs):
 
     c = cores()
     n = int(workers) if workers else c
+    capped = n > c
+    if capped:  # each worker is a process with its PoCL threads: more than the cores only crowd them
+        log.warning("--workers %d: more than this machine's %d core%s; starting %d", n, c, "s" if c != 1 else "", c)
+        n = c
     threads = max(1, c // n)
     env = worker_environment(threads, c)
     with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, env=env, preload=[__name__],
-                               dashboard_address=kwargs.pop("dashboard_address", ":0"),
+                               dashboard_address=kwargs.pop("dashboard_address", "127.0.0.1:0"),
                                silence_logs=kwargs.pop("silence_logs", logging.ERROR), **kwargs)
     how = (f"local cluster: {n} worker process{'es' if n != 1 else ''} x {threads} PoCL thread{'s' if threads != 1 else ''} "
-           f"on {c} core{'s' if c != 1 else ''} ({'--workers' if workers else 'one worker per core'}; "
+           f"on {c} core{'s' if c != 1 else ''} ({'--workers, capped at the cores' if capped else '--workers' if workers else 'one worker per core'}; "
            f"workers x threads <= cores)")
     return cluster, how
+
+
+#: How long ``--scheduler`` may take to answer.
+CONNECT_SECONDS = 8
+
+
+def connect(address: str):
+    """A :class:`distributed.Client` of the scheduler at ``address``; an address Dask cannot
+    read, or one where no scheduler answers within :data:`CONNECT_SECONDS`, is an
+    :class:`InputError` that says so."""
+    from distributed import Client
+
+    try:
+        return Client(address, timeout=f"{CONNECT_SECONDS}s")
+    except ValueError as e:
+        raise InputError(f"--scheduler {address}: not an address Dask can use ({e}); e.g. tcp://127.0.0.1:8786") from None
+    except (OSError, TimeoutError) as e:
+        raise InputError(f"--scheduler {address}: no scheduler answered within {CONNECT_SECONDS} s "
+                         f"({type(e).__name__}); start one with: dask scheduler --host 127.0.0.1") from None
 
 
 def track_many(jobs, client=None, outdir=".", settings: BatchSettings | None = None, stop: str | None = None) -> list:
@@ -558,7 +595,7 @@ def run_batch(jobs: list[Job], outdir, settings: BatchSettings | None = None, sc
     if todo:
         cluster = None
         if scheduler:
-            client = Client(scheduler, timeout="20s")
+            client = connect(scheduler)
             n = len(client.scheduler_info().get("workers", {}))
             how = f"scheduler {scheduler}: {n} worker{'s' if n != 1 else ''} connected"
         else:

@@ -452,6 +452,9 @@ def _output_folder(path, what: str) -> Path:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise InputError(f"{out}: cannot make the {what} folder ({e.strerror})") from None
+    from .output import probe_folder
+
+    probe_folder(out, f"{out} (the {what} folder)")
     return out
 
 

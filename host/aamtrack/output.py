@@ -31,7 +31,21 @@ def check_writable(path, force: bool = True) -> Path:
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
         raise InputError(f"{p}: folder {parent} does not exist")
+    probe_folder(parent, p)
     return p
+
+
+def probe_folder(folder, what=None) -> None:
+    """Create and remove a file in ``folder``: a folder that cannot be written (read-only, not
+    ours) is an :class:`InputError` naming ``what`` (default: the folder), found before any work."""
+    import tempfile
+
+    try:
+        fd, name = tempfile.mkstemp(prefix=".aamtrack-probe-", dir=folder)
+        os.close(fd)
+        os.unlink(name)
+    except OSError as e:
+        raise InputError(f"{what or folder}: cannot write in {folder} ({e.strerror or e})") from None
 
 
 @contextmanager
