@@ -319,3 +319,28 @@ def test_more_workers_than_cores_are_capped_and_the_dashboard_is_local(caplog):
             s.getsockname()[0] == "127.0.0.1" for s in cluster.scheduler.http_server._sockets.values())
     finally:
         cluster.close()
+
+
+@pytest.mark.slow
+def test_a_video_cut_short_stays_failed_until_it_is_tracked_whole(sequence, model_file, tmp_path):
+    """A truncated video's frames read go to <stem>.incomplete.csv, not <stem>.csv: a rerun
+    tracks it again and reports it failed again (not skipped); once the video is whole it is
+    done and the incomplete file is gone."""
+    d = tmp_path / "v"
+    d.mkdir()
+    clip = d / "cut.avi"
+    write_clip(clip, sequence, 0, 20)
+    whole = clip.read_bytes()
+    clip.write_bytes(whole[:len(whole) // 2])  # the header still says 20 frames
+    out = tmp_path / "out"
+    argv = ["batch", str(clip), "-m", str(model_file), "--init-dir", str(d), "-o", str(out), "--workers", "1", "-q"]
+    for _ in range(2):
+        assert main(argv) == 2
+        s = summary(out)["cut.avi"]
+        assert s["status"] == "failed" and "reading stopped" in s["error"], s
+        assert (out / "cut.incomplete.csv").exists() and not (out / "cut.csv").exists()
+        assert 0 < int(s["frames"]) < 20
+    clip.write_bytes(whole)
+    assert main(argv) == 0
+    assert summary(out)["cut.avi"]["status"] == "done" and (out / "cut.csv").exists()
+    assert not (out / "cut.incomplete.csv").exists()

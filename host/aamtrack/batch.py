@@ -393,11 +393,20 @@ def run_job(job: Job, outdir, settings: BatchSettings, stop: str | None = None) 
     except Exception as e:  # noqa: BLE001 - reported in the summary, the other videos go on
         row.update(error=f"internal error: {type(e).__name__}: {e}")
         return row
-    status = "done" if not run.stopped_early else "failed"
-    error = "" if not run.stopped_early else (f"reading stopped after {run.frames} of {run.reported_frames} frames "
-                                              "(corrupt or truncated file); the CSV has the frames read")
-    row.update(status=status, frames=run.frames, fps=round(run.fps, 2), occluded=run.occluded,
-               no_estimate=run.no_estimate, error=error, output=str(run.output), bad_input=run.stopped_early)
+    partial = job.output(outdir).with_name(f"{job.name}.incomplete.csv")
+    output, error = Path(run.output), ""
+    if run.stopped_early:
+        # a part of the video is not a result: kept apart, so that a rerun tracks it again (and
+        # fails again) until it is tracked whole
+        os.replace(output, partial)
+        output = partial
+        error = (f"reading stopped after {run.frames} of {run.reported_frames} frames (corrupt or truncated file); "
+                 f"the frames read are in {partial}")
+    else:
+        partial.unlink(missing_ok=True)  # an earlier run's, stopped or cut short
+    row.update(status="failed" if run.stopped_early else "done", frames=run.frames, fps=round(run.fps, 2),
+               occluded=run.occluded, no_estimate=run.no_estimate, error=error, output=str(output),
+               bad_input=run.stopped_early)
     return row
 
 
