@@ -1170,6 +1170,27 @@ def test_the_variant_is_chosen_by_measurement_and_cached(device, tmp_path, monke
     assert not OpenCLBackend(device=device).autotune
 
 
+def test_the_devices_report_survives_a_cache_of_odd_entries(device, tmp_path, monkeypatch):
+    """aamtrack devices lists a cache entry it cannot read as such (it is measured again at its
+    next use), whatever the entry holds, and goes on."""
+    import json as _json
+
+    from aamtrack.backends import tuning
+    from aamtrack.backends.opencl import device_report
+
+    monkeypatch.setenv("AAMTRACK_CACHE", str(tmp_path / "cache"))
+    d = OpenCLBackend(device=device, autotune=False).device
+    head = " | ".join((d.platform.name.strip(), d.platform.version.strip(), d.name.strip(), d.driver_version.strip()))
+    odd = {f"{head} | m1024-k5-n1000": "runs-4byte",
+           f"{head} | m2048-k5-n1000": {"variant": "runs-4byte", "times_ms": {"runs-4byte": "fast"}},
+           f"{head} | m4096-k5-n1000": {"variant": "runs-4byte", "times_ms": {"runs-4byte": True}},
+           f"{head} | odd": {"variant": "runs-4byte", "times_ms": {"runs-4byte": 1.5}}}
+    tuning.cache_path().parent.mkdir(parents=True)
+    tuning.cache_path().write_text(_json.dumps(odd))
+    text = device_report()
+    assert text.count("an unreadable entry") == 3 and "runs-4byte is used (runs-4byte 1.50 ms)" in text
+
+
 def test_a_cache_lock_held_elsewhere_is_waited_for_a_bounded_time(device, tmp_path, monkeypatch, caplog):
     """Another process holding the tuning cache's lock (one stopped with Ctrl-Z while it
     measured) delays a prepare by at most LOCK_WAIT_SECONDS, said in warnings; the rule's

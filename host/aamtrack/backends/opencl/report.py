@@ -55,7 +55,8 @@ def device_report(spec: str | None = None) -> str:
         if tuned:
             for size, entry in sorted(tuned.items()):
                 times = entry.get("times_ms") if isinstance(entry, dict) else None
-                if not isinstance(entry, dict) or not isinstance(times, dict):
+                if not isinstance(entry, dict) or not isinstance(times, dict) or not all(
+                        isinstance(t, (int, float)) and not isinstance(t, bool) for t in times.values()):
                     out.append(f"        measured for {size_text(size)}: an unreadable entry (measured again at next use)")
                     continue
                 times = ", ".join(f"{k} {t:.2f} ms" for k, t in sorted(times.items(), key=lambda kv: kv[1]))
