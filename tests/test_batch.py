@@ -344,3 +344,45 @@ def test_a_video_cut_short_stays_failed_until_it_is_tracked_whole(sequence, mode
     assert main(argv) == 0
     assert summary(out)["cut.avi"]["status"] == "done" and (out / "cut.csv").exists()
     assert not (out / "cut.incomplete.csv").exists()
+
+
+@pytest.mark.slow
+def test_ctrl_c_with_a_scheduler_that_has_no_workers(sequence, model_file, tmp_path):
+    """A real scheduler with no worker: the videos wait; Ctrl-C then ends the batch at once with
+    exit 130 and a summary that says they were cancelled (no 30 s wait, no internal error)."""
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    sched = subprocess.Popen([str(Path(sys.executable).with_name("dask")), "scheduler", "--host", "127.0.0.1",
+                              "--port", str(port), "--dashboard-address", "127.0.0.1:0"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    d = tmp_path / "clips"
+    d.mkdir()
+    clip = write_clip(d / "c.avi", sequence, 0, 5)
+    out = tmp_path / "out"
+    try:
+        deadline = time.monotonic() + 60
+        while True:  # the scheduler up
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                assert time.monotonic() < deadline and sched.poll() is None, "the scheduler did not start"
+                time.sleep(0.2)
+        cmd = [sys.executable, "-m", "aamtrack", "batch", str(clip), "-m", str(model_file), "--init-dir", str(d),
+               "-o", str(out), "--scheduler", f"tcp://127.0.0.1:{port}"]
+        proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        line = proc.stderr.readline()
+        assert "0 workers connected" in line, line
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        for p in (sched, locals().get("proc")):
+            if p is not None and p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+    assert proc.returncode == 130 and "internal error" not in err, err
+    assert took < 15 and summary(out)["c.avi"]["status"] == "cancelled"

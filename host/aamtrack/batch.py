@@ -645,8 +645,9 @@ def run_batch(jobs: list[Job], outdir, settings: BatchSettings | None = None, sc
             try:
                 # the running videos stop at their next progress check, the pending ones at their start
                 Event(stop, client).set()
-                wait(futures, timeout=STOP_WAIT)
-            except KeyboardInterrupt:
+                if client.scheduler_info().get("workers"):  # with none, nothing is running to wait for
+                    wait(futures, timeout=STOP_WAIT)
+            except (KeyboardInterrupt, TimeoutError):  # a second Ctrl-C, or videos that never started
                 pass
             client.cancel([f for f in futures if not f.done()])
             for f in futures:
@@ -664,6 +665,8 @@ def run_batch(jobs: list[Job], outdir, settings: BatchSettings | None = None, sc
                 client.close()
                 if cluster is not None:
                     cluster.close()
+            except KeyboardInterrupt:  # while closing, after the videos: the summary is still written
+                interrupted = True
             except Exception:  # noqa: BLE001 - shutting down after Ctrl-C may race the workers
                 pass
     ordered = [rows[j.name] for j in jobs]
