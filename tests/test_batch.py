@@ -130,6 +130,8 @@ def test_manifest_and_shorthand_inputs(clips, model_file, tmp_path):
         "video,init,model,particles\nx.avi,x.pts,m.npz,many\n": "line 2: particles 'many' is not a whole number",
         "video,init,model,seed\nx.avi,x.pts,m.npz,-1\n": "seed -1 must be at least 0",
         "video,init,model\nx.avi,,m.npz\n": "line 2: empty init",
+        "video,init,model\nx.avi,x.pts,m.npz,aam-pf,500\n": "line 2: 2 more cell",
+        "video,init,model\nx\x00.avi,x.pts,m.npz\n": "line 2: video holds a NUL byte",
     }
     for text, message in bad.items():
         m = tmp_path / "bad.csv"
@@ -269,18 +271,11 @@ def read_only_folder(tmp_path):
 
 
 def test_bad_cells_and_outputs_are_refused_before_any_work(clips, model_file, tmp_path, capsys):
-    """A manifest row with more cells than the header, or a NUL byte in a path, names its
-    line; a video called summary does not overwrite the batch's summary; an output folder that
-    cannot be written is found before any video is tracked (batch and track, exit 2)."""
-    bad = {
-        "video,init,model\nx.avi,x.pts,m.npz,aam-pf,500\n": "line 2: 2 more cell",
-        "video,init,model\nx\x00.avi,x.pts,m.npz\n": "line 2: video holds a NUL byte",
-    }
-    for text, message in bad.items():
-        m = tmp_path / "bad.csv"
-        m.write_text(text)
-        with pytest.raises(InputError, match=message):
-            read_manifest(m)
+    """A NUL byte in a manifest's path is exit 2 through the command line (the other bad cells:
+    test_manifest_and_shorthand_inputs); a video called summary does not overwrite the batch's
+    summary; an output folder that cannot be written is found before any video is tracked
+    (batch and track, exit 2)."""
+    (tmp_path / "bad.csv").write_text("video,init,model\nx\x00.avi,x.pts,m.npz\n")
     assert main(["batch", str(tmp_path / "bad.csv"), "-o", str(tmp_path / "o")]) == 2
     assert "NUL byte" in capsys.readouterr().err
     names = [j.name for j in jobs_from_videos([tmp_path / "summary.avi", tmp_path / "Report.avi"], model_file, "auto")]
