@@ -132,6 +132,27 @@ def test_option_errors_are_one_line_exit_2():
         assert p.returncode == 2 and len(lines) == 1 and lines[0].startswith("aamtrack: error:"), p.stderr
 
 
+def test_a_misspelt_option_names_the_commands_help_and_the_nearest_flags(capsys):
+    from aamtrack.cli import main
+    track = ["track", "x.avi", "-m", "m.npz", "--init", "i.pts", "-o", "t.csv"]
+    with pytest.raises(SystemExit) as e:
+        main(track + ["--partcles", "5"])
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and len(err.splitlines()) == 1
+    assert "did you mean --particles" in err and "'aamtrack track --help'" in err
+    with pytest.raises(SystemExit):
+        main(["train", "a.png", "-o", "m.npz", "--bogus"])
+    err = capsys.readouterr().err
+    assert "unrecognized arguments: --bogus" in err and "did you mean" not in err and "'aamtrack train --help'" in err
+    # every flag of every command says what it is for
+    from aamtrack.cli import build_parser
+    sub = next(a for a in build_parser()._actions if a.__class__.__name__ == "_SubParsersAction")
+    for name, parser in sub.choices.items():
+        for action in parser._actions:
+            if action.option_strings:
+                assert action.help, (name, action.option_strings)
+
+
 def test_train_with_a_given_triangulation(sequence_files, tmp_path):
     from aamtrack.modelfile import load_model
     tri = tmp_path / "mesh.txt"

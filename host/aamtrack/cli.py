@@ -183,6 +183,27 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message):
         self.exit(2, f"aamtrack: error: {message} (see '{self.prog} --help')\n")
 
+    def parse_args(self, args=None, namespace=None):
+        """As argparse's, but options no command takes are reported by the command's own parser:
+        its help named, and the flags nearest each misspelt one suggested."""
+        ns, extras = self.parse_known_args(args, namespace)
+        if not extras:
+            return ns
+        import difflib
+
+        sub = next((a for a in self._actions if isinstance(a, argparse._SubParsersAction)), None)
+        command = sub.choices.get(getattr(ns, "command", None)) if sub is not None else None
+        target = command or self
+        known = [s for a in target._actions for s in a.option_strings if s.startswith("--")]
+        hints = []
+        for word in extras:
+            if word.startswith("-"):
+                close = difflib.get_close_matches(word.split("=", 1)[0], known, n=2, cutoff=0.75)
+                if close:
+                    hints.append(f"{word}: did you mean {' or '.join(close)}?")
+        text = f"unrecognized arguments: {' '.join(extras)}" + (f" ({'; '.join(hints)})" if hints else "")
+        target.error(text)
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="aamtrack", description="Occlusion-robust Active Appearance Model tracking "
@@ -195,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("images", nargs="+", metavar="IMAGE",
                    help="annotated images (each with a .pts or .asf file of the same stem beside it), or folders: "
                         "every image in a folder that has one")
-    p.add_argument("-o", "--output", required=True, metavar="MODEL.npz")
+    p.add_argument("-o", "--output", required=True, metavar="MODEL.npz", help="the model file to write")
     p.add_argument("--contour", default=None, metavar="SPEC",
                    help="the outline points and whether the outline is closed, e.g. 0-13:closed or 0-16:open; default all "
                         "points, closed (68 points: the iBUG jaw, 0-16:open); a closed outline must not cross itself")
@@ -211,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("track", help="track an object through a video", epilog=EXAMPLES_TRACK,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("video", metavar="VIDEO", help="a video file OpenCV can read, or a directory of frames (sorted by name)")
-    p.add_argument("-m", "--model", required=True, metavar="MODEL.npz")
+    p.add_argument("-m", "--model", required=True, metavar="MODEL.npz", help="the trained model (aamtrack train)")
     p.add_argument("--init", required=True, metavar="INIT.pts",
                    help="the object's landmarks on the first frame (.pts), or 'auto': find the object in the first "
                         "frame by a global search")
@@ -219,7 +240,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="aam: the deterministic AAM tracker; ac: the active-contour particle filter alone; "
                         "ac-aam: the contour tracker initialising the AAM, switched off under occlusion; "
                         "aam-pf: the AAM-based particle filter with occlusion detection; default aam")
-    p.add_argument("-o", "--output", required=True, metavar="TRACK.csv")
+    p.add_argument("-o", "--output", required=True, metavar="TRACK.csv",
+                   help="the track to write: a row per frame (frame, occluded, then x and y of each point)")
     p.add_argument("--paper", action="store_true",
                    help="the tracker exactly as the paper wrote it: aam-pf without the fit check, re-detection, "
                         "refinement, recovery updates, growing noise, partial-occlusion weights and hierarchical "
@@ -276,10 +298,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("fit", help="one AAM search on one image", epilog=EXAMPLES_FIT,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("image", metavar="IMAGE")
-    p.add_argument("-m", "--model", required=True, metavar="MODEL.npz")
+    p.add_argument("-m", "--model", required=True, metavar="MODEL.npz", help="the trained model (aamtrack train)")
     p.add_argument("--init", required=True, metavar="INIT.pts",
                    help="the starting landmarks (.pts), or 'auto': start from a global search of the image")
-    p.add_argument("-o", "--output", required=True, metavar="OUT.pts")
+    p.add_argument("-o", "--output", required=True, metavar="OUT.pts", help="the fitted landmarks to write (.pts)")
     p.add_argument("--overlay", default=None, metavar="OUT.png", help="also write the image with the start and the fit drawn")
     p.add_argument("--max-iter", type=_ITERATIONS, default=DEFAULT_MAX_ITER, help=f"AAM search iterations (default {DEFAULT_MAX_ITER})")
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
@@ -291,16 +313,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="the kernel benchmark at a quick size", epilog="examples:\n  aamtrack bench\n  aamtrack bench --particles 5000 --pixels 5000 --modes 15",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--particles", type=_COUNT, default=1000)
-    p.add_argument("--pixels", type=_arg_type(Kind(True, lambda v: v >= 16, "a whole number of at least 16")), default=5000)
-    p.add_argument("--modes", type=_COUNT, default=15)
+    p.add_argument("--particles", type=_COUNT, default=1000, help="particles scored per frame (default 1000)")
+    p.add_argument("--pixels", type=_arg_type(Kind(True, lambda v: v >= 16, "a whole number of at least 16")), default=5000,
+                   help="texture pixels of the synthetic model (default 5000)")
+    p.add_argument("--modes", type=_COUNT, default=15, help="appearance modes of the synthetic model (default 15)")
     p.add_argument("--device", action="append", default=None, help="device(s) to time (default: every device found)")
 
     p = sub.add_parser("demo", help="the paper's experiment on the built-in synthetic sequence", epilog=EXAMPLES_DEMO,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="aamtrack-demo", metavar="DIR", help="output folder (default ./aamtrack-demo)")
     p.add_argument("--quick", action="store_true", help="fewer particles and iterations (for tests)")
-    p.add_argument("--seed", type=_SEED, default=0)
+    p.add_argument("--seed", type=_SEED, default=0, help="seed of the sequence's noise and the trackers (default 0)")
     _add_backend(p)
     _add_common(p)
     return parser
