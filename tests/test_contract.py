@@ -161,3 +161,13 @@ def test_environment_device_choice_is_pyopencls(monkeypatch):
     from aamtrack.backends.opencl import OpenCLBackend, list_devices
     assert OpenCLBackend().device.int_ptr == list_devices()[-1][3].int_ptr
     assert os.environ["PYOPENCL_CTX"] == devices[-1]
+
+
+@pytest.mark.parametrize("name", ["numpy", "opencl"])
+def test_handles_print_what_they_are_not_their_arrays(model, sequence, name):
+    be = get_backend(name)
+    h = be.prepare(model.backend_tables())
+    for handle in (h, h.warp, be.upload(sequence.frames[0])):
+        text = repr(handle)
+        assert len(text) < 250 and "array" not in text and repr(be) in text, text
+    assert f"{model.n_pixels} pixels" in repr(h) and f"{model.n_modes} modes" in repr(h)

@@ -262,6 +262,9 @@ class PreparedWarp:
     tables: WarpTables
     data: object
 
+    def __repr__(self):
+        return f"PreparedWarp({self.tables.n_pixels} pixels, {self.tables.n_points} points, on {self.owner!r})"
+
 
 @dataclass(frozen=True, eq=False)
 class PreparedModel:
@@ -272,6 +275,13 @@ class PreparedModel:
     tables: ModelTables
     warp: PreparedWarp
     data: object
+
+    def __repr__(self):
+        t = self.tables
+        variant = getattr(self.data, "variant", None)
+        return (f"PreparedModel({t.n_pixels} pixels, {t.n_points} points, {t.n_modes} modes"
+                f"{', search tables' if t.search is not None else ''}"
+                f"{f', variant {variant.name}' if variant is not None else ''}, on {self.owner!r})")
 
 
 @dataclass(frozen=True, eq=False)
@@ -289,6 +299,9 @@ class UploadedImage:
     data: object
     source: np.ndarray | None = None
     derived: dict = field(default_factory=dict, repr=False)
+
+    def __repr__(self):
+        return f"UploadedImage({self.kind}, {self.width} x {self.height}, on {self.owner!r})"
 
 
 class Backend(ABC):
