@@ -68,7 +68,8 @@ def track_reference(clip, model_file, out, seed, particles=PARTICLES):
 
 
 @pytest.mark.slow
-def test_two_workers_four_videos_one_corrupt_then_a_rerun_that_does_no_work(clips, model_file, tmp_path, capsys):
+def test_two_workers_four_videos_one_corrupt_then_a_rerun_that_does_no_work(clips, model_file, tmp_path, capsys,
+                                                                            monkeypatch):
     out = tmp_path / "out"
     rc = main(["batch", str(clips / "manifest.csv"), "-o", str(out), "--workers", "2", "-q"])
     assert rc == 2  # a video failed on bad input
@@ -76,6 +77,7 @@ def test_two_workers_four_videos_one_corrupt_then_a_rerun_that_does_no_work(clip
     assert [s[f"clip{k}.avi"]["status"] for k in range(3)] == ["done"] * 3
     assert s["broken.avi"]["status"] == "failed" and "not a video" in s["broken.avi"]["error"]
     assert {int(s[f"clip{k}.avi"]["frames"]) for k in range(3)} == {14}
+    assert [s[f"clip{k}.avi"]["output"] for k in range(3)] == [str((out / f"clip{k}.csv").absolute()) for k in range(3)]
     assert len({s[f"clip{k}.avi"]["worker"] for k in range(3)} | {s["broken.avi"]["worker"]}) == 2  # both worked
     report = (out / "report.md").read_text()
     assert "3 done, 1 failed of 4 videos" in report and "broken.avi | failed |" in report
@@ -87,10 +89,12 @@ def test_two_workers_four_videos_one_corrupt_then_a_rerun_that_does_no_work(clip
 
     # a rerun: the done videos are skipped (not rewritten), the broken one is tried and fails again
     mtimes = {k: (out / f"clip{k}.csv").stat().st_mtime_ns for k in range(3)}
-    assert main(["batch", str(clips / "manifest.csv"), "-o", str(out), "--workers", "2"]) == 2
+    monkeypatch.chdir(tmp_path)  # the output folder given relative: the summary's paths are absolute still
+    assert main(["batch", str(clips / "manifest.csv"), "-o", "out", "--workers", "2"]) == 2
     s = summary(out)
     assert [s[f"clip{k}.avi"]["status"] for k in range(3)] == ["skipped"] * 3
     assert [int(s[f"clip{k}.avi"]["frames"]) for k in range(3)] == [14] * 3  # read back from the CSVs
+    assert [s[f"clip{k}.avi"]["output"] for k in range(3)] == [str((out / f"clip{k}.csv").absolute()) for k in range(3)]
     assert {k: (out / f"clip{k}.csv").stat().st_mtime_ns for k in range(3)} == mtimes
     # without the broken row there is nothing to do: no cluster is started, exit 0
     good = clips / "good.csv"

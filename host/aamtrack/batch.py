@@ -405,7 +405,7 @@ def run_job(job: Job, outdir, settings: BatchSettings, stop: str | None = None) 
     else:
         partial.unlink(missing_ok=True)  # an earlier run's, stopped or cut short
     row.update(status="failed" if run.stopped_early else "done", frames=run.frames, fps=round(run.fps, 2),
-               occluded=run.occluded, no_estimate=run.no_estimate, error=error, output=str(output),
+               occluded=run.occluded, no_estimate=run.no_estimate, error=error, output=str(output.absolute()),
                bad_input=run.stopped_early)
     return row
 
@@ -488,7 +488,7 @@ def _skipped_row(job: Job, outdir) -> dict:
 
     from .output import read_track
 
-    row = summary_row(job, "skipped", output=str(job.output(outdir)))
+    row = summary_row(job, "skipped", output=str(job.output(Path(outdir).absolute())))
     try:
         _, occluded, shapes = read_track(job.output(outdir))
         row.update(frames=len(occluded), occluded=int(occluded.sum()),
