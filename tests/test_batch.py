@@ -113,7 +113,8 @@ def test_two_workers_four_videos_one_corrupt_then_a_rerun_that_does_no_work(clip
 def test_manifest_and_shorthand_inputs(clips, model_file, tmp_path):
     jobs = read_manifest(clips / "manifest.csv")
     assert [j.video for j in jobs] == [clips / f"clip{k}.avi" for k in range(3)] + [clips / "broken.avi"]
-    assert [(j.tracker, j.particles, j.seed) for j in jobs] == [("aam-pf", PARTICLES, k) for k in range(3)] + [("aam", None, None)]
+    # a row that names no tracker gets the default one
+    assert [(j.tracker, j.particles, j.seed) for j in jobs] == [("aam-pf", PARTICLES, k) for k in range(3)] + [("aam-pf", None, None)]
     assert jobs[0].init == clips / "clip0.pts" and jobs[0].model == model_file
     short = jobs_from_videos([clips / "clip0.avi", clips / "clip1.avi"], model_file, clips, "ac")
     assert [j.init for j in short] == [clips / "clip0.pts", clips / "clip1.pts"] and short[0].tracker == "ac"

@@ -40,7 +40,7 @@ def test_track_from_a_frame_directory(trained, sequence, sequence_files, tmp_pat
         cv2.imwrite(str(d / f"frame{i}.png"), sequence.frames[i])
     (d / "notes.txt").write_text("not an image")
     out = tmp_path / "t.csv"
-    assert main(["track", str(d), "-m", str(trained), "--init", sequence_files["init"], "-o", str(out), "--backend", "numpy", "-q"]) == 0
+    assert main(["track", str(d), "-m", str(trained), "--init", sequence_files["init"], "-o", str(out), "--backend", "numpy", "--tracker", "aam", "-q"]) == 0
     frames, _, shapes = read_track(out)
     assert len(frames) == 8 and np.all(normalised_error(shapes, sequence.landmarks[:8]) < 0.05)
 
@@ -102,7 +102,7 @@ def test_train_from_a_folder_of_annotated_images(sequence_files, tmp_path, capsy
 def test_existing_output_needs_force(trained, sequence_files, tmp_path):
     out = tmp_path / "exists.csv"
     out.write_text("keep me")
-    rc = main(["track", sequence_files["video"], "-m", str(trained), "--init", sequence_files["init"], "-o", str(out), "--backend", "numpy", "-q"])
+    rc = main(["track", sequence_files["video"], "-m", str(trained), "--init", sequence_files["init"], "-o", str(out), "--backend", "numpy", "--tracker", "aam", "-q"])
     assert rc == 2 and out.read_text() == "keep me"
 
 
@@ -230,3 +230,12 @@ def test_kernel_variant_and_autotune_flags():
     with pytest.raises(SystemExit) as e:  # argparse's own refusal: one line, exit 2
         cli.main(["track", "v.avi", "-m", "m.npz", "--init", "i.pts", "-o", "t.csv", "--kernel-variant", "fast"])
     assert e.value.code == 2
+
+
+def test_the_default_tracker_is_the_recommended_one():
+    from aamtrack.cli import build_parser
+    from aamtrack.trackers import DEFAULT_TRACKER
+    p = build_parser()
+    assert DEFAULT_TRACKER == "aam-pf"
+    assert p.parse_args(["track", "v.avi", "-m", "m.npz", "--init", "i.pts", "-o", "t.csv"]).tracker == DEFAULT_TRACKER
+    assert p.parse_args(["batch", "clips.csv", "-o", "out"]).tracker == DEFAULT_TRACKER

@@ -64,7 +64,8 @@ def test_outputs_honour_the_umask(model_file, sequence_files, tmp_path):
     old = os.umask(0o022)
     try:
         assert main(["track", sequence_files["video"], "-m", str(model_file), "--init", sequence_files["init"], "-o", str(d / "t.csv"),
-                     "--overlay", str(d / "o.avi"), "--plot", str(d / "p.png"), "--backend", "numpy", "--max-iter", "2", "-q"]) == 0
+                     "--overlay", str(d / "o.avi"), "--plot", str(d / "p.png"), "--backend", "numpy", "--max-iter", "2", "-q",
+                     "--tracker", "aam"]) == 0
         assert main(["train", *sequence_files["images"], "-o", str(d / "m.npz"), "--perturbations", "60", "--levels", "1", "-q"]) == 0
         assert main(["fit", sequence_files["images"][0], "-m", str(model_file), "--init", sequence_files["init"], "-o",
                      str(d / "f.pts"), "--overlay", str(d / "f.png"), "--backend", "numpy"]) == 0
@@ -95,7 +96,7 @@ def test_a_full_disk_names_the_file_and_leaves_nothing(model_file, sequence_file
     (full_disk / "filler").write_bytes(b"\0" * (256 * 1024 - 8192))  # leave a few KiB
     for argv, out in (
         (["track", sequence_files["video"], "-m", str(model_file), "--init", sequence_files["init"], "--backend", "numpy",
-          "--max-iter", "1", "-o"], full_disk / "track.csv"),
+          "--tracker", "aam", "--max-iter", "1", "-o"], full_disk / "track.csv"),
         (["train", *sequence_files["images"], "--perturbations", "60", "--levels", "1", "-o"], full_disk / "model.npz"),
     ):
         p = run_cli(*argv, str(out), "-q")

@@ -37,7 +37,7 @@ def one_line_error(p):
 def test_empty_video_is_an_input_error(model_file, sequence_files, tmp_path):
     empty = tmp_path / "empty.avi"
     empty.write_bytes(b"")
-    p = cli("track", empty, "-m", model_file, "--init", sequence_files["init"], "-o", tmp_path / "t.csv", "--backend", "numpy")
+    p = cli("track", empty, "-m", model_file, "--init", sequence_files["init"], "-o", tmp_path / "t.csv", "--backend", "numpy", "--tracker", "aam")
     assert one_line_error(p) and "empty.avi" in p.stderr
     assert not (tmp_path / "t.csv").exists()
 
@@ -47,7 +47,8 @@ def test_truncated_video_keeps_the_track_so_far(model_file, sequence_files, tmp_
     cut = tmp_path / "cut.avi"
     cut.write_bytes(data[: len(data) // 3])
     out = tmp_path / "t.csv"
-    p = cli("track", cut, "-m", model_file, "--init", sequence_files["init"], "-o", out, "--backend", "numpy", "-q")
+    p = cli("track", cut, "-m", model_file, "--init", sequence_files["init"], "-o", out, "--backend", "numpy", "--tracker", "aam", "-q",
+            "--tracker", "aam")
     assert p.returncode == 0, p.stderr
     frames, _, shapes = read_track(out)
     assert 0 < len(frames) < 115 and np.all(np.isfinite(shapes))
@@ -61,7 +62,8 @@ def test_frames_that_change_size_stop_with_the_rows_so_far(model_file, sequence,
         f = sequence.frames[i]
         cv2.imwrite(str(d / f"{i:03d}.png"), f if i < 4 else cv2.resize(f, (200, 150)))
     out = tmp_path / "t.csv"
-    p = cli("track", d, "-m", model_file, "--init", sequence_files["init"], "-o", out, "--backend", "numpy")
+    p = cli("track", d, "-m", model_file, "--init", sequence_files["init"], "-o", out, "--backend", "numpy", "--tracker", "aam",
+            "--tracker", "aam")
     assert one_line_error(p) and "frame 4" in p.stderr and "4 frames" in p.stderr
     assert not out.exists()
     frames, _, _ = read_track(tmp_path / "t.incomplete.csv")
@@ -77,7 +79,7 @@ def test_grey_colour_and_16_bit_frames(model_file, sequence, sequence_files, tmp
         cv2.imwrite(str(d / f"{i:03d}.png"), img)
     (d / "readme.txt").write_text("not a frame")
     out = tmp_path / "t.csv"
-    assert main(["track", str(d), "-m", str(model_file), "--init", sequence_files["init"], "-o", str(out), "--backend", "numpy", "-q"]) == 0
+    assert main(["track", str(d), "-m", str(model_file), "--init", sequence_files["init"], "-o", str(out), "--backend", "numpy", "--tracker", "aam", "-q"]) == 0
     from aamtrack.shapes import normalised_error
     _, _, shapes = read_track(out)
     assert np.all(normalised_error(shapes, sequence.landmarks[:6]) < 0.05)
@@ -91,7 +93,7 @@ def test_grey_colour_and_16_bit_frames(model_file, sequence, sequence_files, tmp
 def test_bad_init_files_on_the_command_line(model_file, sequence_files, tmp_path, content, match):
     bad = tmp_path / "bad.pts"
     bad.write_text(content)
-    p = cli("track", sequence_files["video"], "-m", model_file, "--init", bad, "-o", tmp_path / "t.csv", "--backend", "numpy")
+    p = cli("track", sequence_files["video"], "-m", model_file, "--init", bad, "-o", tmp_path / "t.csv", "--backend", "numpy", "--tracker", "aam")
     assert one_line_error(p) and match in p.stderr and "bad.pts" in p.stderr
 
 

@@ -42,6 +42,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from .errors import AamtrackError, InputError
+from .trackers import DEFAULT_TRACKER
 
 log = logging.getLogger("aamtrack")
 
@@ -76,7 +77,7 @@ class Job:
     video: Path
     init: Path | str
     model: Path
-    tracker: str = "aam"
+    tracker: str = DEFAULT_TRACKER
     particles: int | None = None
     seed: int | None = None
     name: str = ""
@@ -132,7 +133,7 @@ def _int_cell(text: str, column: str, where: str, minimum: int) -> int | None:
     return v
 
 
-def read_manifest(path, tracker: str = "aam") -> list[Job]:
+def read_manifest(path, tracker: str = DEFAULT_TRACKER) -> list[Job]:
     """The jobs of a manifest CSV (the module docstring); ``tracker``: the tracker of rows that
     name none. Errors name the file, the line and the column."""
     path = Path(path)
@@ -181,7 +182,7 @@ def read_manifest(path, tracker: str = "aam") -> list[Job]:
     return unique_names(jobs)
 
 
-def jobs_from_videos(videos, model, init_dir, tracker: str = "aam") -> list[Job]:
+def jobs_from_videos(videos, model, init_dir, tracker: str = DEFAULT_TRACKER) -> list[Job]:
     """The shorthand ``aamtrack batch VIDEO... -m MODEL --init-dir DIR``: each video's init is
     ``DIR/<stem>.pts`` (``init_dir="auto"``: the global search for every video)."""
     jobs = []

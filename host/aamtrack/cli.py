@@ -16,6 +16,7 @@ from . import __version__
 from .errors import AamtrackError, InputError, OutputError
 from .fitting import DEFAULT_MAX_ITER
 from .options import COUNT, ITERATIONS, ON_OFF, SEED, Kind
+from .trackers import DEFAULT_TRACKER
 
 log = logging.getLogger("aamtrack")
 
@@ -236,10 +237,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init", required=True, metavar="INIT.pts",
                    help="the object's landmarks on the first frame (.pts), or 'auto': find the object in the first "
                         "frame by a global search")
-    p.add_argument("--tracker", default="aam", choices=("aam", "ac", "ac-aam", "aam-pf"),
+    p.add_argument("--tracker", default=DEFAULT_TRACKER, choices=("aam", "ac", "ac-aam", "aam-pf"),
                    help="aam: the deterministic AAM tracker; ac: the active-contour particle filter alone; "
                         "ac-aam: the contour tracker initialising the AAM, switched off under occlusion; "
-                        "aam-pf: the AAM-based particle filter with occlusion detection; default aam")
+                        "aam-pf: the AAM-based particle filter with occlusion detection; default aam-pf")
     p.add_argument("-o", "--output", required=True, metavar="TRACK.csv",
                    help="the track to write: a row per frame (frame, occluded, then x and y of each point)")
     p.add_argument("--paper", action="store_true",
@@ -267,8 +268,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a running Dask scheduler, e.g. tcp://host:8786 (default: a local cluster of worker processes)")
     p.add_argument("--workers", type=_COUNT, default=None, metavar="N",
                    help="worker processes of the local cluster (default: one per core; each gets cores / N PoCL threads)")
-    p.add_argument("--tracker", default="aam", choices=("aam", "ac", "ac-aam", "aam-pf"),
-                   help="the tracker of rows (and videos) that name none; default aam")
+    p.add_argument("--tracker", default=DEFAULT_TRACKER, choices=("aam", "ac", "ac-aam", "aam-pf"),
+                   help="the tracker of rows (and videos) that name none; default aam-pf")
     p.add_argument("--paper", action="store_true", help="the trackers exactly as the paper wrote them (as for track)")
     p.add_argument("--overlay", action="store_true", help="also write OUTDIR/<stem>.mp4 with the estimate drawn")
     _add_tracker_flags(p)

@@ -18,6 +18,7 @@ from typing import Callable
 import numpy as np
 
 from .errors import AamtrackError, InputError, OutputError
+from .trackers import DEFAULT_TRACKER
 
 log = logging.getLogger("aamtrack")
 
@@ -81,7 +82,7 @@ def find_object(device, frame, what: str) -> np.ndarray:
     return det.fit.shape
 
 
-def track_video(video, model, init, output, tracker: str = "aam", backend=None, *, options: dict | None = None,
+def track_video(video, model, init, output, tracker: str = DEFAULT_TRACKER, backend=None, *, options: dict | None = None,
                 paper: bool = False, max_iter: int | None = None, overlay=None, plot=None, force: bool = False,
                 progress: Callable[[int, int | None], None] | None = None) -> TrackRun:
     """Track ``video`` (a file OpenCV reads, or a folder of frames) with ``model`` (an

@@ -9,6 +9,9 @@ from .ac_aam import ACAAMOptions, ACAAMTracker
 from .base import FrameResult, Tracker
 
 TRACKERS = {"aam": AAMTracker, "ac": ACTracker, "ac-aam": ACAAMTracker, "aam-pf": AAMParticleFilter}
+#: The tracker the command line and the API run unless told: the one that keeps and finds the
+#: object through occlusions on the real-imagery benchmark (bench/real.py).
+DEFAULT_TRACKER = "aam-pf"
 
 #: The options dataclass of each tracker that has one (the command line builds its flags from these).
 TRACKER_OPTIONS = {"ac": ACOptions, "ac-aam": ACAAMOptions, "aam-pf": PFOptions}
@@ -52,5 +55,5 @@ def make_tracker(name: str, model, backend=None, max_iter: int | None = None, pa
     return cls(model, backend, **kw, **options)
 
 
-__all__ = ["ACAAMOptions", "ACAAMTracker", "ACOptions", "ACTracker", "AAMParticleFilter", "PFOptions", "AAMTracker", "FrameResult", "Tracker",
+__all__ = ["DEFAULT_TRACKER", "ACAAMOptions", "ACAAMTracker", "ACOptions", "ACTracker", "AAMParticleFilter", "PFOptions", "AAMTracker", "FrameResult", "Tracker",
            "TRACKERS", "TRACKER_OPTIONS", "PAPER_OPTIONS", "make_tracker"]
