@@ -143,6 +143,12 @@ def test_points_are_saved_at_once_and_the_folder_trains(tmp_path, sequence_files
     err = sh.normalised_error(np.array(prop["points"]), truth[names[3]])
     assert err < 0.05, (err, prop["how"])
     assert prop["start"] in names[:3] and prop["moved_px"] > 0 and prop["fits"]
+    # point 1 deleted: the frame has no .pts any more, and train says why it is left out
+    ann.set_point(names[3], 0, None)
+    assert not (tmp_path / "ann" / f"{names[3]}.pts").exists()
+    caplog.clear()
+    assert main(["train", str(tmp_path / "ann"), "-o", str(tmp_path / "m2.npz"), "--contour", "0-13:closed"]) == 0
+    assert f"{names[3]}: 4 of 14 points placed, but not point 1; left out" in caplog.text
 
 
 # -- the page in a real browser ---------------------------------------------------------------------------
@@ -151,6 +157,8 @@ def test_place_drag_reload_in_the_browser(browser, served, sequence, tmp_path):
     open_page(browser, server)
     name = browser.execute_script("return window.annotate.frames[window.annotate.current].name")
     truth = sequence.landmarks[ann.frames[name]["index"]]
+    from selenium.webdriver.common.by import By
+    assert browser.find_element(By.ID, "point").text == "point 1 / 14"  # not "point 1 / 14: point 1"
     for i, (x, y) in enumerate(truth):  # 14 clicks, in point order
         click_at(browser, x, y)
         if i == 6:

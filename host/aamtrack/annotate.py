@@ -404,6 +404,25 @@ class Annotation:
 
 
 # -- the HTTP side ---------------------------------------------------------------------------------------
+def frames_left_out(folder) -> list[str]:
+    """The frames of an annotation folder with points placed but no ``.pts`` (its first point
+    missing: a ``.pts`` holds the points from the first on), each as a line for a warning;
+    ``[]`` where the folder is not an annotation or cannot be read."""
+    try:
+        st = json.loads((Path(folder) / STATE_FILE).read_text())
+        frames = st["frames"]
+        out = []
+        for name in sorted(frames):
+            pts = frames[name]["points"]
+            k = sum(p is not None for p in pts)
+            if k and not (Path(folder) / f"{name}.pts").exists():
+                out.append(f"{name}: {k} of {len(pts)} points placed, but not point 1; left out (place point 1 to "
+                           "train on it)")
+        return out
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return []
+
+
 def page_html(token: str) -> bytes:
     text = (Path(__file__).parent / "web" / "annotate.html").read_text(encoding="utf-8")
     return text.replace("{{TOKEN}}", token).encode("utf-8")

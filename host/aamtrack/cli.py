@@ -352,6 +352,10 @@ def _training_images(paths) -> list[tuple[Path, bool]]:
         if not p.is_dir():
             out.append((p, False))
             continue
+        from .annotate import frames_left_out
+
+        for line in frames_left_out(p):
+            log.warning("%s: %s", p, line)
         found = []
         for f in image_files(p):
             try:
