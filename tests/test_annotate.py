@@ -194,8 +194,10 @@ def test_place_drag_reload_in_the_browser(browser, served, sequence, tmp_path):
     assert states[0] == "complete" and states[1:] == ["empty"] * 5
 
 
-def test_a_proposal_on_a_fourth_frame(browser, served, sequence, tmp_path):
+def test_a_proposal_on_a_fourth_frame(browser, served, sequence, tmp_path, monkeypatch):
     ann, server = served
+    slow = ann.propose  # a proposal that takes 3 s more, so that a click surely comes while it is made
+    monkeypatch.setattr(ann, "propose", lambda name: (time.sleep(3.0), slow(name))[1])
     for n in [n for n in ann.frames if sequence.occluded_fraction[ann.frames[n]["index"]] > 0.1]:
         ann.drop_frame(n)  # the object hidden: no frame to annotate
     names = sorted(ann.frames, key=lambda n: ann.frames[n]["index"])
@@ -209,15 +211,52 @@ def test_a_proposal_on_a_fourth_frame(browser, served, sequence, tmp_path):
         browser.find_element("tag name", "body").send_keys("\ue014")  # ArrowRight
         wait_for(browser, f"window.annotate.current === {k + 1} && !!window.annotate.image")
     assert browser.execute_script("return window.annotate.frames[window.annotate.current].name") == names[3]
+    truth = sequence.landmarks[ann.frames[names[3]]["index"]]
+    # a click while the automatic suggestion is being made: the suggestion does not replace it
+    mine = truth[0] + [3.0, 2.0]
+    assert not browser.execute_script("return window.annotate.lastProposal")
+    click_at(browser, *mine)
+    clicked = browser.execute_script("return window.annotate.frames[window.annotate.current].points[0]")
+    assert clicked is not None and not browser.execute_script("return window.annotate.lastProposal")
     prop = wait_for(browser, "window.annotate.lastProposal", timeout=120)  # the automatic suggestion
     wait_saved(browser)
-    truth = sequence.landmarks[ann.frames[names[3]]["index"]]
     err = sh.normalised_error(np.array(prop["points"]), truth)
     assert err < 0.05, err  # within 5% of the object's size
-    np.testing.assert_allclose(read_pts(ann.dir / f"{names[3]}.pts"), np.array(prop["points"]), atol=1e-3)
+    saved = read_pts(ann.dir / f"{names[3]}.pts")
+    np.testing.assert_allclose(saved[0], clicked, atol=1e-3)  # the user's point 1 kept
+    assert np.hypot(*(np.array(prop["points"][0]) - clicked)) > 1.0  # (not what the proposal had there)
+    np.testing.assert_allclose(saved[1:], np.array(prop["points"])[1:], atol=1e-3)
     msg = browser.execute_script("return document.getElementById('message').textContent")
-    assert "moved" in msg and "% of the object's size" in msg
+    assert "moved" in msg and "% of the object's size" in msg and "kept the 1 point you placed meanwhile" in msg
     screenshot(browser, tmp_path, "annotate-proposal.png")
+
+
+def test_undo_and_redo_put_the_current_point_back(browser, served, sequence):
+    """Ctrl+Z after three clicks takes the third point away and makes it the current point again
+    (the next click is point 3, not point 4); Ctrl+Y puts both back."""
+    from selenium.webdriver.common.keys import Keys
+    ann, server = served
+    open_page(browser, server)
+    name = browser.execute_script("return window.annotate.frames[window.annotate.current].name")
+    truth = sequence.landmarks[ann.frames[name]["index"]]
+    for x, y in truth[:3]:
+        click_at(browser, x, y)
+    wait_saved(browser)
+    state = "return [window.annotate.point, window.annotate.frames[window.annotate.current].points[2]]"
+    assert browser.execute_script(state)[0] == 3
+    body = browser.find_element("tag name", "body")
+    body.send_keys(Keys.CONTROL, "z")
+    wait_saved(browser)
+    point, third = browser.execute_script(state)
+    assert point == 2 and third is None
+    assert browser.find_element("id", "point").text.startswith("point 3 / 14")
+    body.send_keys(Keys.CONTROL, "y")
+    wait_saved(browser)
+    point, third = browser.execute_script(state)
+    assert point == 3 and third is not None
+    click_at(browser, *truth[3])
+    wait_saved(browser)
+    assert ann.frames[name]["points"][3] is not None and ann.frames[name]["points"][4] is None
 
 
 def request(server, method, path, body=None, token=True, host=None, raw=None, headers=None):
