@@ -202,6 +202,8 @@ def test_a_proposal_on_a_fourth_frame(browser, served, sequence, tmp_path, monke
         ann.drop_frame(n)  # the object hidden: no frame to annotate
     names = sorted(ann.frames, key=lambda n: ann.frames[n]["index"])
     open_page(browser, server)
+    canvas_top = "return document.getElementById('canvas').getBoundingClientRect().top"
+    top = browser.execute_script(canvas_top)
     for k, n in enumerate(names[:3]):  # three frames completed by clicks, the next frame by the arrow key
         assert browser.execute_script("return window.annotate.frames[window.annotate.current].name") == n
         for x, y in sequence.landmarks[ann.frames[n]["index"]]:
@@ -228,6 +230,7 @@ def test_a_proposal_on_a_fourth_frame(browser, served, sequence, tmp_path, monke
     np.testing.assert_allclose(saved[1:], np.array(prop["points"])[1:], atol=1e-3)
     msg = browser.execute_script("return document.getElementById('message').textContent")
     assert "moved" in msg and "% of the object's size" in msg and "kept the 1 point you placed meanwhile" in msg
+    assert browser.execute_script(canvas_top) == top  # the long message moved nothing
     screenshot(browser, tmp_path, "annotate-proposal.png")
 
 
