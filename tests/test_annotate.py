@@ -169,6 +169,12 @@ def test_place_drag_reload_in_the_browser(browser, served, sequence, tmp_path):
     scale = browser.execute_script("return window.annotate.view.s")
     np.testing.assert_allclose(pts, truth, atol=1.0 / scale + 0.05)  # a click lands on a CSS pixel
     assert browser.execute_script("return window.annotate.frames[0].state") == "complete"
+    # a click that misses every point of the complete frame moves none, and says so
+    far = np.array([truth[:, 0].max() + 30, truth[:, 1].min() - 20])
+    click_at(browser, *far)
+    wait_saved(browser)
+    np.testing.assert_allclose(read_pts(ann.dir / f"{name}.pts"), pts, atol=1e-3)
+    assert "drag a point to move it" in browser.find_element(By.ID, "message").text
 
     # drag point 3 by (+12, +6) image pixels
     click_at(browser, *pts[3], hold_to=pts[3] + [12, 6])
