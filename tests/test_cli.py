@@ -53,7 +53,9 @@ def test_fit_end_to_end(trained, sequence, tmp_path, capsys):
     write_pts(start, sequence.landmarks[33] + [6.0, -4.0])
     out = tmp_path / "fit.pts"
     assert main(["fit", str(img), "-m", str(trained), "--init", str(start), "-o", str(out), "--backend", "numpy"]) == 0
-    assert "error" in capsys.readouterr().out
+    said = capsys.readouterr().out
+    # E said with what it is and against what the fit check accepts
+    assert "the squared texture residual summed over" in said and "passes the fit check" in said, said
     assert normalised_error(read_pts(out), sequence.landmarks[33]) < 0.05
 
 

@@ -553,16 +553,24 @@ def cmd_fit(args) -> int:
         init = find_object(fitter.device, frame, args.image)
     res = fitter.fit_from_shape(frame, init)
     write_pts(args.output, res.shape)
+    from .detection import FitCheck
+
+    verdict = FitCheck(model).fit(res)
     if args.overlay:
         from . import render
 
         img = render.to_bgr(frame)
         render.draw_shape(img, init, render.YELLOW, model.contour.closed, points=False)
         render.draw_shape(img, res.shape, render.GREEN, model.contour.closed)
-        render.label(img, f"start (yellow), fit (green): error {res.error:.4g}")
+        render.label(img, f"start (yellow), fit (green): E {verdict.error_ratio:.2f} of the reference, "
+                          f"{'passes' if verdict.good else 'fails'} the fit check")
         render.write_image(args.overlay, img, force=args.force)
-    print(f"{args.output}: error {res.error:.4g} after {res.iterations} iterations"
-          f"{'' if res.converged else ' (stopped at the iteration limit)'}; {res.n_outside} samples off the image")
+    # E in words: eq. 4's sum over the texture pixels, and against what the fit check accepts
+    print(f"{args.output}: E {res.error:.4g} (the squared texture residual summed over {model.n_pixels} pixels; "
+          f"{verdict.error_ratio:.2f} of the training perturbations' median, so it "
+          f"{'passes' if verdict.good else 'fails'} the fit check) after {res.iterations} search iterations"
+          f"{'' if res.converged else ' (all of --max-iter: each still lowered E by more than the stopping tolerance)'}"
+          f"; {res.n_outside} samples off the image")
     return 0
 
 
