@@ -113,3 +113,21 @@ def test_help_has_examples(capsys):
             main([cmd, "--help"])
         assert e.value.code == 0
         assert "examples:" in capsys.readouterr().out
+
+
+def test_plot_ticks_are_round_numbers():
+    from aamtrack.render import axis_ticks
+    for v_max, want in ((198.3, [0, 50, 100, 150]), (0.1, [0, 0.02, 0.04, 0.06, 0.08, 0.1]), (114, [0, 25, 50, 75, 100]),
+                        (0.117, [0, 0.025, 0.05, 0.075, 0.1]), (1199, [0, 250, 500, 750, 1000])):
+        np.testing.assert_allclose(axis_ticks(v_max), want)
+    rng = np.random.default_rng()
+    for v_max in 10.0 ** rng.uniform(-3, 4, 50):
+        t = axis_ticks(v_max)
+        step = t[1] - t[0]
+        mantissa = step / 10 ** np.floor(np.log10(step))
+        assert 2 <= len(t) <= 6 and t[0] == 0 and t[-1] <= v_max * (1 + 1e-9)
+        assert any(np.isclose(mantissa, m) for m in (1, 2, 2.5, 5)), (v_max, t)
+    assert list(axis_ticks(float("nan"))) == [0.0]
+    for n in range(1, 300):  # a frame axis: whole frames, from 0 as in the CSV
+        t = axis_ticks(n, 11, whole=True)
+        assert t[0] == 0 and np.all(t == np.round(t)) and len(t) <= 11 and t[-1] <= n

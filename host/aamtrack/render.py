@@ -126,6 +126,24 @@ def figure_grid(rows: dict, frames, indices, shapes: dict, occluded: dict, close
     return np.vstack(tiles)
 
 
+def axis_ticks(v_max: float, at_most: int = 6, whole: bool = False) -> np.ndarray:
+    """Round tick values from 0 to at most ``v_max``: multiples of 1, 2 or 5 times a power of
+    ten (or 2.5 times), as few steps as keep to ``at_most`` ticks (0, 20, 40, ... rather than 0,
+    49.57, 99.15); ``whole``: whole-number steps only (frames)."""
+    v_max = float(v_max)
+    if not (np.isfinite(v_max) and v_max > 0):
+        return np.array([0.0])
+    raw = v_max / max(at_most - 1, 1)
+    base = 10.0 ** np.floor(np.log10(raw))
+    step = next((m * base for m in (1, 2, 2.5, 5, 10) if m * base >= raw and not (whole and (m * base) % 1)),
+                max(1.0, 10 * base))
+    return np.round(np.arange(0.0, v_max + step * 1e-9, step), 10)
+
+
+def _tick_text(v: float) -> str:
+    return f"{v:.0f}" if v == int(v) else f"{v:g}"
+
+
 def error_plot(errors: dict, occluded_truth: np.ndarray, size=(900, 360), threshold: float = 0.05, y_max: float | None = None,
                ylabel: str = "normalised error") -> np.ndarray:
     """Per-frame normalised error of each tracker, truly occluded frames shaded; BGR image."""
@@ -146,12 +164,12 @@ def error_plot(errors: dict, occluded_truth: np.ndarray, size=(900, 360), thresh
     for t in np.flatnonzero(occluded_truth):
         cv2.rectangle(img, (X(t - 0.5), top), (X(t + 0.5), top + ph), (225, 225, 225), -1)
     cv2.rectangle(img, (left, top), (left + pw, top + ph), (0, 0, 0), 1)
-    for frac in np.linspace(0, 1, 5):
-        v = frac * ymax
+    for v in axis_ticks(ymax):
         cv2.line(img, (left - 4, Y(v)), (left, Y(v)), (0, 0, 0), 1)
-        cv2.putText(img, f"{v:.2f}", (5, Y(v) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    for t in range(0, T, max(1, T // 10)):
-        cv2.putText(img, str(t + 1), (X(t) - 8, top + ph + 15), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, _tick_text(v), (5, Y(v) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    for t in axis_ticks(max(T - 1, 1), 11, whole=True).astype(int):  # frames counted from 0, as in the CSV
+        cv2.line(img, (X(t), top + ph), (X(t), top + ph + 3), (0, 0, 0), 1)
+        cv2.putText(img, str(t), (X(t) - 8, top + ph + 15), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, "frame", (left + pw // 2 - 20, h - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.line(img, (left, Y(threshold)), (left + pw, Y(threshold)), (150, 150, 150), 1, cv2.LINE_AA)
     for i, (name, e) in enumerate(errors.items()):
