@@ -27,6 +27,7 @@ import math
 import re
 import secrets
 import shutil
+import sys
 import threading
 import time
 from pathlib import Path
@@ -563,8 +564,6 @@ class Server(http.server.ThreadingHTTPServer):
     def handle_error(self, request, client_address):
         """A client that went away (a reload while a proposal was being made) is not an error;
         anything else is logged with its traceback, and the server goes on."""
-        import sys
-
         if isinstance(sys.exc_info()[1], ConnectionError):
             log.debug("annotate: %s went away", client_address)
             return

@@ -19,11 +19,14 @@ that give the same bits, a track is the same with the tuning on or off, the cach
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import time
 from contextlib import contextmanager
 from pathlib import Path
+
+log = logging.getLogger(__name__)
 
 #: The particles of a timing call (the first call's, up to this many).
 TUNE_PARTICLES = 1000
@@ -74,9 +77,6 @@ def locked(wait: float | None = None):
     not available, or where another process held it for ``wait`` seconds
     (:data:`LOCK_WAIT_SECONDS`; said in warnings, after :data:`LOCK_NOTICE_SECONDS` and at the
     end): the caller then goes on without the cache."""
-    import logging
-
-    log = logging.getLogger(__name__)
     wait = LOCK_WAIT_SECONDS if wait is None else float(wait)
     path = cache_path()
     lock = path.with_name(path.name + ".lock")

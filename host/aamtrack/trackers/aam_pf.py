@@ -273,8 +273,6 @@ class AAMParticleFilter(Tracker):
         #: frames in a row, since the last good estimate, on which nothing of the object was
         #: seen (the partial-occlusion weights stop at ``UNSEEN_LIMIT``)
         self.unseen = 0
-        #: the residual ``(m,)`` of this frame's refined estimate (``None``: not refined)
-        self._residual = None
 
     @property
     def prepared(self):
@@ -440,20 +438,19 @@ class AAMParticleFilter(Tracker):
     # -- estimate -----------------------------------------------------------------------------------
     def _estimate(self, frame, meas: Measurement, w: np.ndarray):
         """The weighted mean (or best particle), refined by a short search when not occluded;
-        ``(p, c, E or None)``."""
+        ``(p, c, E or None, residual (m,) or None)`` (E and the residual where it was refined)."""
         x = np.hstack([meas.P, meas.C])
         est = pf.weighted_mean(x, w) if self.opt.estimate == "mean" else pf.best_particle(x, w)
         p, c = est[:4], est[4:]
-        error = None
-        self._residual = None  # the refined estimate's, for the fit check
+        error = residual = None
         if self.opt.refine_iterations > 0 and not self.occluded:
             fit = self.fitter.fit(frame, p, c, max_iter=self.opt.refine_iterations)
-            p, c, error, self._residual = fit.pose, fit.appearance, fit.error, fit.residual
+            p, c, error, residual = fit.pose, fit.appearance, fit.error, fit.residual
         scale = sh.pose_scale(p)
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(c)) and scale > 1e-6) and self.p_est is not None:
             # every particle was implausible and the estimate degenerated: keep the last one
-            p, c, error, self._residual = self.p_est, self.c_est, None, None
-        return p, c, error
+            p, c, error, residual = self.p_est, self.c_est, None, None
+        return p, c, error, residual
 
     def _estimate_fits(self, frame, p, c) -> bool:
         """Whether the estimate fits the frame; the next prediction uses the AAM update (eq. 14)
@@ -486,12 +483,12 @@ class AAMParticleFilter(Tracker):
             meas = self._recover(frame, meas)
         weights = self._weights(meas, frame)
         self._update_occlusion(meas)
-        p_est, c_est, error = self._estimate(frame, meas, weights.w)
+        p_est, c_est, error, residual = self._estimate(frame, meas, weights.w)
         self.estimate_fits = self._estimate_fits(frame, p_est, c_est)
         info = {"n_bad": int(np.count_nonzero(meas.bad)), "ess": weights.ess, "degenerate": weights.degenerate,
                 "min_rho": float(meas.rho.min()), "median_rho": median(meas.rho),
                 "n_outside_median": int(median(meas.n_outside))}
-        state, (p_est, c_est, error) = self._judge(frame, meas, p_est, c_est, error, info)
+        state, (p_est, c_est, error) = self._judge(frame, meas, p_est, c_est, error, residual, info)
         self._enter(state, p_est)
         self.p_est, self.c_est = p_est, c_est
         idx = pf.resample(weights.w, self.rng, self.opt.resampler)
@@ -500,15 +497,16 @@ class AAMParticleFilter(Tracker):
         return FrameResult(self.index, self.model.image_shape(p_est, c_est), self.state is not Visibility.SEEN, error,
                            p_est, c_est, info)
 
-    def _judge(self, frame, meas: Measurement, p, c, error, info: dict):
+    def _judge(self, frame, meas: Measurement, p, c, error, residual, info: dict):
         """The frame's :class:`Visibility` (before ``LOST``, which :meth:`_enter` tells) and the
-        estimate ``(p, c, E or None)`` to report with it."""
+        estimate ``(p, c, E or None)`` to report with it (``error``, ``residual``: the refined
+        estimate's, where it was refined)."""
         if self.occluded:
             found = self._found_while_occluded(frame, meas, p, c) if self.opt.verify else None
             # the object as trained is seen again: the occlusion is over
             return (Visibility.OCCLUDED, (p, c, error)) if found is None else (Visibility.SEEN, found)
         if self.opt.verify:
-            checked, residual = (error, self._residual) if error is not None else self._error_of(frame, p, c)
+            checked, residual = (error, residual) if error is not None else self._error_of(frame, p, c)
             verdict = self.check(checked, c, residual)
             info.update(error_ratio=verdict.error_ratio, appearance_sd=verdict.appearance_sd, outliers=verdict.outliers)
             if not verdict.good:
