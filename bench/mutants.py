@@ -103,15 +103,36 @@ MUTANTS = (
            "host/aamtrack/trackers/aam_pf.py",
            "return Visibility.PARTLY_SEEN, (p, c, error)", "return Visibility.SEEN, (p, c, error)",
            ("tests/test_particle_filter.py::test_an_estimate_that_fails_the_fit_check_is_partly_seen",)),
+    Mutant("contour-weighs-the-occluders-edges", "the contour filter keeps eq. 12's weights while it is occluded",
+           "host/aamtrack/trackers/ac.py",
+           "uniform = blind or (occluded and self.opt.uniform_when_occluded)", "uniform = blind",
+           ("tests/test_paper.py::test_paper_ac_aam_with_uniform_weights_under_occlusion_tracks_after_it",)),
+    Mutant("all-bad-weights-not-uniform", "aam-pf keeps eq. 17's weights when every particle fits badly",
+           "host/aamtrack/trackers/aam_pf.py",
+           "if np.all(meas.bad) and self.opt.uniform_when_bad:", "if False:",
+           ("tests/test_paper.py::test_when_every_particle_fits_badly_the_weights_are_uniform_or_eq_17s",)),
+    Mutant("eq-14-resumes-in-paper-mode", "aam-pf resumes eq. 14 under the occlusion flag whatever resume_early says",
+           "host/aamtrack/trackers/aam_pf.py",
+           "if not self.opt.resume_early:", "if False:",
+           ("tests/test_paper.py::test_eq_14_resumes_under_the_occlusion_flag_only_with_resume_early",)),
+    Mutant("field-test-always-passes", "a fit below the field cap passes whatever the illumination field leaves",
+           "host/aamtrack/detection.py",
+           "good = field < self.opt.accept_field", "good = True",
+           ("tests/test_light.py",)),
+    Mutant("no-frame-is-lit", "aam-pf never takes a frame where most particles fit badly for light",
+           "host/aamtrack/trackers/aam_pf.py",
+           "lit = field < self.opt.light_field", "lit = False",
+           ("tests/test_light.py",)),
 )
 
 
 def copy_tree(dest: Path) -> None:
-    """The package, its kernels and the tests, as the working tree has them."""
-    for name in ("host", "kernels", "tests", "pyproject.toml"):
+    """The package, its kernels, the tests and the benchmarks' modules some tests import, as the
+    working tree has them."""
+    for name in ("host", "kernels", "tests", "bench", "pyproject.toml"):
         src = ROOT / name
         if src.is_dir():
-            shutil.copytree(src, dest / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+            shutil.copytree(src, dest / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc", "results"))
         else:
             shutil.copy2(src, dest / name)
 

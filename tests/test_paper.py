@@ -98,3 +98,53 @@ def test_aam_pf_redetects_an_object_that_moved_while_hidden(moved_while_hidden):
     assert states.count("occluded") == 4  # redetect_after - 1, then lost
     back = states.index("lost") + states[states.index("lost"):].index("seen")
     assert res[back].info["redetected"] is True
+
+
+def test_paper_ac_aam_with_uniform_weights_under_occlusion_tracks_after_it(model, sequence):
+    """The paper does not say how the contour filter weighs its particles while it declares an
+    occlusion. Under eq. 12's weights the occluder's edges can drag the contour off (this
+    sequence, 500 particles, seed 0: the paper's AC-AAM tracks none of the frames after the
+    occlusion; bench/paper.py); with uniform weights (``uniform_when_occluded``, the default)
+    the contour random-walks where the object was hidden and the AAM finds it again."""
+    res = run("ac-aam", model, sequence, paper=True, n_particles=500, seed=0, uniform_when_occluded=True)
+    err = errors(res, sequence.landmarks)
+    end = int(np.flatnonzero(sequence.occluded()).max())
+    assert np.mean(err[end + 5:] < TRACKED) >= 0.9
+
+
+def measurement(n, bad, logw):
+    from aamtrack.trackers.aam_pf import Measurement
+
+    return Measurement(np.zeros((n, 4)), np.zeros((n, 2)), np.ones(n), np.ones(n), logw, bad, np.zeros(n, np.int32))
+
+
+@pytest.mark.parametrize("uniform", [True, False])
+def test_when_every_particle_fits_badly_the_weights_are_uniform_or_eq_17s(model, uniform):
+    """``uniform_when_bad`` (the default): the differences in rho of particles that all fit
+    badly are the occluder's, so they weigh the same; off (the paper's): eq. 17's weights."""
+    n = 37
+    pf = make_tracker("aam-pf", model, get_backend("auto"), n_particles=n, seed=0, partial_weights=False,
+                      uniform_when_bad=uniform)
+    logw = -np.random.default_rng().uniform(1.0, 5.0, n)
+    w = pf._weights(measurement(n, np.ones(n, bool), logw)).w
+    expected = np.full(n, 1.0 / n) if uniform else np.exp(logw - logw.max()) / np.exp(logw - logw.max()).sum()
+    np.testing.assert_allclose(w, expected, rtol=1e-12)
+    # where some fit, eq. 17's weights either way
+    some = np.zeros(n, bool)
+    some[:30] = True
+    np.testing.assert_allclose(pf._weights(measurement(n, some, logw)).w, np.exp(logw) / np.exp(logw).sum(), rtol=1e-12)
+
+
+@pytest.mark.parametrize("resume", [True, False])
+def test_eq_14_resumes_under_the_occlusion_flag_only_with_resume_early(model, sequence, resume):
+    """While the flag is up (most particles fit badly) and the estimate itself fits the frame,
+    ``resume_early`` (the default) predicts by eq. 14 again; off (the paper's), eq. 15's random
+    walk goes on until the flag is down."""
+    pf = make_tracker("aam-pf", model, get_backend("auto"), n_particles=100, seed=0, resume_early=resume)
+    frame = sequence.frames[0].astype(np.float32)
+    pf.start(frame, sequence.landmarks[0])
+    pf.occluded = True
+    fh = pf.backend.as_frame(frame)
+    assert pf._estimate_fits(fh, pf.p_est, pf.c_est) is resume
+    pf.occluded = False
+    assert pf._estimate_fits(fh, pf.p_est, pf.c_est) is True

@@ -283,7 +283,7 @@ def test_an_estimate_that_fails_the_fit_check_is_partly_seen(model, sequence):
     frames = sequence.frames.astype(np.float32)
     for verify, expected in ((True, "partly seen"), (False, "seen")):
         pf = AAMParticleFilter(model, be, PFOptions(n_particles=100, seed=0, accept_error=1e-6, accept_light=0.0,
-                                                    verify=verify))
+                                                    accept_field=0.0, verify=verify))
         pf.start(frames[0], sequence.landmarks[0])
         for t in range(1, 4):
             r = pf.step(frames[t])

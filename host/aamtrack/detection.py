@@ -39,9 +39,17 @@ from . import shapes as sh
 from .backends import Backend
 from .device_model import rescore_rows
 from .fitting import FitResult, Fitter
+from .illumination import IlluminationField
 from .model import AppearanceModel
 from .options import AT_LEAST_ONE, COUNT, FRACTION, ITERATIONS, NON_NEGATIVE, ON_OFF, POSITIVE, check_fields, option
 
+
+#: The field tests (of :class:`FitCheck`, and of aam-pf's particles) look at fits whose ``E`` is
+#: below this many times ``E_ref``: a shadow edge across the object raised its true fit to
+#: 1.3-1.6 and the best particles' to 1.9-2.4 (bench/light.py's face-shadow), fits on the wrong
+#: place in clutter are at 3 or more, and a plain occluder (the built-in sequence's board), which
+#: a smooth field would explain, at 3.2.
+FIELD_CAP = 2.5
 
 def verify_option():
     return option(True, "check every fit against the training set (its error and appearance); a frame whose fit "
@@ -73,6 +81,12 @@ def accept_light_option():
                   flag="--accept-light")
 
 
+def accept_field_option():
+    return option(0.3, "... or, once a smooth illumination field is fitted to its residual (a shadow edge, a gain "
+                  "varying over the object), below this fraction, where its E is below "
+                  f"{FIELD_CAP:g} times the median E (0: off)", NON_NEGATIVE, metavar="F", flag="--accept-field")
+
+
 def accept_outliers_option():
     return option(0.12, "the share of a fit's pixels that may be outliers (|r| > 1) for --accept-light",
                   FRACTION, metavar="F", flag="--accept-outliers")
@@ -91,6 +105,7 @@ class CheckOptions:
     accept_appearance: float = accept_appearance_option()
     accept_light: float = accept_light_option()
     accept_outliers: float = accept_outliers_option()
+    accept_field: float = accept_field_option()
 
     def __post_init__(self):
         check_fields(self)
@@ -99,13 +114,15 @@ class CheckOptions:
 @dataclass(frozen=True)
 class Verdict:
     """A fit's verification: ``good``; ``error_ratio`` (``E / E_ref``), ``appearance_sd``
-    (RMS of ``c / sd``) and ``outliers`` (the share of its pixels with ``|r| >``
-    :data:`OUTLIER_RESIDUAL`; NaN where not looked at)."""
+    (RMS of ``c / sd``), ``outliers`` (the share of its pixels with ``|r| >``
+    :data:`OUTLIER_RESIDUAL`) and ``field_ratio`` (the error left by a smooth illumination field
+    over ``E_ref``; :mod:`~aamtrack.illumination`); NaN where not looked at."""
 
     good: bool
     error_ratio: float
     appearance_sd: float
     outliers: float = float("nan")
+    field_ratio: float = float("nan")
 
 
 class FitCheck:
@@ -115,12 +132,15 @@ class FitCheck:
         self.model = model
         self.opt = options or CheckOptions()
         self.e_ref = model.reference_error
+        self.field = IlluminationField(model)
 
     def __call__(self, error: float, appearance: np.ndarray, residual: np.ndarray | None = None) -> Verdict:
         """The verdict of one fit: its ``E``, appearance ``(k,)`` and, where known, its residual
-        ``(m,)``, which lets a fit whose ``E`` is above ``accept_error`` (but below
-        ``accept_light``) pass where few of its pixels are outliers: light, a shadow or blur
-        raise the error of every pixel a little, an occluder that of its own pixels a lot."""
+        ``(m,)``, which lets a fit whose ``E`` is above ``accept_error`` pass where (below
+        ``accept_light``) few of its pixels are outliers: light, a shadow or blur raise the
+        error of every pixel a little, an occluder that of its own pixels a lot; or where (below
+        :data:`FIELD_CAP`) a smooth illumination field leaves less than ``accept_field``: a
+        shadow edge is smooth and multiplicative, an occluder is not."""
         # :meth:`_check` of one fit, in scalars (a tracker checks a fit every frame)
         ratio = float(error) / self.e_ref
         app = float(np.sqrt(np.mean((np.asarray(appearance, dtype=np.float64) / self.model.appearance_sd) ** 2)))
@@ -130,7 +150,11 @@ class FitCheck:
         if plausible and not good and residual is not None and ratio < self.opt.accept_light:
             outliers = float(np.mean(np.abs(residual) > OUTLIER_RESIDUAL))
             good = outliers <= self.opt.accept_outliers
-        return Verdict(bool(good), ratio, app, outliers)
+        field = float("nan")
+        if plausible and not good and residual is not None and self.opt.accept_field > 0 and ratio < FIELD_CAP:
+            field = float(self.field(residual, appearance)) / self.e_ref
+            good = field < self.opt.accept_field
+        return Verdict(bool(good), ratio, app, outliers, field)
 
     def passes(self, E: np.ndarray, C: np.ndarray) -> np.ndarray:
         """The check of many fits at once: ``E (K,)``, ``C (K, k)`` -> ``(K,) bool``."""

@@ -20,15 +20,18 @@ TRACKER_OPTIONS = {"ac": ACOptions, "ac-aam": ACAAMOptions, "aam-pf": PFOptions}
 AAM_SEARCHING = ("aam", "ac-aam", "aam-pf")
 
 
-#: The options that give each tracker exactly as Hoffmann, Herbst and Hunter (2007) wrote it:
-#: aam-pf without the fit check, re-detection, refinement, recovery updates, growing noise,
-#: partial-occlusion weights and hierarchical scoring;
-#: ac-aam with the contour's own occlusion test and no restarts. ``aam`` and ``ac`` are the
-#: paper's already.
+#: The options that give each tracker exactly as Hoffmann, Herbst and Hunter (2007) wrote it
+#: (docs/paper.md): aam-pf without the fit check, re-detection, refinement, recovery updates,
+#: growing noise, partial-occlusion weights, hierarchical scoring, the light test, uniform
+#: weights when every particle fits badly and eq. 14 resumed under the occlusion flag; ac-aam
+#: with the contour's own occlusion test, no restarts, and eq. 12's weights under occlusion
+#: (as ac). ``aam`` is the paper's already.
 PAPER_OPTIONS = {
     "aam-pf": {"verify": False, "redetect_after": 0, "refine_iterations": 0, "recovery_updates": 0,
-               "occlusion_spread": 0.0, "partial_weights": False, "score_subset": 1},
-    "ac-aam": {"verify": False, "restarts": 0},
+               "occlusion_spread": 0.0, "partial_weights": False, "score_subset": 1,
+               "light_field": 0.0, "uniform_when_bad": False, "resume_early": False},
+    "ac-aam": {"verify": False, "restarts": 0, "uniform_when_occluded": False},
+    "ac": {"uniform_when_occluded": False},
 }
 
 

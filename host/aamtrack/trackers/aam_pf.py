@@ -58,8 +58,9 @@ from .. import shapes as sh
 from ..backends import Backend
 from ..checks import check_memory
 from ..device_model import DeviceModel
-from ..detection import (CheckOptions, FitCheck, accept_appearance_option, accept_error_option, accept_light_option,
-                         accept_outliers_option, redetect_after_option, redetect_every_option, verify_option)
+from ..detection import (FIELD_CAP, CheckOptions, FitCheck, accept_appearance_option, accept_error_option,
+                         accept_light_option, accept_field_option, accept_outliers_option, redetect_after_option,
+                         redetect_every_option, verify_option)
 from ..fitting import DEFAULT_MAX_ITER, TRACKING_TOL, Fitter
 from ..model import AppearanceModel, apply_update
 from ..options import COUNT, FRACTION, ITERATIONS, NON_NEGATIVE, ON_OFF, POSITIVE, check_fields, option, with_overrides
@@ -140,9 +141,21 @@ class PFOptions:
     accept_appearance: float = accept_appearance_option()
     accept_light: float = accept_light_option()
     accept_outliers: float = accept_outliers_option()
+    accept_field: float = accept_field_option()
     partial_weights: bool = option(True, "when every particle fits badly, weigh them by the robust error where the "
                                    "best still has most of its pixels fitting (a partial occlusion; off: uniform "
                                    "weights, the paper's)", choices=ON_OFF)
+    light_field: float = option(0.3, "where most particles fit badly, the best few are judged again once a smooth "
+                                "illumination field is fitted to their residual: where one of them is then below "
+                                "this fraction of the median E, the frame is lit (a shadow edge, a gain varying over "
+                                "the object), not occluded (0: off, the paper's test alone)", NON_NEGATIVE,
+                                metavar="F")
+    uniform_when_bad: bool = option(True, "when every particle fits badly, they weigh the same and random-walk: the "
+                                    "differences in rho are then the occluder's texture (off: eq. 17's weights on "
+                                    "every frame, the paper's)", choices=ON_OFF)
+    resume_early: bool = option(True, "while the occlusion flag is up, the prediction follows the AAM update (eq. 14) "
+                                "again as soon as the estimate itself fits (off: the random walk of eq. 15 until "
+                                "no more than half the particles fit badly, the paper's)", choices=ON_OFF)
     redetect_after: int = redetect_after_option()
     redetect_every: int = redetect_every_option()
     seed: int = seed_option()
@@ -236,6 +249,10 @@ class AAMParticleFilter(Tracker):
     #: Frames in a row with nothing of the object seen after which the partial-occlusion
     #: weights wait for the next good estimate.
     UNSEEN_LIMIT = 3
+    #: the best particles (by rho) judged again with an illumination field where most fit badly
+    FIELD_PROBE = 8
+    #: on a lit frame, the best particles (by rho) weighed by the error the field leaves
+    FIELD_RESCORE = 64
     #: The robust error, in units of ``m sigma_p^2``, below which part of the object is seen.
     PARTIAL_LIMIT = 0.7
 
@@ -265,7 +282,8 @@ class AAMParticleFilter(Tracker):
         #: whether the last estimate fits the frame (then the next prediction uses eq. 14)
         self.estimate_fits = True
         self.check = FitCheck(model, CheckOptions(self.opt.accept_error, self.opt.accept_appearance,
-                                                  self.opt.accept_light, self.opt.accept_outliers))
+                                                  self.opt.accept_light, self.opt.accept_outliers,
+                                                  self.opt.accept_field))
         #: frames reported occluded in a row, the last scale reported as the object, the global search
         self.relocator = Relocator(self.fitter, self.check, self.opt.redetect_after, self.opt.redetect_every)
         #: what the last frame was made of (:class:`Visibility`)
@@ -390,7 +408,7 @@ class AAMParticleFilter(Tracker):
             self.unseen = 0 if robust is not None else self.unseen + 1
             if robust is not None:
                 return pf.normalise(np.where(np.isfinite(meas.logw), -robust / self.opt.sigma**2, -np.inf))
-        if np.all(meas.bad):
+        if np.all(meas.bad) and self.opt.uniform_when_bad:
             # Every particle is an outlier: the frame says nothing about where the object is
             # (the differences in rho are the occluder's texture), so the weights stay uniform
             # and the cloud keeps random-walking around where the object was last seen.
@@ -428,6 +446,34 @@ class AAMParticleFilter(Tracker):
         # (as resolve_options does for --error robust)
         return np.log1p(E / (0.5 * m.n_pixels * sp2))
 
+    def _field_ratio(self, frame, meas: Measurement) -> float:
+        """Where most particles fit badly: the least error a smooth illumination field leaves
+        of the best :attr:`FIELD_PROBE` plausible ones whose ``E`` is below
+        :data:`~aamtrack.detection.FIELD_CAP` times ``E_ref``, over ``E_ref``
+        (:mod:`~aamtrack.illumination`); NaN where not looked at."""
+        if self.opt.light_field <= 0 or np.count_nonzero(meas.bad) <= len(meas.bad) / 2:
+            return float("nan")
+        few = np.argsort(meas.rho)[:self.FIELD_PROBE]
+        # plausible, and not so far off that a field would explain an occluder's flat texture
+        few = few[np.isfinite(meas.logw[few]) & (meas.E[few] < FIELD_CAP * self.model.reference_error)]
+        if len(few) == 0:
+            return float("nan")
+        res = self.fitter.residuals(frame, meas.P[few], meas.C[few])
+        return float(np.nanmin(self.check.field(res.r, meas.C[few]), initial=np.inf)) / self.model.reference_error
+
+    def _lit_weights(self, frame, meas: Measurement) -> pf.Weights:
+        """The weights of a lit frame: the best :attr:`FIELD_RESCORE` particles by rho weighed by
+        the Lorentzian (eq. 16, 17) of the error a smooth illumination field leaves of theirs, the
+        others none. The shadow's error, which eq. 4 counts, would rank the particles by how much
+        of the shadow they cover rather than by how well they fit."""
+        few = np.argsort(meas.rho)[:self.FIELD_RESCORE]
+        few = few[np.isfinite(meas.logw[few])]
+        res = self.fitter.residuals(frame, meas.P[few], meas.C[few])
+        E = self.check.field(res.r, meas.C[few])
+        logw = np.full(len(meas.rho), -np.inf)
+        logw[few] = -np.log1p(E / (2.0 * self.opt.sigma_s**2)) / self.opt.sigma**2
+        return pf.normalise(logw)
+
     def _update_occlusion(self, meas: Measurement) -> None:
         n_bad = int(np.count_nonzero(meas.bad))
         self.occluded = n_bad > len(meas.bad) / 2
@@ -458,6 +504,8 @@ class AAMParticleFilter(Tracker):
         fits again (the object reappears)."""
         if not self.occluded:
             return True
+        if not self.opt.resume_early:
+            return False
         est = self._measure(frame, p[None], c[None])
         return not bool(est.bad[0])
 
@@ -481,13 +529,18 @@ class AAMParticleFilter(Tracker):
     def _finish(self, frame, meas: Measurement) -> FrameResult:
         if self.occluded:
             meas = self._recover(frame, meas)
-        weights = self._weights(meas, frame)
+        field = self._field_ratio(frame, meas)
+        lit = field < self.opt.light_field
+        if lit:
+            # the best particles fit once the light is allowed for: only the implausible are bad
+            meas = replace(meas, bad=~np.isfinite(meas.logw))
+        weights = self._lit_weights(frame, meas) if lit else self._weights(meas, frame)
         self._update_occlusion(meas)
         p_est, c_est, error, residual = self._estimate(frame, meas, weights.w)
         self.estimate_fits = self._estimate_fits(frame, p_est, c_est)
         info = {"n_bad": int(np.count_nonzero(meas.bad)), "ess": weights.ess, "degenerate": weights.degenerate,
                 "min_rho": float(meas.rho.min()), "median_rho": median(meas.rho),
-                "n_outside_median": int(median(meas.n_outside))}
+                "n_outside_median": int(median(meas.n_outside)), "particle_field": field}
         state, (p_est, c_est, error) = self._judge(frame, meas, p_est, c_est, error, residual, info)
         self._enter(state, p_est)
         self.p_est, self.c_est = p_est, c_est
@@ -508,7 +561,8 @@ class AAMParticleFilter(Tracker):
         if self.opt.verify:
             checked, residual = (error, residual) if error is not None else self._error_of(frame, p, c)
             verdict = self.check(checked, c, residual)
-            info.update(error_ratio=verdict.error_ratio, appearance_sd=verdict.appearance_sd, outliers=verdict.outliers)
+            info.update(error_ratio=verdict.error_ratio, appearance_sd=verdict.appearance_sd, outliers=verdict.outliers,
+                        field_ratio=verdict.field_ratio)
             if not verdict.good:
                 # most particles fit, but the estimate is not the object as trained
                 return Visibility.PARTLY_SEEN, (p, c, error)

@@ -24,7 +24,7 @@ from ..checks import check_memory
 from ..contours import BSpline, ShapeSpace, unit_normals
 from ..edgemap import EdgeMapper, direction_masks
 from ..model import AppearanceModel
-from ..options import COUNT, FRACTION, NON_NEGATIVE, POSITIVE, check_fields, option, with_overrides
+from ..options import COUNT, FRACTION, NON_NEGATIVE, ON_OFF, POSITIVE, check_fields, option, with_overrides
 from .base import (FrameResult, Tracker, particles_option, resampler_option, rotation_noise_option, scale_noise_option,
                    seed_option, translation_noise_option)
 
@@ -58,6 +58,9 @@ class ACOptions:
     canny_low: float | None = option(None, "Canny low threshold", NON_NEGATIVE, default_text="half the high one")
     canny_high: float | None = option(None, "Canny high threshold", NON_NEGATIVE,
                                       default_text="4x the frame's median gradient magnitude")
+    uniform_when_occluded: bool = option(True, "while the contour is occluded its particles weigh the same and only "
+                                         "random-walk, since the edges found are the occluder's (off: eq. 12's "
+                                         "weights on every frame, the paper's)", choices=ON_OFF)
     resampler: str = resampler_option()
     seed: int = seed_option()
 
@@ -166,7 +169,8 @@ class ACTracker(Tracker):
         occluded = blind or total > self.opt.occlusion_fraction * n * M
         # Under occlusion the edges found belong to the occluder: weighting by them would drag
         # the contour along with it, so the particles keep equal weights and only random-walk.
-        weights = pf.normalise(np.zeros(n) if occluded else -(d / self.sigma) ** 2)
+        uniform = blind or (occluded and self.opt.uniform_when_occluded)
+        weights = pf.normalise(np.zeros(n) if uniform else -(d / self.sigma) ** 2)
         est = pf.weighted_mean(X, weights.w)
         self.last_particles, self.last_weights = X, weights.w
         self.velocity = est - self.estimate

@@ -33,7 +33,8 @@ from .. import shapes as sh
 from ..backends import Backend
 from ..device_model import DeviceModel
 from ..detection import (CheckOptions, FitCheck, accept_appearance_option, accept_error_option, accept_light_option,
-                         accept_outliers_option, redetect_after_option, redetect_every_option, verify_option)
+                         accept_field_option, accept_outliers_option, redetect_after_option, redetect_every_option,
+                         verify_option)
 from ..fitting import DEFAULT_MAX_ITER, Fitter
 from ..model import AppearanceModel
 from ..options import ITERATIONS, option, with_overrides
@@ -59,6 +60,7 @@ class ACAAMOptions(ACOptions):
     accept_appearance: float = accept_appearance_option()
     accept_light: float = accept_light_option()
     accept_outliers: float = accept_outliers_option()
+    accept_field: float = accept_field_option()
     restarts: int = option(2, "while occluded, the searches started each frame from the best places near where the "
                            "object was last seen (0: none; with --verify off: the best contour particles on the frame "
                            "an occlusion ends)", ITERATIONS, metavar="K")
@@ -91,7 +93,8 @@ class ACAAMTracker(Tracker):
         self.backend = self.device.backend
         self.ac = ACTracker(model, self.backend, self.opt)
         self.check = FitCheck(model, CheckOptions(self.opt.accept_error, self.opt.accept_appearance,
-                                                  self.opt.accept_light, self.opt.accept_outliers))
+                                                  self.opt.accept_light, self.opt.accept_outliers,
+                                                  self.opt.accept_field))
         self.index = -1
         self.was_occluded = False
         #: frames in a row without a good fit, the last good fit's scale, the global search
