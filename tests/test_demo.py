@@ -25,15 +25,17 @@ def frame_count(path):
 @pytest.mark.slow
 def test_demo_writes_every_output(tmp_path, capsys):
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--quick", "-q"]) == 0
+    assert main(["demo", "--out", str(out), "--quick", "--paper", "-q"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     truth = synthetic.make_sequence(seed=0)
     report = (out / "report.md").read_text()
     fig = cv2.imread(str(out / "figure.png"))
-    assert fig.shape[0] == 3 * 240 and fig.shape[1] == 6 * 320  # three trackers x the paper's six frames
-    for row, name in enumerate(("aam", "ac-aam", "aam-pf")):
-        frames, occ, shapes = read_track(out / f"track_{name}.csv")
-        assert len(frames) == 115 and frame_count(out / f"overlay_{name}.mp4") == 115
+    # the three trackers' defaults and the paper's ac-aam and aam-pf x the paper's six frames
+    assert fig.shape[0] == 5 * 240 and fig.shape[1] == 6 * 320
+    for row, name in enumerate(("aam", "ac-aam", "aam-pf", "ac-aam --paper", "aam-pf --paper")):
+        stem = name.replace(" --", "-")
+        frames, occ, shapes = read_track(out / f"track_{stem}.csv")
+        assert len(frames) == 115 and frame_count(out / f"overlay_{stem}.mp4") == 115
         # the summary's numbers are those of the CSV against the ground truth, computed again here
         s = score_track(shapes, occ, truth.landmarks, truth.occluded()).summary()
         for key in ("tracked_before", "tracked_outside", "tracked_after", "estimated_fraction"):
@@ -53,6 +55,10 @@ def test_demo_writes_every_output(tmp_path, capsys):
     t = summary["trackers"]
     # the particle filter tracks after the occlusion; the deterministic tracker does not
     assert t["aam-pf"]["tracked_after"] >= 0.9 and t["aam"]["tracked_after"] < 0.2
+    # the paper's aam-pf flags the occlusion; the paper's ac-aam has no estimate under it
+    assert t["aam-pf --paper"]["occlusion_recall"] >= 0.9 and t["aam-pf --paper"]["estimated_fraction"] == 1.0
+    assert t["ac-aam --paper"]["estimated_fraction"] < 1.0
+    assert "Rows marked --paper" in report
 
 
 def test_track_overlay_and_plot_and_fit_overlay(sequence_files, tmp_path):

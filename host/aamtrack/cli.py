@@ -52,7 +52,8 @@ EXAMPLES_FIT = """examples:
 
 EXAMPLES_DEMO = """examples:
   aamtrack demo                      # writes ./aamtrack-demo
-  aamtrack demo --out /tmp/demo --quick"""
+  aamtrack demo --out /tmp/demo --quick
+  aamtrack demo --paper              # also the paper's ac-aam and aam-pf, as written"""
 
 
 def _arg_type(kind):
@@ -325,6 +326,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="aamtrack-demo", metavar="DIR", help="output folder (default ./aamtrack-demo)")
     p.add_argument("--quick", action="store_true", help="fewer particles and iterations (for tests)")
     p.add_argument("--seed", type=_SEED, default=0, help="seed of the sequence's noise and the trackers (default 0)")
+    p.add_argument("--paper", action="store_true",
+                   help="also run ac-aam and aam-pf exactly as the paper wrote them (as track --paper), beside the "
+                   "defaults, with rows marked --paper in the table")
     _add_backend(p)
     _add_common(p)
     return parser
@@ -578,7 +582,7 @@ def cmd_demo(args) -> int:
     from .demo import run_demo
 
     run_demo(args.out, quick=args.quick, seed=args.seed, backend=_backend(args), quiet=args.quiet,
-             show_progress=_show_progress(args))
+             show_progress=_show_progress(args), paper=args.paper)
     return 0
 
 

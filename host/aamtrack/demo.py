@@ -51,10 +51,31 @@ def format_table(rows: dict) -> str:
 QUICK_PARTICLES = {"aam-pf": 300, "ac-aam": 200, "ac": 200}
 
 
+#: The trackers whose paper mode differs from their defaults (``aam`` is the paper's already).
+PAPER_TRACKERS = ("ac-aam", "aam-pf")
+
+
+def demo_runs(trackers=DEMO_TRACKERS, paper: bool = False) -> list[tuple[str, str, bool]]:
+    """``(label, tracker, paper)`` of each run: the trackers with their defaults and, with
+    ``paper``, those of :data:`PAPER_TRACKERS` among them again as the paper wrote them
+    (``"aam-pf --paper"``)."""
+    runs = [(name, name, False) for name in trackers]
+    if paper:
+        runs += [(f"{name} --paper", name, True) for name in trackers if name in PAPER_TRACKERS]
+    return runs
+
+
+def file_stem(label: str) -> str:
+    """``"aam-pf --paper"`` -> ``"aam-pf-paper"``: a run's name in its files."""
+    return label.replace(" --", "-")
+
+
 def run_demo(out="aamtrack-demo", quick: bool = False, seed: int = 0, backend: str = "auto", device=None,
-             quiet: bool = False, show_progress=None, trackers=DEMO_TRACKERS) -> dict:
-    """Run the demo into folder ``out``; returns the per-tracker summaries. ``backend``: a
-    :class:`~aamtrack.backends.Backend`, or its name (with ``device``) for ``get_backend``."""
+             quiet: bool = False, show_progress=None, trackers=DEMO_TRACKERS, paper: bool = False) -> dict:
+    """Run the demo into folder ``out``; returns the per-run summaries, by label (the tracker's
+    name; with ``paper``, also ``"<name> --paper"`` for the paper's ac-aam and aam-pf, see
+    :func:`demo_runs`). ``backend``: a :class:`~aamtrack.backends.Backend`, or its name (with
+    ``device``) for ``get_backend``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     seq = synthetic.make_sequence(seed=seed)
@@ -68,23 +89,25 @@ def run_demo(out="aamtrack-demo", quick: bool = False, seed: int = 0, backend: s
     be = backend if isinstance(backend, Backend) else get_backend(backend, device=device)
     results, shapes_by, occ_by, errors_by, contours_by = {}, {}, {}, {}, {}
     paths = {"model": str(out / "model.npz"), "sequence": files["video"]}
-    for name in trackers:
+    runs = demo_runs(trackers, paper)
+    for label, name, paper_mode in runs:
         opts = {}
         if name in TRACKER_OPTIONS:  # the options' defaults, fewer particles when quick
             opts = dict(seed=seed, **({"n_particles": QUICK_PARTICLES[name]} if quick else {}))
-        tracker = make_tracker(name, model, be, **opts)
+        tracker = make_tracker(name, model, be, paper=paper_mode, **opts)
         source = FrameSource.open(files["video"])
-        csv = out / f"track_{name}.csv"
+        csv = out / f"track_{file_stem(label)}.csv"
         writer = TrackWriter(csv, model.n_points)
-        video = render.OverlayWriter(out / f"overlay_{name}.mp4", fps=source.fps)
-        bar = Progress(f"{name:>7}", source.reported_count, enabled=False if quiet else show_progress)
+        video = render.OverlayWriter(out / f"overlay_{file_stem(label)}.mp4", fps=source.fps)
+        bar = Progress(f"{label:>7}", source.reported_count, enabled=False if quiet else show_progress)
+        colour = render.COLOURS.get(label, render.COLOURS.get(name, render.GREEN))
         t0 = time.perf_counter()
         contours = []
         for frame, res in tracker.track_with_frames(source, init):
             writer.write(res.index, res.occluded, res.shape)
             contours.append(res.info.get("contour"))
-            video.write(render.annotate(frame, res.index, res.shape, res.occluded, render.COLOURS.get(name, render.GREEN),
-                                        model.contour.closed, contours[-1], title=name))
+            video.write(render.annotate(frame, res.index, res.shape, res.occluded, colour, model.contour.closed,
+                                        contours[-1], title=label))
             bar.update(res.index + 1)
         dt = time.perf_counter() - t0
         bar.close()
@@ -94,15 +117,16 @@ def run_demo(out="aamtrack-demo", quick: bool = False, seed: int = 0, backend: s
         sc = score_track(shapes, occ, seq.landmarks, seq.occluded())
         s = sc.summary()
         s["fps"] = len(shapes) / dt
-        results[name] = s
-        shapes_by[name] = [None if not np.all(np.isfinite(x)) else x for x in shapes]
-        occ_by[name] = occ
-        errors_by[name] = sc.errors
-        contours_by[name] = contours if any(c is not None for c in contours) else None
-        paths[f"track_{name}"] = str(csv)
-        paths[f"overlay_{name}"] = str(video.path)
+        results[label] = s
+        shapes_by[label] = [None if not np.all(np.isfinite(x)) else x for x in shapes]
+        occ_by[label] = occ
+        errors_by[label] = sc.errors
+        contours_by[label] = contours if any(c is not None for c in contours) else None
+        paths[f"track_{file_stem(label)}"] = str(csv)
+        paths[f"overlay_{file_stem(label)}"] = str(video.path)
     idx = [f - 1 for f in FIGURE_FRAMES]
-    fig = render.figure_grid(list(trackers), seq.frames, idx, shapes_by, occ_by, model.contour.closed, contours_by)
+    fig = render.figure_grid([label for label, _, _ in runs], seq.frames, idx, shapes_by, occ_by, model.contour.closed,
+                             contours_by)
     paths["figure"] = str(render.write_image(out / "figure.png", fig))
     plot = render.error_plot(errors_by, seq.occluded())
     paths["error_plot"] = str(render.write_image(out / "errors.png", plot))
@@ -117,8 +141,11 @@ def run_demo(out="aamtrack-demo", quick: bool = False, seed: int = 0, backend: s
         "Normalised error: RMS point error over the square root of the ground-truth bounding-box area; "
         "a frame is tracked ('ok') when it is below 0.05.", "",
         table, "",
-        "![figure](figure.png)", "", "![errors](errors.png)", "",
     ]
+    if paper:
+        report += ["Rows marked --paper: the tracker exactly as Hoffmann, Herbst and Hunter (2007) wrote it "
+                   "(`--paper`); the others: its defaults, with the additions listed in docs/paper.md.", ""]
+    report += ["![figure](figure.png)", "", "![errors](errors.png)", ""]
     atomic_write_text(out / "report.md", "\n".join(report))
     paths["report"] = str(out / "report.md")
     atomic_write_text(out / "summary.json", json.dumps({"trackers": results, "paths": paths}, indent=2, default=float))

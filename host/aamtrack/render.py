@@ -18,7 +18,8 @@ GREEN = (60, 200, 60)
 WHITE = (255, 255, 255)
 RED = (40, 40, 230)
 YELLOW = (0, 210, 230)
-COLOURS = {"aam": (40, 40, 230), "aam-pf": (60, 200, 60), "ac-aam": (230, 160, 40), "ac": (0, 210, 230), "truth": (200, 200, 200)}
+COLOURS = {"aam": (40, 40, 230), "aam-pf": (60, 200, 60), "ac-aam": (230, 160, 40), "ac": (0, 210, 230), "truth": (200, 200, 200),
+           "aam-pf --paper": (30, 110, 30), "ac-aam --paper": (170, 60, 170)}
 
 
 def to_bgr(frame: np.ndarray) -> np.ndarray:
