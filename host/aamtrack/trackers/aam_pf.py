@@ -250,9 +250,9 @@ class AAMParticleFilter(Tracker):
     #: weights wait for the next good estimate.
     UNSEEN_LIMIT = 3
     #: the best particles (by rho) judged again with an illumination field where most fit badly
-    FIELD_PROBE = 8
+    FIELD_PROBE = 4
     #: on a lit frame, the best particles (by rho) weighed by the error the field leaves
-    FIELD_RESCORE = 64
+    FIELD_RESCORE = 24
     #: The robust error, in units of ``m sigma_p^2``, below which part of the object is seen.
     PARTIAL_LIMIT = 0.7
 
