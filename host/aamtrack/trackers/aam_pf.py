@@ -509,11 +509,12 @@ class AAMParticleFilter(Tracker):
         est = self._measure(frame, p[None], c[None])
         return not bool(est.bad[0])
 
-    def _found_while_occluded(self, frame, meas: Measurement, p, c):
+    def _found_while_occluded(self, frame, meas: Measurement, p, c, info: dict):
         """While most particles fit badly: the estimate ``p, c`` (or, where it does not fit, the
         best particle), refined by the short search, where it passes the fit check:
-        ``(p, c, E)``; else ``None``. As an occluder leaves, the cloud lags on its edge and only
-        the few recovered particles fit, but they can be the object again."""
+        ``(p, c, E)``; else ``None`` (the check's verdict goes into ``info``). As an occluder
+        leaves, the cloud lags on its edge and only the few recovered particles fit, but they
+        can be the object again."""
         if not self.estimate_fits:
             best = int(np.argmin(meas.rho))
             if meas.bad[best]:
@@ -524,7 +525,10 @@ class AAMParticleFilter(Tracker):
             p, c, error, residual = fit.pose, fit.appearance, fit.error, fit.residual
         else:
             error, residual = self._error_of(frame, p, c)
-        return (p, c, error) if self.check(error, c, residual).good else None
+        verdict = self.check(error, c, residual)
+        info.update(error_ratio=verdict.error_ratio, appearance_sd=verdict.appearance_sd, outliers=verdict.outliers,
+                    field_ratio=verdict.field_ratio)
+        return (p, c, error) if verdict.good else None
 
     def _finish(self, frame, meas: Measurement) -> FrameResult:
         if self.occluded:
@@ -555,7 +559,7 @@ class AAMParticleFilter(Tracker):
         estimate ``(p, c, E or None)`` to report with it (``error``, ``residual``: the refined
         estimate's, where it was refined)."""
         if self.occluded:
-            found = self._found_while_occluded(frame, meas, p, c) if self.opt.verify else None
+            found = self._found_while_occluded(frame, meas, p, c, info) if self.opt.verify else None
             # the object as trained is seen again: the occlusion is over
             return (Visibility.OCCLUDED, (p, c, error)) if found is None else (Visibility.SEEN, found)
         if self.opt.verify:
