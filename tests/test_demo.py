@@ -137,3 +137,19 @@ def test_plot_ticks_are_round_numbers():
     for n in range(1, 300):  # a frame axis: whole frames, from 0 as in the CSV
         t = axis_ticks(n, 11, whole=True)
         assert t[0] == 0 and np.all(t == np.round(t)) and len(t) <= 11 and t[-1] <= n
+
+
+def test_the_error_plot_shows_every_tracker_where_their_curves_coincide():
+    """Curves a few thousandths apart under one that is lost: on the log axis each is drawn,
+    each thinner than the one before, so every tracker's colour shows."""
+    from aamtrack.render import error_plot, log_ticks
+
+    assert list(log_ticks(1e-3, 1.0)) == pytest.approx([1e-3, 1e-2, 1e-1, 1.0])
+    T = 115
+    rng = np.random.default_rng()
+    base = rng.uniform(0.002, 0.01, T)
+    errors = {"aam": np.r_[base[:60], np.ones(T - 60)], "ac-aam": base * 1.05, "aam-pf": base}
+    img = error_plot(errors, np.zeros(T, bool), y_max=1.0, log_from=1e-3)
+    for name in errors:
+        drawn = np.all(np.abs(img.astype(int) - COLOURS[name]) <= 2, axis=2)
+        assert drawn.sum() > 100, name

@@ -128,7 +128,7 @@ def run_demo(out="aamtrack-demo", quick: bool = False, seed: int = 0, backend: s
     fig = render.figure_grid([label for label, _, _ in runs], seq.frames, idx, shapes_by, occ_by, model.contour.closed,
                              contours_by)
     paths["figure"] = str(render.write_image(out / "figure.png", fig))
-    plot = render.error_plot(errors_by, seq.occluded())
+    plot = render.error_plot(errors_by, seq.occluded(), y_max=1.0, log_from=1e-3, ylabel="normalised error (log scale)")
     paths["error_plot"] = str(render.write_image(out / "errors.png", plot))
     table = format_table(results)
     occ_frames = np.flatnonzero(seq.occluded())

@@ -46,7 +46,14 @@ def draw_shape(img: np.ndarray, shape, colour=GREEN, closed: bool = True, points
 
 
 def label(img: np.ndarray, text: str, org=(5, 15), colour=WHITE, scale: float = 0.45) -> np.ndarray:
-    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
+    """``text`` at ``org`` (its baseline's left end, pixels) on a dark translucent box: legible
+    on any background, where an outline drawn around each letter runs the letters together."""
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    x0, y0 = max(org[0] - 3, 0), max(org[1] - th - 3, 0)
+    x1, y1 = min(org[0] + tw + 3, img.shape[1]), min(org[1] + base + 1, img.shape[0])
+    if x1 > x0 and y1 > y0:
+        box = img[y0:y1, x0:x1]
+        box[:] = (0.35 * box).astype(img.dtype)
     cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
     return img
 
@@ -127,6 +134,12 @@ def figure_grid(rows: dict, frames, indices, shapes: dict, occluded: dict, close
     return np.vstack(tiles)
 
 
+def log_ticks(v_min: float, v_max: float) -> np.ndarray:
+    """The powers of ten from ``v_min`` to ``v_max`` (both positive), for a logarithmic axis."""
+    lo, hi = int(np.ceil(np.log10(v_min) - 1e-9)), int(np.floor(np.log10(v_max) + 1e-9))
+    return 10.0 ** np.arange(lo, hi + 1)
+
+
 def axis_ticks(v_max: float, at_most: int = 6, whole: bool = False) -> np.ndarray:
     """Round tick values from 0 to at most ``v_max``: multiples of 1, 2 or 5 times a power of
     ten (or 2.5 times), as few steps as keep to ``at_most`` ticks (0, 20, 40, ... rather than 0,
@@ -146,8 +159,10 @@ def _tick_text(v: float) -> str:
 
 
 def error_plot(errors: dict, occluded_truth: np.ndarray, size=(900, 360), threshold: float = 0.05, y_max: float | None = None,
-               ylabel: str = "normalised error") -> np.ndarray:
-    """Per-frame normalised error of each tracker, truly occluded frames shaded; BGR image."""
+               ylabel: str = "normalised error", log_from: float | None = None) -> np.ndarray:
+    """Per-frame normalised error of each tracker, truly occluded frames shaded; BGR image.
+    ``log_from``: a logarithmic axis from there to ``y_max`` (errors below it drawn at it), so
+    that trackers a few thousandths apart do not hide one another under one that is lost."""
     w, h = size
     left, right, top, bottom = 60, 130, 20, 40
     img = np.full((h, w, 3), 255, np.uint8)
@@ -160,12 +175,16 @@ def error_plot(errors: dict, occluded_truth: np.ndarray, size=(900, 360), thresh
         return int(left + pw * t / max(T - 1, 1))
 
     def Y(v):
+        if log_from is not None:
+            f = np.log(np.clip(v, log_from, ymax) / log_from) / np.log(ymax / log_from)
+            return int(top + ph * (1 - f))
         return int(top + ph * (1 - min(v, ymax) / ymax))
 
     for t in np.flatnonzero(occluded_truth):
         cv2.rectangle(img, (X(t - 0.5), top), (X(t + 0.5), top + ph), (225, 225, 225), -1)
     cv2.rectangle(img, (left, top), (left + pw, top + ph), (0, 0, 0), 1)
-    for v in axis_ticks(ymax):
+    ticks = axis_ticks(ymax) if log_from is None else log_ticks(log_from, ymax)
+    for v in ticks:
         cv2.line(img, (left - 4, Y(v)), (left, Y(v)), (0, 0, 0), 1)
         cv2.putText(img, _tick_text(v), (5, Y(v) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     for t in axis_ticks(max(T - 1, 1), 11, whole=True).astype(int):  # frames counted from 0, as in the CSV
@@ -173,8 +192,11 @@ def error_plot(errors: dict, occluded_truth: np.ndarray, size=(900, 360), thresh
         cv2.putText(img, str(t), (X(t) - 8, top + ph + 15), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, "frame", (left + pw // 2 - 20, h - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.line(img, (left, Y(threshold)), (left + pw, Y(threshold)), (150, 150, 150), 1, cv2.LINE_AA)
+    n = len(errors)
     for i, (name, e) in enumerate(errors.items()):
         col = COLOURS.get(name, [(200, 80, 40), (40, 120, 230), (0, 0, 0)][i % 3])
+        # each curve thinner than the one before, over it: where two coincide, both show
+        width = 2 + int(round(4 * (n - 1 - i) / max(n - 1, 1)))
         prev = None
         for t, v in enumerate(e):
             if not np.isfinite(v):
@@ -182,9 +204,9 @@ def error_plot(errors: dict, occluded_truth: np.ndarray, size=(900, 360), thresh
                 continue
             pt = (X(t), Y(v))
             if prev is not None:
-                cv2.line(img, prev, pt, col, 2, cv2.LINE_AA)
+                cv2.line(img, prev, pt, col, width, cv2.LINE_AA)
             prev = pt
-        cv2.line(img, (left + pw + 10, top + 15 + 20 * i), (left + pw + 30, top + 15 + 20 * i), col, 2)
+        cv2.line(img, (left + pw + 10, top + 15 + 20 * i), (left + pw + 30, top + 15 + 20 * i), col, width)
         cv2.putText(img, name, (left + pw + 35, top + 19 + 20 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.rectangle(img, (left + pw + 10, top + 15 + 20 * len(errors) - 6), (left + pw + 30, top + 15 + 20 * len(errors) + 6), (225, 225, 225), -1)
     cv2.putText(img, "occluded", (left + pw + 35, top + 19 + 20 * len(errors)), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
