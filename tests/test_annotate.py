@@ -415,3 +415,27 @@ def test_a_client_that_goes_away_is_not_an_error(served, caplog):
             server.handle_error(None, ("127.0.0.1", 2))
     errors = [r for r in caplog.records if r.levelno >= logging.ERROR]
     assert len(errors) == 1 and "127.0.0.1" in errors[0].getMessage()
+
+
+def test_a_proposal_that_fails_the_fit_check_places_nothing_and_says_so(browser, served, sequence):
+    """On a frame where the object is hidden the provisional fit fails the check: the page places
+    no point (they would train the model on the occluder) and says the frame looks occluded."""
+    ann, server = served
+    for n in list(ann.frames):
+        if sequence.occluded_fraction[ann.frames[n]["index"]] > 0.1:
+            ann.drop_frame(n)
+    names = sorted(ann.frames, key=lambda n: ann.frames[n]["index"])
+    for n in names[:3]:
+        ann.set_points(n, sequence.landmarks[ann.frames[n]["index"]].tolist())
+    hidden = int(np.argmax(sequence.occluded_fraction))
+    assert sequence.occluded_fraction[hidden] > 0.9
+    added = ann.add_frame(hidden)["name"]
+    open_page(browser, server)
+    k = browser.execute_script("return window.annotate.frames.findIndex((f) => f.name === arguments[0])", added)
+    browser.execute_script("window.openFrame(arguments[0])", k)
+    prop = wait_for(browser, "window.annotate.lastProposal", timeout=120)
+    assert prop["name"] == added and not prop["fits"]
+    msg = browser.execute_script("return document.getElementById('message').textContent")
+    assert "looks occluded" in msg and "no point was placed" in msg
+    assert browser.execute_script("return window.annotate.frames[window.annotate.current].points.every((p) => p === null)")
+    assert ann.state_of(added) == "empty"
