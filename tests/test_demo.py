@@ -153,3 +153,17 @@ def test_the_error_plot_shows_every_tracker_where_their_curves_coincide():
     for name in errors:
         drawn = np.all(np.abs(img.astype(int) - COLOURS[name]) <= 2, axis=2)
         assert drawn.sum() > 100, name
+
+
+def test_the_readme_figure_has_the_demo_figure_layout():
+    """docs/demo-figure.jpg is the demo's figure at half size (bench/pictures.py draws it): one
+    row of 240-px tiles per default tracker, one 320-px column per frame of the paper's figures.
+    Where the demo's layout changes, run bench/pictures.py."""
+    from pathlib import Path
+
+    from aamtrack.demo import DEMO_TRACKERS, FIGURE_FRAMES
+
+    fig = cv2.imread(str(Path(__file__).resolve().parent.parent / "docs" / "demo-figure.jpg"))
+    assert fig is not None
+    assert fig.shape[:2] == (len(DEMO_TRACKERS) * 240 // 2, len(FIGURE_FRAMES) * 320 // 2), \
+        "docs/demo-figure.jpg is not the demo's figure layout: run python bench/pictures.py"
