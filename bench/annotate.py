@@ -5,7 +5,8 @@ a frame with the object more than 10% hidden dropped and replaced (as a user wou
 three frames are annotated by hand (14 clicks each, the ground truth standing in for the
 person), then each other frame gets the page's proposal (a provisional model of the complete
 frames, fitted from the nearest complete frame's shape) and every proposed point more than
-``--tolerance`` of the object's size from the truth counts as one drag to correct it.
+``--tolerance`` of the object's size from the truth counts as one drag to correct it. Then each
+of the 6 frames is proposed once more from the other 5, for the proposal's time.
 
     python bench/annotate.py [--tolerance 0.02]
 """
@@ -55,7 +56,17 @@ def main():
             print(f"{n}: proposal from {p['start']} ({p['how']}), error {sh.normalised_error(pts, truth):.4f}, "
                   f"{drags} of {ann.n_points} points to correct, {p['seconds']:.1f} s")
             ann.set_points(n, truth.tolist())
+        # the proposal's time on each of the 6 frames, from a model of the other 5 (trained
+        # anew for each, as the page does when the complete frames change)
+        seconds = []
+        for n in names:
+            keep = ann.frames[n]["points"]
+            ann.set_points(n, [None] * ann.n_points)
+            seconds.append(ann.propose(n)["seconds"])
+            ann.set_points(n, keep)
     print(f"6 frames: {6 * ann.n_points} clicks by hand; {clicks} with the proposals")
+    print(f"a proposal from the other 5 frames, on each of the 6: median {np.median(seconds):.1f} s, "
+          f"at most {max(seconds):.1f} s (training the provisional model included)")
 
 
 if __name__ == "__main__":
