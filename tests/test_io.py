@@ -165,6 +165,46 @@ def test_model_file_errors(model, tmp_path):
         load_model(tmp_path / "nolevel.npz")
 
 
+@pytest.mark.parametrize("key, value, match", [
+    ("texture_image_size", [-1, 10], "texture_image_size"), ("texture_image_size", [2, 2], "texture_image_size"),
+    ("texture_image_size", "wide", "texture_image_size"), ("shape_weight", -1.0, "shape_weight"),
+    ("shape_weight", "x", "shape_weight"), ("shape_weight", float("inf"), "shape_weight"),
+    ("stats", [], "tables"), ("options", "x", "tables"),
+    ("stats", {"E_small_perturbation_median": -1}, "E_small_perturbation_median"),
+    ("stats", {"E_small_perturbation_median": "big"}, "E_small_perturbation_median"),
+    ("n_pixels", 7, "7 texture pixels"), ("levels", [{}], "level 1"),
+])
+def test_every_header_value_is_checked(model, tmp_path, key, value, match):
+    good = tmp_path / "m.npz"
+    save_model(model, good)
+    with np.load(good, allow_pickle=False) as z:
+        h = json.loads(str(z["header"][()]))
+    h[key] = value
+    _rewrite(good, tmp_path / "bad.npz", header=h)
+    with pytest.raises(ModelFormatError, match=match):
+        load_model(tmp_path / "bad.npz")
+
+
+def test_an_array_that_claims_more_than_the_file_holds_is_refused_before_it_is_read(model, tmp_path):
+    """A member's .npy header can claim terabytes in a few bytes: refused from the headers,
+    before anything is allocated (np.load would ask for 7 TiB)."""
+    import io
+    import zipfile
+
+    good = tmp_path / "m.npz"
+    save_model(model, good)
+    with np.load(good, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays.pop("mean_texture")
+    np.savez(tmp_path / "huge.npz", **arrays)
+    head = io.BytesIO()
+    np.lib.format.write_array_header_1_0(head, {"descr": "<f8", "fortran_order": False, "shape": (10**12,)})
+    with zipfile.ZipFile(tmp_path / "huge.npz", "a") as zf:
+        zf.writestr("mean_texture.npy", head.getvalue() + b"\0" * 64)
+    with pytest.raises(ModelFormatError, match="mean_texture declares 8000000000000 bytes but holds 64"):
+        load_model(tmp_path / "huge.npz")
+
+
 def test_model_file_with_pickle_is_refused(model, tmp_path):
     good = tmp_path / "m.npz"
     save_model(model, good)

@@ -281,3 +281,23 @@ def test_corrupt_frame_in_the_middle(model_file, sequence_files, tmp_path):
     # the decoder either returns the damaged frame (every row is there) or stops, and then says where
     assert len(frames) == 115 or f"after {len(frames)} of 115" in p.stderr
     assert np.all(np.isfinite(shapes))
+
+
+@pytest.mark.parametrize("name", ["aam", "ac", "ac-aam", "aam-pf"])
+def test_a_tracker_refuses_a_step_before_start_and_a_frame_of_another_size(name, model, sequence):
+    """Through the Python API: a step with no track begun, or on a frame of another size than
+    the first (whose poses would be read in another image), is an InputError naming it; the
+    track goes on afterwards, and start() begins a new one."""
+    from aamtrack.trackers import make_tracker
+
+    opts = {} if name == "aam" else {"n_particles": 50, "seed": 0}
+    tr = make_tracker(name, model, get_backend("auto"), **opts)
+    frames = sequence.frames
+    with pytest.raises(InputError, match="start"):
+        tr.step(frames[1])
+    tr.start(frames[0], sequence.landmarks[0])
+    with pytest.raises(InputError, match="160 x 120 pixels, but the track's first frame is 320 x 240"):
+        tr.step(frames[1][:120, :160])
+    assert tr.step(frames[1]).index == 1
+    assert tr.start(frames[2], sequence.landmarks[2]).index == 0
+    assert tr.step(frames[3]).index == 1

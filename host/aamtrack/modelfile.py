@@ -80,6 +80,8 @@ def load_model(path) -> AppearanceModel:
         raise ModelFormatError(f"{p}: contains a pickled object; refused (model files hold plain arrays only)")
     if not (magic.startswith(b"PK") or magic.startswith(b"\x93NUMPY")):
         raise ModelFormatError(f"{p}: not an aamtrack model (an .npz file written by aamtrack train)")
+    if magic.startswith(b"PK"):
+        _check_member_sizes(p)
     try:
         loaded = np.load(p, allow_pickle=False)
         if not isinstance(loaded, np.lib.npyio.NpzFile):
@@ -124,6 +126,44 @@ def load_model(path) -> AppearanceModel:
     return model
 
 
+def _check_member_sizes(p: Path) -> None:
+    """Before any array is read: every member's ``.npy`` header, its declared bytes no more than
+    the member holds (a header may claim terabytes in a few bytes), and all of them together
+    within the memory available."""
+    from .checks import check_memory
+    from .errors import InputError
+
+    total = 0
+    try:
+        with zipfile.ZipFile(p) as zf:
+            for info in zf.infolist():
+                if not info.filename.endswith(".npy"):
+                    continue
+                with zf.open(info) as f:
+                    version = np.lib.format.read_magic(f)
+                    read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                                   else np.lib.format.read_array_header_2_0)
+                    shape, _, dtype = read_header(f, max_header_size=10000)
+                    offset = f.tell()
+                declared = int(np.prod(shape, dtype=object)) * dtype.itemsize
+                if declared > info.file_size - offset:
+                    raise ModelFormatError(f"{p}: array {info.filename[:-4]} declares {declared} bytes but holds "
+                                           f"{max(info.file_size - offset, 0)}: a damaged or hostile file")
+                total += declared
+        check_memory(total, f"loading the model {p}")
+    except InputError as e:
+        raise ModelFormatError(str(e)) from None
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as e:
+        raise ModelFormatError(f"{p}: truncated or not a model file ({type(e).__name__}: {e})") from None
+
+
+def _positive(header: dict, key: str, p: Path, where: str) -> float:
+    v = header[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
+        raise ModelFormatError(f"{p}: {where}header value {key} is {v!r}, expected a positive number")
+    return float(v)
+
+
 def _level_model(arr: dict, header: dict, p: Path, where: str) -> AppearanceModel:
     """One pyramid level from its arrays and header, every shape and index checked."""
     for a, v in arr.items():
@@ -153,8 +193,22 @@ def _level_model(arr: dict, header: dict, p: Path, where: str) -> AppearanceMode
                 raise ModelFormatError(f"{p}: {where}array {a} indexes points outside 0..{n - 1}")
         if arr["pixel_triangle"].min() < 0 or arr["pixel_triangle"].max() >= T:
             raise ModelFormatError(f"{p}: {where}array pixel_triangle indexes triangles outside 0..{T - 1}")
+        if header.get("n_pixels", m) != m:
+            raise ModelFormatError(f"{p}: {where}header says {header['n_pixels']!r} texture pixels, the arrays {m}")
         contour = ContourSpec.parse(header.get("contour"), n)
-        size = tuple(int(v) for v in header["texture_image_size"])
+        size = header["texture_image_size"]
+        if (not isinstance(size, list) or len(size) != 2 or not all(isinstance(v, int) and not isinstance(v, bool)
+                                                                     for v in size)
+                or min(size) < 1 or arr["pixel_xy"].min() < 0 or np.any(arr["pixel_xy"].max(axis=0) >= size)):
+            raise ModelFormatError(f"{p}: {where}header value texture_image_size is {size!r}, expected the "
+                                   "reference frame's [width, height] holding every texture pixel")
+        size = tuple(size)
+        shape_weight = _positive(header, "shape_weight", p, where)
+        stats, options = header.get("stats", {}), header.get("options", {})
+        if not isinstance(stats, dict) or not isinstance(options, dict):
+            raise ModelFormatError(f"{p}: {where}header values stats and options must be tables")
+        if "E_small_perturbation_median" in stats:
+            _positive(stats, "E_small_perturbation_median", p, where + "stats: ")
         table = TextureTable(
             triangles=arr["triangles"].astype(np.int32), pixel_triangle=arr["pixel_triangle"].astype(np.int32),
             pixel_vertices=arr["pixel_vertices"].astype(np.int32), pixel_weights=arr["pixel_weights"].astype(np.float64),
@@ -164,10 +218,10 @@ def _level_model(arr: dict, header: dict, p: Path, where: str) -> AppearanceMode
             mean_shape=ms.astype(np.float64), shape_modes=arr["shape_modes"].astype(np.float64),
             shape_variances=arr["shape_variances"].astype(np.float64), texture_table=table,
             mean_texture=arr["mean_texture"].astype(np.float64), texture_modes=arr["texture_modes"].astype(np.float64),
-            texture_variances=arr["texture_variances"].astype(np.float64), shape_weight=float(header["shape_weight"]),
+            texture_variances=arr["texture_variances"].astype(np.float64), shape_weight=shape_weight,
             combined_modes=arr["combined_modes"].astype(np.float64), combined_variances=arr["combined_variances"].astype(np.float64),
             update_pose=arr["update_pose"].astype(np.float64), update_appearance=arr["update_appearance"].astype(np.float64),
-            contour=contour, stats=dict(header.get("stats", {})), options=dict(header.get("options", {})),
+            contour=contour, stats=dict(stats), options=dict(options),
         )
     except ModelFormatError:
         raise

@@ -33,10 +33,10 @@ class AAMTracker(Tracker):
         return FrameResult(self.index, fit.shape, False, fit.error, fit.pose, fit.appearance,
                            {"iterations": fit.iterations, "n_outside": fit.n_outside})
 
-    def start(self, frame, init_shape) -> FrameResult:
+    def _start(self, frame, init_shape) -> FrameResult:
         self.index = 0
         return self._result(self.fitter.fit_from_shape(frame, init_shape))
 
-    def step(self, frame) -> FrameResult:
+    def _step(self, frame) -> FrameResult:
         self.index += 1
         return self._result(self.fitter.fit(frame, self.pose, self.appearance))

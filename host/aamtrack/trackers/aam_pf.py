@@ -620,13 +620,13 @@ class AAMParticleFilter(Tracker):
         return FrameResult(self.index, fit.shape, False, fit.error, fit.pose, fit.appearance, res.info)
 
     # -- the tracker ------------------------------------------------------------------------------
-    def start(self, frame, init_shape) -> FrameResult:
+    def _start(self, frame, init_shape) -> FrameResult:
         self.index = 0
         fh = self.backend.as_frame(frame)
         self._restart(self.fitter.fit_from_shape(fh, init_shape))
         return self._finish(fh, self._measure(fh, self.P, self.C, cloud=True))
 
-    def step(self, frame) -> FrameResult:
+    def _step(self, frame) -> FrameResult:
         self.index += 1
         fh = self.backend.as_frame(frame)
         P, C = self._predict(fh)

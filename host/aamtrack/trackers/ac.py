@@ -179,12 +179,12 @@ class ACTracker(Tracker):
         return est, occluded, {"miss_fraction": total / (n * M), "ess": weights.ess, "min_distance": float(d.min())}
 
     # -- the tracker interface -------------------------------------------------------------------------
-    def start(self, frame, init_shape) -> FrameResult:
+    def _start(self, frame, init_shape) -> FrameResult:
         self.index = 0
         self.reset(np.asarray(init_shape, dtype=np.float64))
         return self._result(*self.advance(frame))
 
-    def step(self, frame) -> FrameResult:
+    def _step(self, frame) -> FrameResult:
         self.index += 1
         return self._result(*self.advance(frame))
 

@@ -106,7 +106,7 @@ class ACAAMTracker(Tracker):
         """The global search (:attr:`relocator`'s, made on first use)."""
         return self.relocator.detector
 
-    def start(self, frame, init_shape) -> FrameResult:
+    def _start(self, frame, init_shape) -> FrameResult:
         self.index = 0
         self.was_occluded = False
         fit = self.fitter.fit_from_shape(frame, init_shape)
@@ -116,7 +116,7 @@ class ACAAMTracker(Tracker):
         return FrameResult(0, fit.shape, False, fit.error, fit.pose, fit.appearance,
                            {"contour": self.ac.curve(self.ac.estimate), "iterations": fit.iterations})
 
-    def step(self, frame) -> FrameResult:
+    def _step(self, frame) -> FrameResult:
         self.index += 1
         if not self.opt.verify:
             return self._paper_step(frame)

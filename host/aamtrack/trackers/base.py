@@ -34,17 +34,41 @@ class FrameResult:
 
 
 class Tracker(ABC):
-    """A tracker consumes grey ``(rows, cols) float32`` frames and yields one result per frame."""
+    """A tracker consumes frames (grey ``(rows, cols)`` or BGR ``(rows, cols, 3)``, any real
+    dtype) and yields one result per frame. :meth:`start` begins a track (again, where one was
+    under way); :meth:`step` goes on with it, on frames of the first one's size."""
 
     name = "abstract"
+    #: ``(rows, cols)`` of the track's first frame; ``None`` before :meth:`start`
+    frame_size = None
 
-    @abstractmethod
     def start(self, frame: np.ndarray, init_shape: np.ndarray) -> FrameResult:
         """Initialise on the first frame from a starting shape ``(n, 2)``; returns frame 0's result."""
+        size = _size_of(frame)
+        result = self._start(frame, init_shape)
+        self.frame_size = size
+        return result
+
+    def step(self, frame: np.ndarray) -> FrameResult:
+        """Process the next frame; :class:`~aamtrack.errors.InputError` before :meth:`start`, or
+        where the frame's size is not the first frame's (the poses would be in another image)."""
+        from ..errors import InputError
+
+        if self.frame_size is None:
+            raise InputError(f"the {self.name} tracker has no track to go on with: start() it on a first frame")
+        size = _size_of(frame)
+        if size is not None and self.frame_size is not None and size != self.frame_size:
+            raise InputError(f"frame of {size[1]} x {size[0]} pixels, but the track's first frame is "
+                             f"{self.frame_size[1]} x {self.frame_size[0]}")
+        return self._step(frame)
 
     @abstractmethod
-    def step(self, frame: np.ndarray) -> FrameResult:
-        """Process the next frame."""
+    def _start(self, frame, init_shape) -> FrameResult:
+        """:meth:`start`'s work."""
+
+    @abstractmethod
+    def _step(self, frame) -> FrameResult:
+        """:meth:`step`'s work."""
 
     def track(self, frames: Iterable, init_shape: np.ndarray) -> Iterator[FrameResult]:
         """Track over ``frames`` (arrays, or ``(index, array)`` pairs) from ``init_shape`` on the first."""
@@ -98,3 +122,11 @@ def occlusion_spread_option(default: float):
 
 def max_spread_option(default: float):
     return option(default, "the largest growth factor of the noise while occluded", AT_LEAST_ONE)
+
+
+def _size_of(frame) -> tuple[int, int] | None:
+    """``(rows, cols)`` of a frame array (or of an uploaded frame that says), else ``None``."""
+    shape = getattr(frame, "shape", None)
+    if shape is None or len(shape) < 2:
+        return None
+    return int(shape[0]), int(shape[1])
