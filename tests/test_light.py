@@ -61,9 +61,9 @@ def test_an_occluder_under_the_same_light_is_still_reported(name, model, sequenc
     assert np.sum(declared & truth) / np.sum(truth) >= 0.9
 
 
-#: the closed form (normal equations with a 1e-9 ridge) against lstsq: about 1e-8 apart on
-#: random residuals
-FIELD_RTOL = 1e-6
+#: the normal equations (with a 1e-9 ridge) against lstsq, relative to ``||r||^2``: the ridge
+#: moves the fit by about 1e-9 of it
+FIELD_RTOL = 1e-7
 
 
 def lstsq_field_error(r, t, basis):
@@ -93,7 +93,7 @@ def test_the_illumination_field_error_is_the_least_squares_fit():
         got = field_error(r, t, B)
         assert got.shape == (K,)
         for k in range(K):
-            assert got[k] == pytest.approx(lstsq_field_error(r[k], t[k], B), rel=FIELD_RTOL)
+            assert got[k] == pytest.approx(lstsq_field_error(r[k], t[k], B), abs=FIELD_RTOL * float(r[k] @ r[k]))
         assert field_error(r[0], t[0], B) == pytest.approx(got[0], rel=1e-12)  # one state: a scalar
         assert np.ndim(field_error(r[0], t[0], B)) == 0
 

@@ -67,7 +67,8 @@ def field_error(residual: np.ndarray, model_texture: np.ndarray, basis: np.ndarr
     b = np.hstack([(r * t) @ basis, r @ basis])
     x = np.linalg.solve(G, b[..., None])[..., 0]
     rr = np.sum(r * r, axis=1)
-    left = np.maximum(rr - np.sum(x * b, axis=1), 0.0)
+    # the residual left, formed (not ||r||^2 - x.b, which cancels where the field explains most)
+    left = np.sum((r - t * (x[:, :k] @ basis.T) - x[:, k:] @ basis.T) ** 2, axis=1)
     # the texture's gain is 1 + B a: where the field would switch the texture off (a flat
     # frame, explained as "the object at gain 0" plus an offset), it explains nothing
     gain = 1.0 + x[:, :k] @ basis.mean(axis=0)
