@@ -16,6 +16,19 @@ def test_pts_round_trip(tmp_path):
     np.testing.assert_allclose(read_pts(tmp_path / "a.pts"), pts, atol=1e-6)
 
 
+def test_pts_files_of_other_tools(tmp_path):
+    """A byte-order mark (Windows editors), an 8-bit comment (Latin-1), tabs and exponents, and
+    comments after the closing brace read as the points they hold; a binary file is named so."""
+    body = "\tversion: 1\nn_points: 2\n{\n1.5e+01\t2E1\n3 4\n}\n# done\n"
+    (tmp_path / "bom.pts").write_bytes(b"\xef\xbb\xbf" + body.encode())
+    (tmp_path / "latin1.pts").write_bytes("# annot\xe9 \xe0 la main\n".encode("latin-1") + body.encode())
+    for name in ("bom.pts", "latin1.pts"):
+        np.testing.assert_allclose(read_pts(tmp_path / name), [[14, 19], [2, 3]])
+    (tmp_path / "bin.pts").write_bytes(b"version: 1\0\x01\x02")
+    with pytest.raises(InputError, match="not a text file"):
+        read_pts(tmp_path / "bin.pts")
+
+
 def test_pts_hand_written_file_is_one_based(tmp_path):
     text = "version: 1\r\nn_points:  3\r\n{\r\n1 1\r\n10.5 20   \r\n  100 200\r\n}\r\n\r\n"
     (tmp_path / "h.pts").write_bytes(text.encode())
@@ -32,6 +45,8 @@ def test_pts_hand_written_file_is_one_based(tmp_path):
     ("version: 1\nn_points: 2\n{\n1 inf\n2 2\n}\n", "not finite"),
     ("version: 1\n{\n1 1\n}\n", "n_points"),
     ("", "no '\\{'"),
+    ("version: 1\nn_points: 2\n{\n1 1\n2 2\n}\n{\n3 3\n4 4\n}\n", "line 7: text after"),
+    ("version: 1\nn_points: 2\n{\n1 1\n2 2\n} 5 5\n", "line 6: text after"),
 ])
 def test_pts_errors(tmp_path, text, match):
     p = tmp_path / "bad.pts"

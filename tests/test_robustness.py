@@ -301,3 +301,44 @@ def test_a_tracker_refuses_a_step_before_start_and_a_frame_of_another_size(name,
     assert tr.step(frames[1]).index == 1
     assert tr.start(frames[2], sequence.landmarks[2]).index == 0
     assert tr.step(frames[3]).index == 1
+
+
+def test_paths_in_another_encoding(model_file, sequence_files, tmp_path):
+    """File names that are not UTF-8 (a Linux name in Latin-1) read and write through every
+    OpenCV call (whose bindings crash the process on such a name) and the rest: video, frames
+    folder, init, CSV, overlay and plot, the demo's folder."""
+    import shutil
+
+    base = os.fsencode(tmp_path)
+    video = base + b"/vid\xe9o.avi"
+    short = tmp_path / "short.avi"  # the sequence's first 12 frames, renamed after writing
+    cap, writer = cv2.VideoCapture(sequence_files["video"]), None
+    for _ in range(12):
+        ok, img = cap.read()
+        writer = writer or cv2.VideoWriter(str(short), cv2.VideoWriter_fourcc(*"MJPG"), 25, img.shape[1::-1], True)
+        writer.write(img)
+    writer.release()
+    cap.release()
+    os.rename(short, video)
+    init = base + b"/d\xe9but.pts"
+    shutil.copy(sequence_files["init"], init)
+    out = [base + b"/piste\xe9.csv", base + b"/\xe9.mp4", base + b"/\xe9.png"]
+    argv = [os.fsdecode(a) for a in (video, b"-m", os.fsencode(model_file), b"--init", init, b"-o", out[0],
+                                     b"--overlay", out[1], b"--plot", out[2], b"-q", b"--max-iter", b"2")]
+    assert main(["track", *argv[:1], *argv[1:], "--tracker", "aam"]) == 0
+    assert all(os.path.getsize(o) > 0 for o in out)
+    frames, _, _ = read_track(os.fsdecode(out[0]))
+    assert len(frames) == 12
+    # an image folder of such names, and a file that is not a video, named so
+    folder = base + b"/images\xe9"
+    os.mkdir(folder)
+    for k, name in enumerate(sorted(p for p in os.listdir(os.fsencode(Path(sequence_files["images"][0]).parent))
+                                    if p.endswith(b".png"))[:3]):
+        shutil.copy(os.path.join(os.fsencode(Path(sequence_files["images"][0]).parent), name), folder + b"/f\xe9%d.png" % k)
+    assert main(["track", os.fsdecode(folder), "-m", str(model_file), "--init", os.fsdecode(init), "-o",
+                 os.fsdecode(base + b"/f.csv"), "-q", "--tracker", "aam", "--max-iter", "2"]) == 0
+    bad = base + b"/caf\xe9.avi"
+    with open(bad, "wb") as f:
+        f.write(b"not a video")
+    assert main(["track", os.fsdecode(bad), "-m", str(model_file), "--init", os.fsdecode(init), "-o",
+                 os.fsdecode(base + b"/g.csv"), "-q"]) == 2

@@ -32,10 +32,13 @@ def _read_text(path) -> str:
         raise InputError(f"{p}: is a directory, not a landmark file") from None
     except OSError as e:
         raise InputError(f"{p}: cannot read ({e.strerror})") from None
+    if b"\0" in data:
+        raise InputError(f"{p}: not a text file")
     try:
         return data.decode("utf-8-sig")
     except UnicodeDecodeError:
-        raise InputError(f"{p}: not a text file") from None
+        # another tool's 8-bit encoding (a comment in Latin-1, cp1252): the numbers are ASCII
+        return data.decode("latin-1")
 
 
 def _lines(text: str):
@@ -83,9 +86,13 @@ def parse_pts(text: str, path="<pts>") -> np.ndarray:
         raise InputError(f"{path}: n_points is {n_points}")
     pts = []
     closed = False
-    for no, s in lines[i + 1:]:
+    for k, (no, s) in enumerate(lines[i + 1:], start=i + 1):
         if s.startswith("}"):
             closed = True
+            if s != "}" or k + 1 < len(lines):
+                no_after = no if s != "}" else lines[k + 1][0]
+                raise InputError(f"{path}: line {no_after}: text after the '}}' closing the point list "
+                                 "(one shape a file)")
             break
         parts = s.split()
         if len(parts) != 2:

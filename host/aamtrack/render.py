@@ -13,6 +13,7 @@ import numpy as np
 
 from .errors import InputError, OutputError
 from .output import AtomicFile, atomic_output
+from .video import opencv_path
 
 GREEN = (60, 200, 60)
 WHITE = (255, 255, 255)
@@ -89,7 +90,8 @@ class OverlayWriter:
         if self.writer is None:
             h, w = img.shape[:2]
             fourcc = "mp4v" if self.path.suffix.lower() == ".mp4" else "MJPG"
-            self.writer = cv2.VideoWriter(str(self.file.tmp), cv2.VideoWriter_fourcc(*fourcc), self.fps, (w, h), True)
+            with opencv_path(self.file.tmp) as name:  # the writer opens its file here
+                self.writer = cv2.VideoWriter(name, cv2.VideoWriter_fourcc(*fourcc), self.fps, (w, h), True)
             if not self.writer.isOpened():
                 raise InputError(f"{self.path}: OpenCV cannot write this video format (use .mp4 or .avi)")
         self.writer.write(img)
@@ -112,10 +114,10 @@ class OverlayWriter:
 def write_image(path, img: np.ndarray, force: bool = True) -> Path:
     """Write a picture through a temporary file and a rename."""
     p = Path(path)  # checked, like every output, by atomic_output
-    if not cv2.haveImageWriter(str(p)):
+    if not (p.suffix.isascii() and cv2.haveImageWriter("picture" + p.suffix)):
         raise InputError(f"{p}: OpenCV cannot write this image format (use .png or .jpg)")
-    with atomic_output(p, force=force) as tmp:
-        if not cv2.imwrite(str(tmp), img):
+    with atomic_output(p, force=force) as tmp, opencv_path(tmp) as name:
+        if not cv2.imwrite(name, img):
             raise OutputError(f"{p}: the picture could not be written (is the disk full?); nothing was written there")
     return p
 

@@ -55,12 +55,14 @@ class SyntheticSequence:
         """Write the sequence as real files: an MJPG video, 6 training PNGs with ``.pts``, an
         ``init.pts`` (frame 0's landmarks) and ``truth.csv``. Returns the paths written."""
         from .landmarks import write_pts
+        from .video import opencv_path
 
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         video = d / video_name
         h, w = self.frames.shape[1:3]
-        writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), fps, (w, h), True)
+        with opencv_path(video) as name:
+            writer = cv2.VideoWriter(name, cv2.VideoWriter_fourcc(*"MJPG"), fps, (w, h), True)
         if not writer.isOpened():
             raise RuntimeError(f"OpenCV cannot write {video}")
         for f in self.frames:
@@ -69,7 +71,8 @@ class SyntheticSequence:
         images = []
         for t in self.training_frames:
             img = d / f"train_{t:03d}.png"
-            cv2.imwrite(str(img), self.frames[t])
+            with opencv_path(img) as name:
+                cv2.imwrite(name, self.frames[t])
             write_pts(d / f"train_{t:03d}.pts", self.landmarks[t])
             images.append(str(img))
         write_pts(d / "init.pts", self.landmarks[0])

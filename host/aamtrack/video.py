@@ -10,9 +10,12 @@ works on this one.
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import re
+import tempfile
 import threading
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -37,6 +40,26 @@ def _natural_key(p: Path):
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", p.name)]
 
 
+@contextmanager
+def opencv_path(path) -> Iterator[str]:
+    """A name OpenCV can take for ``path``: the path itself where it is valid UTF-8, else (a
+    Linux file name in another encoding, which OpenCV's bindings crash the process on) a
+    symbolic link to it under an ASCII name in a temporary folder, removed on exit. Writing
+    through the link creates the file at ``path``."""
+    name = os.fspath(path)
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        suffix = Path(name).suffix
+        suffix = suffix if suffix.isascii() and suffix.isprintable() else ""
+        with tempfile.TemporaryDirectory(prefix="aamtrack-") as folder:
+            link = os.path.join(folder, "media" + suffix)
+            os.symlink(os.path.abspath(name), link)
+            yield link
+        return
+    yield name
+
+
 def image_files(folder) -> list[Path]:
     """The image files of a folder (by suffix, see :data:`IMAGE_SUFFIXES`), in natural order
     (``frame2`` before ``frame10``)."""
@@ -50,7 +73,8 @@ def read_image(path) -> np.ndarray:
         raise InputError(f"{p}: no such file")
     if p.is_dir():
         raise InputError(f"{p}: is a directory, not an image")
-    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    with opencv_path(p) as name:
+        img = cv2.imread(name, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError(f"{p}: not an image OpenCV can read")
     return as_frame(img, name=str(p))
@@ -86,13 +110,14 @@ class FrameSource:
             if not files:
                 raise InputError(f"{p}: the directory holds no image files")
             return cls(p, files, len(files))
-        cap = cv2.VideoCapture(str(p))
-        ok = cap.isOpened()
-        if ok:
-            count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
-            fps = float(cap.get(cv2.CAP_PROP_FPS) or 0) or 25.0
-            ok, _ = cap.read()
-        cap.release()
+        with opencv_path(p) as name:
+            cap = cv2.VideoCapture(name)
+            ok = cap.isOpened()
+            if ok:
+                count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+                fps = float(cap.get(cv2.CAP_PROP_FPS) or 0) or 25.0
+                ok, _ = cap.read()
+            cap.release()
         if not ok:
             raise InputError(f"{p}: not a video OpenCV can read (or it has no frames)")
         return cls(p, None, max(count, 0), fps if 0 < fps < 1000 else 25.0)
@@ -120,17 +145,18 @@ class FrameSource:
             for i, f in enumerate(self.files):
                 yield i, read_image(f)
             return
-        cap = cv2.VideoCapture(str(self.path))
-        try:
-            i = 0
-            while True:
-                ok, img = cap.read()
-                if not ok or img is None:
-                    break
-                yield i, as_frame(img, name=f"{self.path} frame {i}")
-                i += 1
-        finally:
-            cap.release()
+        with opencv_path(self.path) as name:
+            cap = cv2.VideoCapture(name)
+            try:
+                i = 0
+                while True:
+                    ok, img = cap.read()
+                    if not ok or img is None:
+                        break
+                    yield i, as_frame(img, name=f"{self.path} frame {i}")
+                    i += 1
+            finally:
+                cap.release()
 
     def _check_size(self, frame, size, i):
         if size is not None and frame.shape != size:
