@@ -231,7 +231,7 @@ def test_ctrl_c_cancels_the_rest_and_keeps_what_is_finished(sequence, model_file
     s = summary(out)
     assert s["c0.avi"]["status"] == "done"
     assert len((out / "c0.csv").read_text().splitlines()) == 13  # header + 12 frames
-    assert {s[f"c{k}.avi"]["status"] for k in (1, 2, 3)} <= {"cancelled", "done"}
+    assert {s[f"c{k}.avi"]["status"] for k in (1, 2, 3)} <= {"cancelled", "done"}, s
     assert "cancelled" in {s[f"c{k}.avi"]["status"] for k in (1, 2, 3)}
     for k in (1, 2, 3):
         if s[f"c{k}.avi"]["status"] == "cancelled":

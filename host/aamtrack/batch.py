@@ -384,9 +384,12 @@ def run_job(job: Job, outdir, settings: BatchSettings, stop: str | None = None) 
                           options=job_options(job, settings), paper=settings.paper, max_iter=settings.max_iter,
                           overlay=job.overlay(outdir) if settings.overlay else None, force=True,
                           progress=_progress_reporter(job.name, flag))
-    except Cancelled as e:
+    except (Cancelled, KeyboardInterrupt) as e:
+        # the batch's stop flag, or a terminal's Ctrl-C that reached the worker's process too
+        # (it is in the terminal's process group) before the flag did
         kept = job.output(outdir).with_name(f"{job.name}.incomplete.csv")
-        row.update(status="cancelled", error=f"{e} (Ctrl-C)" + (f"; the rows so far are in {kept}" if kept.exists() else ""))
+        why = str(e) if isinstance(e, Cancelled) else "stopped"
+        row.update(status="cancelled", error=f"{why} (Ctrl-C)" + (f"; the rows so far are in {kept}" if kept.exists() else ""))
         return row
     except AamtrackError as e:
         row.update(error=str(e), bad_input=isinstance(e, InputError))
@@ -619,14 +622,17 @@ def run_batch(jobs: list[Job], outdir, settings: BatchSettings | None = None, sc
         futures = track_many(todo, client, outdir, settings, stop)
         by_key = {f.key: j for f, j in zip(futures, todo)}
 
-        def collect(fut):
+        def collect(fut, after_ctrl_c=False):
             job = by_key[fut.key]
             try:
                 row = fut.result()
             except Exception as e:  # noqa: BLE001 - KilledWorker (its worker died twice) and the like
                 kind = type(e).__name__
-                text = "its worker died while tracking it, twice" if kind == "KilledWorker" else f"{kind}: {e}"
-                row = _failed_row(job, text)
+                if after_ctrl_c:  # the Ctrl-C stopped its worker too: not a failure of the video
+                    row = _failed_row(job, f"cancelled (Ctrl-C; its worker stopped: {kind})", status="cancelled")
+                else:
+                    text = "its worker died while tracking it, twice" if kind == "KilledWorker" else f"{kind}: {e}"
+                    row = _failed_row(job, text)
             rows[job.name] = row
             bar.finished(job.name, row["frames"] if row["status"] == "done" else 0)
 
@@ -655,8 +661,8 @@ def run_batch(jobs: list[Job], outdir, settings: BatchSettings | None = None, sc
                 job = by_key[f.key]
                 if job.name in rows:
                     continue
-                if f.status == "finished":
-                    collect(f)
+                if f.status in ("finished", "error"):
+                    collect(f, after_ctrl_c=True)
                 else:
                     rows[job.name] = _failed_row(job, "cancelled (Ctrl-C)", status="cancelled")
         finally:
