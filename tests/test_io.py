@@ -327,3 +327,29 @@ def test_eight_bit_and_float_frames_convert_alike():
     bad[3, 4] = np.nan
     with pytest.raises(InputError, match="non-finite"):
         as_frame(bad)
+
+
+def test_a_jpeg_is_read_turned_as_its_exif_orientation_says(tmp_path):
+    """A phone's JPEG stored sideways with an EXIF orientation: read as viewers show it (the
+    way landmarks placed in other tools see it), and so are 16-bit and BGRA PNGs, as they are."""
+    import struct
+
+    import cv2
+
+    from aamtrack.video import read_image
+
+    img = np.zeros((40, 80), np.uint8)
+    img[:, :10] = 255  # a bright bar along the left edge as stored
+    jpg = cv2.imencode(".jpg", img)[1].tobytes()
+    tiff = b"II*\x00" + struct.pack("<IH", 8, 1) + struct.pack("<HHII", 0x0112, 3, 1, 6) + struct.pack("<I", 0)
+    app1 = b"Exif\x00\x00" + tiff  # orientation 6: turn 90 degrees clockwise to display
+    (tmp_path / "phone.jpg").write_bytes(jpg[:2] + b"\xff\xe1" + struct.pack(">H", len(app1) + 2) + app1 + jpg[2:])
+    frame = read_image(tmp_path / "phone.jpg")
+    assert frame.shape == (80, 40)
+    assert frame[:10].mean() > 200 and frame[20:].mean() < 50  # the bar is now along the top
+    deep = (np.arange(30 * 20).reshape(30, 20) * 100).astype(np.uint16)
+    cv2.imwrite(str(tmp_path / "deep.png"), deep)
+    np.testing.assert_allclose(read_image(tmp_path / "deep.png"), deep / 257.0, atol=0.01)
+    bgra = np.dstack([np.full((5, 7), v, np.uint8) for v in (10, 20, 30, 255)])
+    cv2.imwrite(str(tmp_path / "alpha.png"), bgra)
+    assert read_image(tmp_path / "alpha.png").shape == (5, 7)

@@ -74,7 +74,9 @@ def read_image(path) -> np.ndarray:
     if p.is_dir():
         raise InputError(f"{p}: is a directory, not an image")
     with opencv_path(p) as name:
-        img = cv2.imread(name, cv2.IMREAD_UNCHANGED)
+        # any bit depth and colour, turned as its EXIF orientation says (as viewers, and so the
+        # tools landmarks are placed with, show it; IMREAD_UNCHANGED would ignore it)
+        img = cv2.imread(name, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR)
     if img is None:
         raise InputError(f"{p}: not an image OpenCV can read")
     return as_frame(img, name=str(p))
