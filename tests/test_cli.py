@@ -178,7 +178,8 @@ def test_paper_flag_is_the_papers_options_and_flags_beside_it_still_apply(traine
     for name, extra in (("paper", ["--paper"]),
                         ("spelt", ["--verify", "off", "--redetect-after", "0", "--refine", "0", "--recovery-updates", "0",
                                    "--occlusion-spread", "0", "--partial-weights", "off", "--score-subset", "1",
-                                   "--light-field", "0", "--uniform-when-bad", "off", "--resume-early", "off"]),
+                                   "--light-field", "0", "--uniform-when-bad", "off", "--resume-early", "off",
+                                   "--velocity", "off"]),
                         ("default", [])):
         out = tmp_path / f"{name}.csv"
         assert main(base + extra + ["-o", str(out)]) == 0

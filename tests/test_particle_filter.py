@@ -4,6 +4,9 @@ import pytest
 from aamtrack.backends import NumpyBackend, get_backend
 from aamtrack.evaluation import score_track
 from aamtrack.trackers import AAMParticleFilter, AAMTracker, PFOptions, make_tracker
+from aamtrack import shapes as sh
+from aamtrack import synthetic
+from aamtrack.training import train
 
 
 def run(tracker, seq, n=None):
@@ -290,3 +293,32 @@ def test_an_estimate_that_fails_the_fit_check_is_partly_seen(model, sequence):
             assert r.info["n_bad"] < 50  # most particles fit: not the paper's occlusion
             assert r.info["state"] == expected and r.occluded == verify
             assert pf.estimate_fits is not verify
+
+
+@pytest.fixture(scope="module")
+def fast_motion():
+    """Every 4th frame of the built-in sequence at 2.5 times its speed, its occluder out of
+    sight: the object moves up to 21 px (17% of its size) a frame."""
+    seq = synthetic.make_sequence(seed=0, speed=2.5, occlusion=(500, 501))
+    idx = seq.training_frames
+    model = train([seq.frames[i] for i in idx], [seq.landmarks[i] for i in idx], contour=seq.contour)
+    return model, seq.frames[::4], seq.landmarks[::4]
+
+
+def test_fast_motion_is_followed_by_the_estimate_s_velocity(fast_motion):
+    """The prediction starts from the last estimate moved as it moved over the frame before
+    (``velocity``, the default): the object is tracked on every frame and nothing is called
+    occluded; from the last estimate alone (the paper's eq. 14) the AAM update does not reach
+    it and the track slips."""
+    model, frames, truth = fast_motion
+
+    def run(velocity):
+        tr = make_tracker("aam-pf", model, get_backend("auto"), n_particles=300, seed=0, velocity=velocity)
+        res = list(tr.track(frames, truth[0]))
+        err = np.array([sh.normalised_error(r.shape, truth[r.index]) for r in res])
+        return float(np.mean(err < 0.05)), sum(r.occluded for r in res)
+
+    tracked, flagged = run(True)
+    assert tracked == 1.0 and flagged == 0
+    tracked_still, flagged_still = run(False)
+    assert tracked_still < 0.9 and flagged_still >= 3

@@ -29,7 +29,7 @@ AAM_SEARCHING = ("aam", "ac-aam", "aam-pf")
 PAPER_OPTIONS = {
     "aam-pf": {"verify": False, "redetect_after": 0, "refine_iterations": 0, "recovery_updates": 0,
                "occlusion_spread": 0.0, "partial_weights": False, "score_subset": 1,
-               "light_field": 0.0, "uniform_when_bad": False, "resume_early": False},
+               "light_field": 0.0, "uniform_when_bad": False, "resume_early": False, "velocity": False},
     "ac-aam": {"verify": False, "restarts": 0, "uniform_when_occluded": False},
     "ac": {"uniform_when_occluded": False},
 }

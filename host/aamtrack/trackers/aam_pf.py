@@ -150,6 +150,9 @@ class PFOptions:
                                 "this fraction of the median E, the frame is lit (a shadow edge, a gain varying over "
                                 "the object), not occluded (0: off, the paper's test alone)", NON_NEGATIVE,
                                 metavar="F")
+    velocity: bool = option(True, "the prediction starts from the last estimate moved as it moved over the frame "
+                            "before, when both were seen (a constant velocity), then takes eq. 14's AAM update "
+                            "(off: from the last estimate, the paper's)", choices=ON_OFF)
     uniform_when_bad: bool = option(True, "when every particle fits badly, they weigh the same and random-walk: the "
                                     "differences in rho are then the occluder's texture (off: eq. 17's weights on "
                                     "every frame, the paper's)", choices=ON_OFF)
@@ -291,6 +294,8 @@ class AAMParticleFilter(Tracker):
         #: frames in a row, since the last good estimate, on which nothing of the object was
         #: seen (the partial-occlusion weights stop at ``UNSEEN_LIMIT``)
         self.unseen = 0
+        #: the estimate's last translation from one seen frame to the next, x, y image pixels
+        self.velocity = np.zeros(2)
 
     @property
     def prepared(self):
@@ -338,8 +343,13 @@ class AAMParticleFilter(Tracker):
 
     def _predict(self, frame):
         if self.estimate_fits:
-            # eq. 14: the previous estimate moved by one AAM update on the new frame, plus noise
-            step = self.fitter.damped_step(frame, self.p_est[None], self.c_est[None])
+            # eq. 14: the previous estimate moved by one AAM update on the new frame, plus noise;
+            # moved first by its last frame's translation, where known: an update step reaches a
+            # few pixels, an object in fast motion moves 10-15 a frame
+            start = self.p_est.copy()
+            if self.opt.velocity:
+                start[2:] += self.velocity
+            step = self.fitter.damped_step(frame, start[None], self.c_est[None])
             return self._around(step.P[0], step.C[0])
         # eq. 15: a random walk of every particle, its spread growing while the object is hidden
         factor = min(1.0 + self.opt.occlusion_spread * self.occluded_frames, self.opt.max_spread)
@@ -546,6 +556,8 @@ class AAMParticleFilter(Tracker):
                 "min_rho": float(meas.rho.min()), "median_rho": median(meas.rho),
                 "n_outside_median": int(median(meas.n_outside)), "particle_field": field}
         state, (p_est, c_est, error) = self._judge(frame, meas, p_est, c_est, error, residual, info)
+        seen_twice = state is Visibility.SEEN and self.state is Visibility.SEEN and self.p_est is not None
+        self.velocity = p_est[2:] - self.p_est[2:] if seen_twice else np.zeros(2)
         self._enter(state, p_est)
         self.p_est, self.c_est = p_est, c_est
         idx = pf.resample(weights.w, self.rng, self.opt.resampler)
@@ -596,6 +608,7 @@ class AAMParticleFilter(Tracker):
         self.P, self.C = self._around(fit.pose, fit.appearance)
         self.occluded, self.occluded_frames, self.estimate_fits, self.state = False, 0, True, Visibility.SEEN
         self.unseen = 0
+        self.velocity = np.zeros(2)
         self.relocator.found(fit.pose)
 
     def _error_of(self, frame, p, c) -> tuple[float, np.ndarray]:
