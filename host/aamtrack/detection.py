@@ -62,7 +62,7 @@ def redetect_after_option():
 
 
 def redetect_every_option():
-    return option(3, "while the object stays lost, a global search every this many frames", COUNT, metavar="FRAMES")
+    return option(2, "while the object stays lost, a global search every this many frames", COUNT, metavar="FRAMES")
 
 
 def accept_error_option():
