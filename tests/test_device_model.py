@@ -47,7 +47,7 @@ def test_a_track_prepares_each_level_and_subset_once(model, sequence_files, tmp_
     """One ``track_video`` (re-detections, the first frame's global search and the coarse
     levels included) prepares every table it uses exactly once: the finest and the coarse
     level, and each pixel subset."""
-    be = NumpyBackend()
+    be = get_backend("auto")  # the OpenCL kernels where found: the same prepares, 5x faster
     counter = CountingPrepare(be, monkeypatch)
     init_arg = "auto" if init == "auto" else sequence_files["init"]
     opts = {"n_particles": 200} if tracker != "aam" else {}
@@ -69,7 +69,7 @@ def test_the_sequence_redetects_so_the_count_covers_it(model, sequence_files, tm
 
     from aamtrack.runner import read_init
 
-    tracker = make_tracker("aam-pf", model, NumpyBackend(), n_particles=200)
+    tracker = make_tracker("aam-pf", model, get_backend("auto"), n_particles=200)
     init = read_init(sequence_files["init"], model.n_points)
     found = [res.info.get("redetected") for res in tracker.track(FrameSource.open(sequence_files["video"]), init)]
     assert any(r is not None for r in found)
