@@ -301,6 +301,13 @@ def test_a_tracker_refuses_a_step_before_start_and_a_frame_of_another_size(name,
     assert tr.step(frames[1]).index == 1
     assert tr.start(frames[2], sequence.landmarks[2]).index == 0
     assert tr.step(frames[3]).index == 1
+    if name in ("ac", "ac-aam"):  # the contour trackers' edge maps take frame arrays only
+        return
+    # frames the backend uploaded are sized too
+    up = [tr.backend.as_frame(f) for f in (frames[4], frames[5], frames[6][:120, :160])]
+    assert tr.start(up[0], sequence.landmarks[4]).index == 0 and tr.step(up[1]).index == 1
+    with pytest.raises(InputError, match="160 x 120 pixels"):
+        tr.step(up[2])
 
 
 def test_paths_in_another_encoding(model_file, sequence_files, tmp_path):

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -110,6 +110,11 @@ class CheckOptions:
     def __post_init__(self):
         check_fields(self)
 
+    @classmethod
+    def of(cls, options) -> "CheckOptions":
+        """The limits a tracker's options (which hold these fields too) give."""
+        return cls(**{f.name: getattr(options, f.name) for f in fields(cls)})
+
 
 @dataclass(frozen=True)
 class Verdict:
@@ -123,6 +128,11 @@ class Verdict:
     appearance_sd: float
     outliers: float = float("nan")
     field_ratio: float = float("nan")
+
+    def measures(self) -> dict:
+        """What a frame's ``info`` reports of it: every field but ``good``."""
+        return {"error_ratio": self.error_ratio, "appearance_sd": self.appearance_sd, "outliers": self.outliers,
+                "field_ratio": self.field_ratio}
 
 
 class FitCheck:

@@ -41,15 +41,24 @@ def field_basis(xy: np.ndarray) -> np.ndarray:
     return np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=1)
 
 
-def field_error(residual: np.ndarray, model_texture: np.ndarray, basis: np.ndarray) -> np.ndarray:
+def basis_products(basis: np.ndarray) -> np.ndarray:
+    """The outer products of the basis rows, ``(m, 36)``: the constant half of the normal
+    equations (:func:`field_error`), made once per model."""
+    k = basis.shape[1]
+    return (basis[:, :, None] * basis[:, None, :]).reshape(len(basis), k * k)
+
+
+def field_error(residual: np.ndarray, model_texture: np.ndarray, basis: np.ndarray,
+                products: np.ndarray | None = None) -> np.ndarray:
     """The error ``||r - A x||^2`` left after the least-squares field ``A x``, ``A = [B t, B]``,
     or ``||r||^2`` where the field's gain ``1 + B x[:6]``, averaged over the pixels, is below
     :data:`MIN_GAIN`.
 
     ``residual`` and ``model_texture``: ``(m,)`` or ``(K, m)``, the standardised residual
     ``g - t`` and the model texture ``t`` of ``K`` states; ``basis`` ``(m, 6)``
-    (:func:`field_basis`). Returns ``(K,)`` float64 (``()`` for one state), in the units of
-    eq. 4's ``E``; non-finite where the residual is."""
+    (:func:`field_basis`), ``products`` its :func:`basis_products` where already made.
+    Returns ``(K,)`` float64 (``()`` for one state), in the units of eq. 4's ``E``; non-finite
+    where the residual is."""
     r = np.asarray(residual, dtype=np.float64)
     t = np.asarray(model_texture, dtype=np.float64)
     one = r.ndim == 1
@@ -57,7 +66,7 @@ def field_error(residual: np.ndarray, model_texture: np.ndarray, basis: np.ndarr
     k = basis.shape[1]
     # the blocks of the normal equations A^T A, A = [B t, B], by 2-D products with the
     # constant outer products of B's rows (every state's A is never formed)
-    outer = (basis[:, :, None] * basis[:, None, :]).reshape(len(basis), k * k)
+    outer = basis_products(basis) if products is None else products
     G = np.empty((len(r), 2 * k, 2 * k))
     G[:, :k, :k] = ((t * t) @ outer).reshape(-1, k, k)
     G[:, :k, k:] = (t @ outer).reshape(-1, k, k)
@@ -83,6 +92,7 @@ class IlluminationField:
     def __init__(self, model):
         self.model = model
         self.basis = field_basis(model.texture_table.pixel_xy)
+        self.products = basis_products(self.basis)
 
     def __call__(self, residual: np.ndarray, C: np.ndarray) -> np.ndarray:
-        return field_error(residual, self.model.model_texture(C), self.basis)
+        return field_error(residual, self.model.model_texture(C), self.basis, self.products)

@@ -284,9 +284,7 @@ class AAMParticleFilter(Tracker):
         self.occluded_frames = 0
         #: whether the last estimate fits the frame (then the next prediction uses eq. 14)
         self.estimate_fits = True
-        self.check = FitCheck(model, CheckOptions(self.opt.accept_error, self.opt.accept_appearance,
-                                                  self.opt.accept_light, self.opt.accept_outliers,
-                                                  self.opt.accept_field))
+        self.check = FitCheck(model, CheckOptions.of(self.opt))
         #: frames reported occluded in a row, the last scale reported as the object, the global search
         self.relocator = Relocator(self.fitter, self.check, self.opt.redetect_after, self.opt.redetect_every)
         #: what the last frame was made of (:class:`Visibility`)
@@ -536,8 +534,7 @@ class AAMParticleFilter(Tracker):
         else:
             error, residual = self._error_of(frame, p, c)
         verdict = self.check(error, c, residual)
-        info.update(error_ratio=verdict.error_ratio, appearance_sd=verdict.appearance_sd, outliers=verdict.outliers,
-                    field_ratio=verdict.field_ratio)
+        info.update(verdict.measures())
         return (p, c, error) if verdict.good else None
 
     def _finish(self, frame, meas: Measurement) -> FrameResult:
@@ -577,8 +574,7 @@ class AAMParticleFilter(Tracker):
         if self.opt.verify:
             checked, residual = (error, residual) if error is not None else self._error_of(frame, p, c)
             verdict = self.check(checked, c, residual)
-            info.update(error_ratio=verdict.error_ratio, appearance_sd=verdict.appearance_sd, outliers=verdict.outliers,
-                        field_ratio=verdict.field_ratio)
+            info.update(verdict.measures())
             if not verdict.good:
                 # most particles fit, but the estimate is not the object as trained
                 return Visibility.PARTLY_SEEN, (p, c, error)

@@ -92,9 +92,7 @@ class ACAAMTracker(Tracker):
                              pyramid=False)
         self.backend = self.device.backend
         self.ac = ACTracker(model, self.backend, self.opt)
-        self.check = FitCheck(model, CheckOptions(self.opt.accept_error, self.opt.accept_appearance,
-                                                  self.opt.accept_light, self.opt.accept_outliers,
-                                                  self.opt.accept_field))
+        self.check = FitCheck(model, CheckOptions.of(self.opt))
         self.index = -1
         self.was_occluded = False
         #: frames in a row without a good fit, the last good fit's scale, the global search
@@ -145,7 +143,7 @@ class ACAAMTracker(Tracker):
             det = self.relocator.search(fh, centre=centre, radius=radius, candidates=o.restarts)
             if det.verdict.good:
                 fit, verdict = det.fit, det.verdict
-        info.update(error_ratio=verdict.error_ratio, appearance_sd=verdict.appearance_sd, iterations=fit.iterations)
+        info.update(verdict.measures(), iterations=fit.iterations)
         if not verdict.good:
             self.relocator.missed()
             det = self.relocator.relocate(fh, info)

@@ -57,7 +57,7 @@ class Tracker(ABC):
         if self.frame_size is None:
             raise InputError(f"the {self.name} tracker has no track to go on with: start() it on a first frame")
         size = _size_of(frame)
-        if size is not None and self.frame_size is not None and size != self.frame_size:
+        if size is not None and size != self.frame_size:
             raise InputError(f"frame of {size[1]} x {size[0]} pixels, but the track's first frame is "
                              f"{self.frame_size[1]} x {self.frame_size[0]}")
         return self._step(frame)
@@ -125,7 +125,11 @@ def max_spread_option(default: float):
 
 
 def _size_of(frame) -> tuple[int, int] | None:
-    """``(rows, cols)`` of a frame array (or of an uploaded frame that says), else ``None``."""
+    """``(rows, cols)`` of a frame: an array, or a backend's uploaded frame
+    (:class:`~aamtrack.backends.UploadedImage`); ``None`` for anything else (which the
+    tracker's backend refuses)."""
+    if hasattr(frame, "width") and hasattr(frame, "height"):
+        return int(frame.height), int(frame.width)
     shape = getattr(frame, "shape", None)
     if shape is None or len(shape) < 2:
         return None
