@@ -231,7 +231,8 @@ def test_ctrl_c_cancels_the_rest_and_keeps_what_is_finished(sequence, model_file
     s = summary(out)
     assert s["c0.avi"]["status"] == "done"
     assert len((out / "c0.csv").read_text().splitlines()) == 13  # header + 12 frames
-    assert {s[f"c{k}.avi"]["status"] for k in (1, 2, 3)} <= {"cancelled", "done"}, s
+    said = {k: (r["status"], r["error"]) for k, r in s.items()}  # the whole rows are cut short in a report
+    assert {s[f"c{k}.avi"]["status"] for k in (1, 2, 3)} <= {"cancelled", "done"}, (said, err[-2000:])
     assert "cancelled" in {s[f"c{k}.avi"]["status"] for k in (1, 2, 3)}
     for k in (1, 2, 3):
         if s[f"c{k}.avi"]["status"] == "cancelled":

@@ -12,7 +12,9 @@ here is a pool of our own.
   (:func:`worker_model`), so a cluster's workers need the model files at the paths given (and
   the videos and inits): shared or uploaded paths.
 - Local worker processes ignore SIGINT (:func:`dask_setup`, a Dask preload), so that Ctrl-C in
-  the terminal reaches the client alone, which then stops the videos in progress.
+  the terminal reaches the client alone, which then stops the videos in progress; a worker's
+  threads also block it (:func:`block_interrupts`), since the OpenCL compiler installs handlers
+  of its own that would let it interrupt a video's reads.
 - PoCL's CPU device starts one thread per core in every process; a local cluster of ``W``
   workers on ``C`` cores gives each ``max(1, C // W)`` (``POCL_MAX_PTHREAD_COUNT``,
   ``POCL_CPU_MAX_CU_NUM``, and the same for the BLAS), so the workers do not oversubscribe
@@ -250,13 +252,30 @@ _MODELS: dict = {}
 _DEVICE_MODELS: dict = {}
 
 
+def block_interrupts() -> None:
+    """Block SIGINT in the calling thread and in every thread it starts from now on (where the
+    platform has thread signal masks).
+
+    Ignoring SIGINT is not enough in a worker: PoCL's kernel compiler (LLVM) installs its own
+    handlers for SIGINT and the like when it builds a program, replacing the ignore at the
+    process level, and a signal delivered to a handler interrupts the system call its thread is
+    in. A read of a video's file that fails so (EINTR) ends its decoding early, and the video
+    was reported as truncated after a Ctrl-C. A blocked signal is never delivered."""
+    import signal
+
+    if hasattr(signal, "pthread_sigmask"):
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+
+
 def dask_setup(worker) -> None:
-    """Dask's preload hook, run in each local worker process: ignore SIGINT. A terminal's Ctrl-C
-    goes to the whole process group; the client handles it (stopping the videos in progress),
-    and a worker that died of it would take its results with it."""
+    """Dask's preload hook, run in each local worker process: ignore SIGINT and block it in the
+    worker's threads (:func:`block_interrupts`). A terminal's Ctrl-C goes to the whole process
+    group; the client handles it (stopping the videos in progress), and a worker that died of
+    it would take its results with it."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    block_interrupts()
 
 
 def worker_model(path):
@@ -295,6 +314,17 @@ def worker_backend(kind: str = "auto", device: str | None = None, variant: str |
     if key not in _BACKENDS:
         _BACKENDS[key] = get_backend(kind, device=device, variant=variant, autotune=autotune)
     return _BACKENDS[key]
+
+
+def _in_worker() -> bool:
+    """Whether this runs in a Dask worker's task."""
+    try:
+        from distributed import get_worker
+
+        get_worker()
+        return True
+    except (ImportError, ValueError):
+        return False
 
 
 def _worker_name() -> str:
@@ -374,6 +404,8 @@ def run_job(job: Job, outdir, settings: BatchSettings, stop: str | None = None) 
     from .runner import track_video
 
     row = summary_row(job, "failed", worker=_worker_name())
+    if _in_worker():
+        block_interrupts()  # this task thread's, and its reader's and OpenCL's threads'
     try:
         flag = _stop_event(stop)
         if flag is not None and flag.is_set():
