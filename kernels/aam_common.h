@@ -25,6 +25,9 @@
 #ifndef AAM_RUNS
 #define AAM_RUNS 1         /* build aam_score_runs (CPU devices: 8-wide vectors, 32-byte aligned tables) */
 #endif
+#ifndef AAM_FIELD_SUMS
+#define AAM_FIELD_SUMS 18  /* the host's FIELD_SUMS, passed by -D: a particle's record of the field score */
+#endif
 #ifndef AAM_FLAT_STD
 #define AAM_FLAT_STD 1e-3f /* the host's FLAT_TEXTURE_STD, passed by -D: a texture whose std is at most this (grey levels) normalises to 0 */
 #endif

@@ -106,6 +106,39 @@ inline aam_floatv aam_run_robust(__global const float *frame, const int w, const
 }
 
 
+/* Pass 1 of the runs score: a particle's texture mean and sd estimated from the middle vector of
+ * every ceil(n_tris / est_runs)-th run (the samples shifted by one of them against cancellation);
+ * the estimates need only be close, not exact (aam_finish_E_est). */
+__attribute__((always_inline))
+inline void aam_runs_estimate(__global const float *frame, const int w, const int h, __global const float *shape,
+                              const int n_tris, __global const int *tri_vert, __global const int *tri_run,
+                              __global const aam_floatv *ra, __global const aam_floatv *rb, const int est_runs,
+                              const float wm, const float hm, const bool inside, float *mean_est, float *sd_est)
+{
+    float ox, oy, ux, uy, vx, vy;
+    int ignored = 0;
+    const float shift = aam_bilinear(frame, w, h, shape[2 * tri_vert[0]], shape[2 * tri_vert[0] + 1], &ignored);
+    aam_floatv e1 = 0.0f, e2 = 0.0f;
+    aam_intv no_count = 0;
+    int n_est = 0;
+    const int est_stride = (n_tris + est_runs - 1) / est_runs;
+    for (int t = 0; t < n_tris; t += est_stride) {
+        const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, inside, &ox, &oy, &ux, &uy, &vx, &vy);
+        /* the run's middle vector: nearer the triangle's centre than its first */
+        const int count = tri_run[2 * t + 1], mid = (count - 1) / AAM_VEC / 2, valid = count - mid * AAM_VEC;
+        const aam_floatv hv = aam_run_samples(frame, w, h, ra, rb, tri_run[2 * t] / AAM_VEC + mid, ox, oy, ux, uy, vx,
+                                              vy, shift, interior, true, valid, &no_count);
+        e1 += hv;
+        e2 = hv * hv + e2;
+        n_est += valid < AAM_VEC ? valid : AAM_VEC;
+    }
+    const float m1 = aam_hsum(e1) / (float)n_est;
+    const float var_est = aam_hsum(e2) / (float)n_est - m1 * m1;
+    *mean_est = shift + m1;
+    *sd_est = var_est > 0.0f ? sqrt(var_est) : 0.0f;
+}
+
+
 /*
  * \brief Score, one work-item per particle, pixels in triangle runs (CPU devices).
  *
@@ -201,27 +234,9 @@ inline void aam_score_runs_one(__global const float *frame, const int w, const i
         n_outside[pid] = -aam_hsumi(minus_outside);
         return;
     }
-    /* Pass 1: the texture's mean and sd estimated from one vector of up to est_runs runs
-     * (samples shifted by one of them against cancellation). */
-    int ignored = 0;
-    const float shift = aam_bilinear(frame, w, h, shape[2 * tri_vert[0]], shape[2 * tri_vert[0] + 1], &ignored);
-    aam_floatv e1 = 0.0f, e2 = 0.0f;
-    aam_intv no_count = 0;
-    int n_est = 0;
-    const int est_stride = (n_tris + est_runs - 1) / est_runs;
-    for (int t = 0; t < n_tris; t += est_stride) {
-        const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, inside, &ox, &oy, &ux, &uy, &vx, &vy);
-        /* the run's middle vector: nearer the triangle's centre than its first */
-        const int count = tri_run[2 * t + 1], mid = (count - 1) / AAM_VEC / 2, valid = count - mid * AAM_VEC;
-        const aam_floatv hv = aam_run_samples(frame, w, h, ra, rb, tri_run[2 * t] / AAM_VEC + mid, ox, oy, ux, uy, vx,
-                                              vy, shift, interior, true, valid, &no_count);
-        e1 += hv;
-        e2 = hv * hv + e2;
-        n_est += valid < AAM_VEC ? valid : AAM_VEC;
-    }
-    const float m1 = aam_hsum(e1) / (float)n_est;
-    const float var_est = aam_hsum(e2) / (float)n_est - m1 * m1;
-    const float mean_est = shift + m1, sd_est = var_est > 0.0f ? sqrt(var_est) : 0.0f;
+    /* Pass 1: the texture's mean and sd estimated from a few of its samples. */
+    float mean_est, sd_est;
+    aam_runs_estimate(frame, w, h, shape, n_tris, tri_vert, tri_run, ra, rb, est_runs, wm, hm, inside, &mean_est, &sd_est);
     /* Pass 2: every pixel. Each run sums on its own, then into the totals (two-level
      * summation keeps float32 rounding over thousands of pixels small). */
     aam_sums s;
@@ -290,6 +305,104 @@ __kernel void aam_score_runs_robust(__global const float *frame, const int w, co
         aam_score_runs_one(frame, w, h, shapes, c, n, n_points, n_pixels, n_tris, run_vectors, tri_vert, tri_run, run_ab,
                            run_model, inv_two_s2, inv_sp2, est_runs, E_out, rho_out, n_outside, pid, true);
 }
+/*
+ * \brief Score with an illumination field's sums, one work-item per particle, in triangle runs.
+ *
+ * As aam_score_runs (E, rho, n_outside the same function), and the sums from which the host
+ * fits each particle a smooth illumination field in closed form (aamtrack.illumination,
+ * Hager and Belhumeur 1998) and finds the error it leaves. With q_j = sd_est gm_j - h_j the
+ * residual of aam_finish_E_est (h = g - mean_est) and B_j the six monomials 1, u, v, u^2, uv,
+ * v^2 of pixel j's field coordinates (u, v), particle pid's record field_out[pid][AAM_FIELD_SUMS]
+ * is
+ *   [0..4]   S_q, S_qq, S_m, S_mm, S_qm (aam_finish_E_est's sums),   [5] sd_est,
+ *   [6..11]  sum_j q_j B_j,   [12..17] sum_j q_j gm_j B_j,
+ * where the rest of the fit's normal equations (sums of gm and of gm^2 times products of B)
+ * depend on the appearance alone and are the host's, once per model. Buffers as aam_score_runs,
+ * and run_uv [2][run_vectors * AAM_VEC] float: (u, v) of each run pixel (0 in the padding), read
+ * as float8 (32-byte aligned). Each run sums its vectors, then its lanes into the totals.
+ */
+__kernel void aam_score_runs_field(__global const float *frame, const int w, const int h,
+                                   __global const float *shapes, __global const float *c, const int n,
+                                   const int n_points, const int n_pixels, const int n_tris, const int run_vectors,
+                                   __global const int *tri_vert, __global const int *tri_run,
+                                   __global const float *run_ab, __global const float *run_model,
+                                   __global const float *run_uv, const float inv_two_s2, const int est_runs,
+                                   __global float *E_out, __global float *rho_out, __global int *n_outside,
+                                   __global float *field_out)
+{
+    const int pid = get_global_id(0);
+    if (pid >= n)
+        return;
+    __global const float *shape = shapes + (size_t)pid * 2 * n_points;
+    float cc[N_MODES];
+    for (int k = 0; k < N_MODES; ++k)
+        cc[k] = c[(size_t)pid * N_MODES + k];
+    const float wm = (float)(w - 1), hm = (float)(h - 1);
+    const bool inside = aam_shape_inside(shape, n_points, wm, hm);
+    __global const aam_floatv *ra = (__global const aam_floatv *)run_ab;
+    __global const aam_floatv *rb = ra + run_vectors;
+    __global const aam_floatv *rmod = (__global const aam_floatv *)run_model;
+    __global const aam_floatv *ru = (__global const aam_floatv *)run_uv;
+    __global const aam_floatv *rv = ru + run_vectors;
+    float mean_est, sd_est;
+    aam_runs_estimate(frame, w, h, shape, n_tris, tri_vert, tri_run, ra, rb, est_runs, wm, hm, inside, &mean_est, &sd_est);
+    float tot[AAM_FIELD_SUMS];
+    for (int i = 0; i < AAM_FIELD_SUMS; ++i)
+        tot[i] = 0.0f;
+    int outside = 0;
+    float ox, oy, ux, uy, vx, vy;
+    for (int t = 0; t < n_tris; ++t) {
+        const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, inside, &ox, &oy, &ux, &uy, &vx, &vy);
+        const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
+        aam_floatv q1 = 0.0f, qq = 0.0f, m1 = 0.0f, mm = 0.0f, qm = 0.0f;
+        aam_floatv fq[6], fqm[6];
+#pragma unroll
+        for (int i = 0; i < 6; ++i)
+            fq[i] = fqm[i] = 0.0f;
+        aam_intv minus_outside = 0;
+        for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC) {
+            const aam_floatv hv = aam_run_samples(frame, w, h, ra, rb, jv, ox, oy, ux, uy, vx, vy, mean_est, interior,
+                                                  true, left, &minus_outside);
+            __global const aam_floatv *mb = rmod + jv * (N_MODES + 1);
+            aam_floatv gm = mb[0];
+#pragma unroll
+            for (int k = 0; k < N_MODES; ++k)
+                gm = cc[k] * mb[k + 1] + gm;
+            const aam_floatv q = sd_est * gm - hv;  /* 0 in the padding, where hv and gm are */
+            q1 += q;
+            qq = q * q + qq;
+            m1 += gm;
+            mm = gm * gm + mm;
+            qm = q * gm + qm;
+            const aam_floatv u = ru[jv], v = rv[jv];
+            const aam_floatv b[6] = {(aam_floatv)1.0f, u, v, u * u, u * v, v * v};
+#pragma unroll
+            for (int i = 0; i < 6; ++i) {
+                fq[i] = q * b[i] + fq[i];
+                fqm[i] = (q * gm) * b[i] + fqm[i];
+            }
+        }
+        tot[0] += aam_hsum(q1);
+        tot[1] += aam_hsum(qq);
+        tot[2] += aam_hsum(m1);
+        tot[3] += aam_hsum(mm);
+        tot[4] += aam_hsum(qm);
+#pragma unroll
+        for (int i = 0; i < 6; ++i) {
+            tot[6 + i] += aam_hsum(fq[i]);
+            tot[12 + i] += aam_hsum(fqm[i]);
+        }
+        outside -= aam_hsumi(minus_outside);
+    }
+    tot[5] = sd_est;
+    const float E = aam_finish_E_est(tot[0], tot[1], tot[2], tot[3], tot[4], sd_est, n_pixels);
+    E_out[pid] = E;
+    rho_out[pid] = log1p(E * inv_two_s2);
+    n_outside[pid] = outside;
+    for (int i = 0; i < AAM_FIELD_SUMS; ++i)
+        field_out[(size_t)pid * AAM_FIELD_SUMS + i] = tot[i];
+}
+
 /*
  * \brief A search's residuals of every shape, in triangle runs (CPU devices):
  *   r[i][j] = standardise(texture_i)_j - (g_bar_j + sum_k c[i][k] basis[k][j]),  E[i] = sum_j r[i][j]^2
@@ -367,6 +480,30 @@ inline void aam_group_sum2(__local float (*sums)[LOCAL_SIZE], const int lid, con
     }
 }
 
+/* Pass 1 of the group score: the texture's mean and sd estimated from one pixel per work-item,
+ * spread over the texture (the estimate only needs to be close, not exact); every work-item of
+ * the group must call it, and sums may be reused when it returns. */
+__attribute__((always_inline))
+inline void aam_group_estimate(__global const float *frame, const int w, const int h, __global const float *shape,
+                               const int n, const int n_pixels, __global const int *pix_vert,
+                               __global const float *pix_w, __local float (*sums)[LOCAL_SIZE], float *mean_est,
+                               float *sd_est)
+{
+    const int lid = get_local_id(0);
+    float g_est = 0.0f;
+    if (get_group_id(1) < n) {
+        int ignored = 0;
+        const float2 pe = aam_warp(shape, pix_vert, pix_w, (int)(((long)lid * n_pixels) / LOCAL_SIZE), n_pixels);
+        g_est = aam_bilinear(frame, w, h, pe.x, pe.y, &ignored);
+    }
+    aam_group_sum2(sums, lid, g_est, g_est * g_est);
+    const float m1 = sums[0][0] / (float)LOCAL_SIZE;
+    const float var_est = sums[1][0] / (float)LOCAL_SIZE - m1 * m1;
+    *mean_est = m1;
+    *sd_est = var_est > 0.0f ? sqrt(var_est) : 0.0f;
+    barrier(CLK_LOCAL_MEM_FENCE);  /* everyone has read the estimate before sums is reused */
+}
+
 /* A work-group's particle; sums and counts: the kernel's local memory; robust: the robust
  * error (a constant where it is inlined). */
 __attribute__((always_inline))
@@ -437,19 +574,9 @@ inline void aam_score_group_one(__global const float *frame, const int w, const 
         }
         return;
     }
-    /* Pass 1: the texture's mean and sd estimated from one pixel per work-item, spread over the
-     * texture (the estimate only needs to be close, not exact). */
-    float g_est = 0.0f;
-    if (pid < n) {
-        int ignored = 0;
-        const float2 pe = aam_warp(shape, pix_vert, pix_w, (int)(((long)lid * n_pixels) / LOCAL_SIZE), n_pixels);
-        g_est = aam_bilinear(frame, w, h, pe.x, pe.y, &ignored);
-    }
-    aam_group_sum2(sums, lid, g_est, g_est * g_est);
-    const float mean_est = sums[0][0] / (float)LOCAL_SIZE;
-    const float var_est = sums[1][0] / (float)LOCAL_SIZE - mean_est * mean_est;
-    const float sd_est = var_est > 0.0f ? sqrt(var_est) : 0.0f;
-    barrier(CLK_LOCAL_MEM_FENCE);  /* everyone has read the estimate before sums is reused */
+    /* Pass 1: the texture's mean and sd estimated from a few of its samples. */
+    float mean_est, sd_est;
+    aam_group_estimate(frame, w, h, shape, n, n_pixels, pix_vert, pix_w, sums, &mean_est, &sd_est);
     /* Pass 2: every pixel, the work-items striding over them. */
     float acc[5] = {0.0f, 0.0f, 0.0f, 0.0f, 0.0f};
     int outside = 0;
@@ -478,6 +605,78 @@ inline void aam_score_group_one(__global const float *frame, const int w, const 
         E_out[pid] = E;
         rho_out[pid] = log1p(E * inv_two_s2);
         n_outside[pid] = counts[0];
+    }
+}
+
+/*
+ * \brief Score with an illumination field's sums, one work-group per particle (GPU devices): as
+ * aam_score_runs_field (the same record field_out[n][AAM_FIELD_SUMS]), with the buffers of
+ * aam_score_group and pix_uv [2][n_pixels] float, the field coordinates (u, v) of each pixel.
+ */
+__kernel __attribute__((reqd_work_group_size(LOCAL_SIZE, 1, 1)))
+void aam_score_group_field(__global const float *frame, const int w, const int h,
+                           __global const float *shapes, __global const float *c, const int n,
+                           const int n_points, const int n_pixels,
+                           __global const int *pix_vert, __global const float *pix_w,
+                           __global const float *mean_tex, __global const float *basis,
+                           __global const float *pix_uv, const float inv_two_s2,
+                           __global float *E_out, __global float *rho_out, __global int *n_outside,
+                           __global float *field_out)
+{
+    __local float sums[AAM_FIELD_SUMS][LOCAL_SIZE];
+    __local int counts[LOCAL_SIZE];
+    const int lid = get_local_id(0);
+    const int pid = get_group_id(1);
+    __global const float *shape = shapes + (size_t)(pid < n ? pid : 0) * 2 * n_points;
+    float mean_est, sd_est;
+    aam_group_estimate(frame, w, h, shape, n, n_pixels, pix_vert, pix_w, sums, &mean_est, &sd_est);
+    float acc[AAM_FIELD_SUMS];
+    for (int i = 0; i < AAM_FIELD_SUMS; ++i)
+        acc[i] = 0.0f;
+    int outside = 0;
+    if (pid < n) {
+        float cc[N_MODES];
+        for (int k = 0; k < N_MODES; ++k)
+            cc[k] = c[(size_t)pid * N_MODES + k];
+        for (int j = lid; j < n_pixels; j += LOCAL_SIZE) {
+            const float2 pos = aam_warp(shape, pix_vert, pix_w, j, n_pixels);
+            const float hv = aam_bilinear(frame, w, h, pos.x, pos.y, &outside) - mean_est;
+            float gm = mean_tex[j];
+            for (int k = 0; k < N_MODES; ++k)
+                gm = cc[k] * basis[k * n_pixels + j] + gm;
+            const float q = sd_est * gm - hv;
+            acc[0] += q;
+            acc[1] = q * q + acc[1];
+            acc[2] += gm;
+            acc[3] = gm * gm + acc[3];
+            acc[4] = q * gm + acc[4];
+            const float u = pix_uv[j], v = pix_uv[n_pixels + j];
+            const float b[6] = {1.0f, u, v, u * u, u * v, v * v};
+            for (int i = 0; i < 6; ++i) {
+                acc[6 + i] = q * b[i] + acc[6 + i];
+                acc[12 + i] = (q * gm) * b[i] + acc[12 + i];
+            }
+        }
+    }
+    for (int q = 0; q < AAM_FIELD_SUMS; ++q)
+        sums[q][lid] = acc[q];
+    counts[lid] = outside;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    for (int s = LOCAL_SIZE / 2; s > 0; s >>= 1) {
+        if (lid < s) {
+            for (int q = 0; q < AAM_FIELD_SUMS; ++q)
+                sums[q][lid] += sums[q][lid + s];
+            counts[lid] += counts[lid + s];
+        }
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+    if (lid == 0 && pid < n) {
+        const float E = aam_finish_E_est(sums[0][0], sums[1][0], sums[2][0], sums[3][0], sums[4][0], sd_est, n_pixels);
+        E_out[pid] = E;
+        rho_out[pid] = log1p(E * inv_two_s2);
+        n_outside[pid] = counts[0];
+        for (int q = 0; q < AAM_FIELD_SUMS; ++q)
+            field_out[(size_t)pid * AAM_FIELD_SUMS + q] = q == 5 ? sd_est : sums[q][0];
     }
 }
 

@@ -15,7 +15,7 @@ from aamtrack.mesh import build_texture_table, delaunay
 from aamtrack.texture import FLAT_TEXTURE_STD, standardise
 
 from conftest import opencl_devices
-from tolerances import (E_RTOL, JACOBIAN_RTOL, OUTSIDE_ATOL, RESIDUAL_ATOL, RHO_RTOL, ROBUST_E_RTOL, SAMPLE_ATOL,
+from tolerances import (E_RTOL, FIELD_E_RTOL, JACOBIAN_RTOL, OUTSIDE_ATOL, RESIDUAL_ATOL, RHO_RTOL, ROBUST_E_RTOL, SAMPLE_ATOL,
                         STATE_TOL)
 
 cl = pytest.importorskip("pyopencl")
@@ -207,6 +207,90 @@ def test_robust_score_matches_reference(device, variant, n_particles):
         assert np.all(exp.E <= tables.n_pixels * sigma_p**2 + 1e-9)  # each pixel counts at most sigma_p^2
     plain = ref.score(rh, frame, shapes.astype(np.float64), c.astype(np.float64), 7.0)
     assert np.all(exp.E < plain.E)  # the robust error is below the total error, pixel by pixel
+
+
+def with_field(tables, rng):
+    """``tables`` with field coordinates of random reference-frame positions (any positions:
+    the kernels read them as given)."""
+    from aamtrack.illumination import field_coords
+
+    xy = rng.uniform(0, 60, size=(tables.n_pixels, 2))
+    return ModelTables(tables.warp, tables.mean_texture, tables.texture_basis, field_coords=field_coords(xy))
+
+
+@pytest.mark.parametrize("variant", ["runs-pairs", "runs-4byte", "group"])
+@pytest.mark.parametrize("n_particles", [1, 9, 65, 1000])
+def test_field_score_matches_reference(device, variant, n_particles):
+    """The field score's E, rho and the error left after each particle's illumination field
+    against the reference (which forms each residual and fits the field to it), on random
+    tables, frames and shapes partly off the image; E is the plain score's function."""
+    rng = np.random.default_rng(4000 + n_particles)
+    tables, frame, shapes, c = random_score_case(rng, n_particles)
+    tables = with_field(tables, rng)
+    be, hd = backend_for(device, variant, tables)  # outputs NaN-prefilled
+    ref, rh = reference(tables)
+    got = be.score(hd, be.upload(frame), shapes, c, 7.0, field=True)
+    exp = ref.score(rh, frame, shapes.astype(np.float64), c.astype(np.float64), 7.0, field=True)
+    check_close("E", got.E, exp.E, E_RTOL)
+    check_close("rho", got.rho, exp.rho, RHO_RTOL)
+    check_close("field E", got.field_E, exp.field_E, FIELD_E_RTOL)
+    assert got.field_E.dtype == np.float64 and got.field_E.shape == (n_particles,)
+    assert np.max(np.abs(got.n_outside - exp.n_outside)) <= OUTSIDE_ATOL
+    assert np.all(exp.field_E <= exp.E * (1 + 1e-12))  # a field never adds error
+    plain = be.score(hd, be.upload(frame), shapes, c, 7.0)
+    check_close("E (plain score)", got.E, np.asarray(plain.E, np.float64), E_RTOL)
+    assert plain.field_E is None
+
+
+@pytest.mark.parametrize("variant", ["runs-pairs", "runs-4byte", "group"])
+@pytest.mark.parametrize("seed", [7, 8])
+def test_field_score_on_lit_good_fits_and_flat_frames(device, variant, seed):
+    """A good fit under a smooth gain and offset: eq. 4's E is large, the field leaves about
+    the noise (the cancelling case: most of E removed); a flat frame: nothing explained."""
+    from aamtrack.illumination import field_coords
+
+    rng = np.random.default_rng(seed)
+    ref_pts, tables = random_tables(rng, target_pixels=3001, n_modes=4)
+    w, h = 90, 70
+    frame = frame_of(rng, w, h)
+    ref = NumpyBackend()
+    shapes = random_shapes(rng, ref_pts, 30, w, h, off_fraction=0.0)
+    tex = ref.sample(ref.prepare_warp(tables.warp), frame, shapes).textures
+    xy = build_texture_table(ref_pts, delaunay(ref_pts)).pixel_xy
+    good = ModelTables(tables.warp, standardise(tex[0]) + rng.normal(0, 0.02, tables.n_pixels),
+                       tables.texture_basis * 1e-3, field_coords=field_coords(xy))
+    yy, xx = np.mgrid[0:h, 0:w]
+    lit = (frame * (0.6 + 0.8 * xx / w) + 30 * yy / h).astype(np.float32)
+    be, gh = backend_for(device, variant, good)
+    rh = ref.prepare(good)
+    # the true shape with small appearance changes, then the other shapes (poor fits)
+    c = np.vstack([rng.normal(0, 0.3, (10, good.n_modes)), rng.normal(0, 1, (len(shapes) - 10, good.n_modes))])
+    s = np.vstack([np.repeat(shapes[:1], 10, axis=0), shapes[10:]]).astype(np.float32)
+    c = c.astype(np.float32)
+    got = be.score(gh, lit, s, c, 5.0, field=True)
+    exp = ref.score(rh, lit, s.astype(np.float64), c.astype(np.float64), 5.0, field=True)
+    assert np.all(exp.field_E[:10] < 0.2 * exp.E[:10])  # the light explained, down to the noise
+    check_close("field E (lit)", got.field_E, exp.field_E, FIELD_E_RTOL)
+    check_close("E (lit)", got.E, exp.E, E_RTOL)
+    flat = np.full((h, w), 77.0, np.float32)
+    got = be.score(gh, flat, s, c, 5.0, field=True)
+    exp = ref.score(rh, flat, s.astype(np.float64), c.astype(np.float64), 5.0, field=True)
+    np.testing.assert_array_equal(exp.field_E, exp.E)  # the field would switch the texture off
+    check_close("field E (flat)", got.field_E, exp.field_E, FIELD_E_RTOL)
+
+
+def test_field_score_refuses_what_it_cannot_do():
+    rng = np.random.default_rng(5)
+    _, tables = random_tables(rng, target_pixels=400, n_modes=2)
+    frame = frame_of(rng, 50, 40)
+    ref = NumpyBackend()
+    shapes, c = np.full((1, tables.n_points, 2), 20.0), np.zeros((1, 2))
+    with pytest.raises(ValueError, match="field_coords"):
+        ref.score(ref.prepare(tables), frame, shapes, c, 5.0, field=True)
+    with pytest.raises(ValueError, match="robust_scale"):
+        ref.score(ref.prepare(with_field(tables, rng)), frame, shapes, c, 5.0, robust_scale=0.5, field=True)
+    empty = ref.score(ref.prepare(with_field(tables, rng)), frame, shapes[:0], c[:0], 5.0, field=True)
+    assert empty.field_E.shape == (0,)
 
 
 def test_robust_error_is_the_total_error_for_a_loose_scale():

@@ -10,6 +10,13 @@ The kernels run in float32 and take float32 inputs; the reference runs in float6
 #: for good fits too.
 E_RTOL = 1e-4
 
+#: Relative error of the error an illumination field leaves (score(..., field=True)) against
+#: float64, relative to that error itself. The kernels return float32 sums and the host solves
+#: the field in float64; where the field removes most of E (a lit frame: 99% of it, 275 -> 1.9),
+#: the sums' float32 rounding (about 1e-7 of E) is that much larger relative to what is left
+#: (6e-6 measured there, 5e-7 where the field removes nothing).
+FIELD_E_RTOL = 1e-4
+
 #: Relative error of rho = log1p(E / 2 sigma_s^2): d rho <= d E / E, so the same bound.
 RHO_RTOL = 1e-4
 

@@ -119,9 +119,10 @@ class DeviceModel:
         return got
 
     # -- scoring -----------------------------------------------------------------------------
-    def score(self, frame, shapes, c, sigma_s: float, robust_scale: float | None = None):
-        """:meth:`aamtrack.backends.Backend.score` on every pixel."""
-        return self.backend.score(self.prepared, frame, shapes, c, sigma_s, robust_scale)
+    def score(self, frame, shapes, c, sigma_s: float, robust_scale: float | None = None, field: bool = False):
+        """:meth:`aamtrack.backends.Backend.score` on every pixel (``field``: with the error each
+        particle's illumination field leaves, :attr:`~aamtrack.backends.ScoreResult.field_E`)."""
+        return self.backend.score(self.prepared, frame, shapes, c, sigma_s, robust_scale, field=field)
 
     def subset_score(self, frame, shapes, c, sigma_s: float, robust_scale: float | None, step: int) -> SubsetScores:
         """Scores of ``(N, n, 2)`` shapes on one in ``step`` of the pixels (:meth:`subset`),

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .texture import FLAT_TEXTURE_STD
+
 #: The least mean gain over the object a field may have (relative to the standardised
 #: texture's): a shadow darkens, it does not erase. On bench/light.py's face-shadow the frames
 #: a shadow edge crosses have 0.25-0.37 (the offset field carries much of the step, and the
@@ -31,14 +33,33 @@ MIN_GAIN = 0.1
 RIDGE = 1e-9
 
 
+#: The numbers per particle of the OpenCL field score's record (``aam_score_runs_field``,
+#: passed to the kernels as ``AAM_FIELD_SUMS``): eq. 4's five sums, the mean and sd estimate's
+#: sd, and two sums per monomial (:meth:`FieldMoments.error`)
+FIELD_SUMS = 18
+
+
+def field_coords(xy: np.ndarray) -> np.ndarray:
+    """Reference-frame pixel coordinates ``xy (m, 2)`` (x, y) centred and scaled to [-1, 1]
+    (each axis by its largest distance from the mean): the field's coordinates ``(m, 2)``
+    float64, (u, v)."""
+    xy = np.asarray(xy, dtype=np.float64)
+    u = xy - xy.mean(axis=0)
+    return u / np.maximum(np.abs(u).max(axis=0), 1e-9)
+
+
+def monomials(uv: np.ndarray) -> np.ndarray:
+    """The six quadratic monomials ``1, u, v, u^2, uv, v^2`` of field coordinates ``uv (m, 2)``
+    (:func:`field_coords`): ``(m, 6)`` float64."""
+    uv = np.asarray(uv, dtype=np.float64)
+    u, v = uv[:, 0], uv[:, 1]
+    return np.stack([np.ones_like(u), u, v, u * u, u * v, v * v], axis=1)
+
+
 def field_basis(xy: np.ndarray) -> np.ndarray:
     """The six quadratic monomials ``1, x, y, x^2, xy, y^2`` of reference-frame pixel
     coordinates ``xy (m, 2)`` (x, y), centred and scaled to [-1, 1]: ``(m, 6)`` float64."""
-    xy = np.asarray(xy, dtype=np.float64)
-    u = xy - xy.mean(axis=0)
-    u = u / np.maximum(np.abs(u).max(axis=0), 1e-9)
-    x, y = u[:, 0], u[:, 1]
-    return np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=1)
+    return monomials(field_coords(xy))
 
 
 def basis_products(basis: np.ndarray) -> np.ndarray:
@@ -72,9 +93,8 @@ def field_error(residual: np.ndarray, model_texture: np.ndarray, basis: np.ndarr
     G[:, :k, k:] = (t @ outer).reshape(-1, k, k)
     G[:, k:, :k] = G[:, :k, k:].transpose(0, 2, 1)
     G[:, k:, k:] = outer.sum(axis=0).reshape(k, k)
-    G += RIDGE * np.trace(G, axis1=1, axis2=2)[:, None, None] * np.eye(2 * k)
     b = np.hstack([(r * t) @ basis, r @ basis])
-    x = np.linalg.solve(G, b[..., None])[..., 0]
+    x = _solve(G, b)
     rr = np.sum(r * r, axis=1)
     # the residual left, formed (not ||r||^2 - x.b, which cancels where the field explains most)
     left = np.sum((r - t * (x[:, :k] @ basis.T) - x[:, k:] @ basis.T) ** 2, axis=1)
@@ -83,6 +103,76 @@ def field_error(residual: np.ndarray, model_texture: np.ndarray, basis: np.ndarr
     gain = 1.0 + x[:, :k] @ basis.mean(axis=0)
     left = np.where(gain >= MIN_GAIN, left, rr)
     return left[0] if one else left
+
+
+def _solve(G: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The field coefficients ``x (K, 12)`` of normal equations ``G (K, 12, 12)``, ``b (K, 12)``
+    (:data:`RIDGE`-regularised)."""
+    G = G + RIDGE * np.trace(G, axis1=1, axis2=2)[:, None, None] * np.eye(G.shape[1])
+    return np.linalg.solve(G, b[..., None])[..., 0]
+
+
+class FieldMoments:
+    """The field's normal equations for one texture model, from a field score's per-particle
+    sums (:data:`FIELD_SUMS`, the OpenCL kernels' ``aam_score_*_field``): the same error as
+    :func:`field_error` of the particles' residuals, without the residuals.
+
+    The model texture ``t = g_bar + Phi c`` of ``k`` appearance parameters is linear in
+    ``c~ = (1, c)``, so every sum of ``t`` or ``t^2`` times a product of monomials is a linear or
+    quadratic form in ``c~`` whose coefficients are sums over the pixels, made here once (``T1
+    (k+1, 36)``, ``T2 ((k+1)^2, 36)`` and ``T0 (36,)``); a kernel adds the two sums that need the
+    image. ``mean_texture (m,)``, ``texture_basis (m, k)``: :class:`~aamtrack.backends.ModelTables`'
+    (standardised texture space); ``coords (m, 2)`` the pixels' field coordinates
+    (:func:`field_coords`). Float64 throughout."""
+
+    def __init__(self, mean_texture: np.ndarray, texture_basis: np.ndarray, coords: np.ndarray):
+        B = monomials(coords)  # (m, 6)
+        M = np.vstack([np.asarray(mean_texture, np.float64)[None], np.asarray(texture_basis, np.float64).T])  # (k+1, m)
+        outer = basis_products(B)  # (m, 36)
+        self.n_pixels = int(B.shape[0])
+        self.k = int(B.shape[1])
+        self.T0 = outer.sum(axis=0)
+        self.T1 = M @ outer
+        # sum_j M_a M_b B_i B_l: one product of M's rows weighed by each of the 36 columns
+        self.T2 = np.einsum("aj,bj,jp->abp", M, M, outer, optimize=True).reshape(len(M) ** 2, -1)
+        self.basis_mean = B.mean(axis=0)
+
+    def error(self, sums: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """The error left after each particle's least-squares field, as :func:`field_error`:
+        ``sums (N, FIELD_SUMS)`` a field score's records, ``c (N, k)`` the particles' appearance.
+        Returns ``(N,)`` float64."""
+        S = np.asarray(sums, dtype=np.float64)
+        c = np.asarray(c, dtype=np.float64)
+        n, k, m = len(S), self.k, float(self.n_pixels)
+        s_q, s_qq, s_m, s_mm, s_qm, se = S[:, :6].T
+        Q1, Q2 = S[:, 6:6 + k], S[:, 6 + k:6 + 2 * k]
+        # the texture's exact moments and eq. 4's error from the kernel's sums (aam_finish_E_est,
+        # in float64): g_norm = (h - delta) / sd, h = g - mean_est, q = se t - h
+        delta = (se * s_m - s_q) / m
+        var = (se * se * s_mm - 2 * se * s_qm + s_qq) / m - delta * delta
+        sd = np.sqrt(np.maximum(var, 0.0))
+        flat = ~(sd > FLAT_TEXTURE_STD)
+        sd_ = np.where(flat, 1.0, sd)
+        ratio = 1 - se / sd_
+        rr = ratio * ratio * s_mm + 2 * ratio * (s_qm + delta * s_m) / sd_ + (s_qq + 2 * delta * s_q + m * delta * delta) / sd_**2
+        rr = np.where(flat, s_mm, np.maximum(rr, 0.0))
+        ct = np.hstack([np.ones((n, 1)), c])  # c~ = (1, c)
+        lin = ct @ self.T1  # (N, 36): sum t B_i B_l
+        quad = np.einsum("na,nb,abp->np", ct, ct, self.T2.reshape(len(ct[0]), len(ct[0]), -1), optimize=True)
+        M1, M2 = lin[:, ::k], quad[:, ::k]  # sum t B_i, sum t^2 B_i (B_0 = 1)
+        # r = g_norm - t = ((se - sd) t - q - delta) / sd; a flat texture's g_norm is 0, r = -t
+        b1 = np.where(flat[:, None], -M1, ((se - sd_)[:, None] * M1 - Q1 - delta[:, None] * self.T0[::k]) / sd_[:, None])
+        bt = np.where(flat[:, None], -M2, ((se - sd_)[:, None] * M2 - Q2 - delta[:, None] * M1) / sd_[:, None])
+        G = np.empty((n, 2 * k, 2 * k))
+        G[:, :k, :k] = quad.reshape(n, k, k)
+        G[:, :k, k:] = lin.reshape(n, k, k)
+        G[:, k:, :k] = G[:, :k, k:].transpose(0, 2, 1)
+        G[:, k:, k:] = self.T0.reshape(k, k)
+        b = np.hstack([bt, b1])
+        x = _solve(G, b)
+        left = np.maximum(rr - np.sum(x * b, axis=1), 0.0)
+        gain = 1.0 + x[:, :k] @ self.basis_mean
+        return np.where(gain >= MIN_GAIN, left, rr)
 
 
 class IlluminationField:

@@ -20,6 +20,7 @@ import numpy as np
 from . import shapes as sh
 from .backends.base import ModelTables, SearchTables, WarpTables
 from .errors import InputError
+from .illumination import field_coords
 from .mesh import TextureTable
 from .texture import standardise
 
@@ -182,6 +183,7 @@ class AppearanceModel:
                 texture_basis=self.texture_basis,
                 search=SearchTables(self.mean_shape.astype(np.float64), sh.to_points(self._shape_basis_t),
                                     self.update_matrix(), self.APPEARANCE_CLIP_SD * self.appearance_sd),
+                field_coords=field_coords(self.texture_table.pixel_xy),
             )
         return self._backend_tables
 

@@ -54,6 +54,10 @@ class ScoreResult:
     E: np.ndarray
     rho: np.ndarray
     n_outside: np.ndarray
+    #: ``(N,) float64``: the error eq. 4 leaves once each particle is fitted a smooth
+    #: illumination field (:func:`aamtrack.illumination.field_error`); ``None`` unless asked
+    #: for (``score(..., field=True)``)
+    field_E: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -177,12 +181,16 @@ class ModelTables:
     mean_texture : ``(m,) float64``  ``g_bar`` in the standardised texture space.
     texture_basis : ``(m, k) float64``  ``Phi_g Phi_c,g`` (eq. 3), so ``g_model = g_bar + basis @ c``.
     search : :class:`SearchTables` or ``None`` (a pixel subset's tables have none).
+    field_coords : ``(m, 2) float64`` or ``None``: each pixel's illumination-field coordinates
+        (u, v) (:func:`aamtrack.illumination.field_coords` of the reference frame's pixels),
+        which ``score(..., field=True)`` needs.
     """
 
     warp: WarpTables
     mean_texture: np.ndarray
     texture_basis: np.ndarray
     search: SearchTables | None = None
+    field_coords: np.ndarray | None = None
 
     @property
     def n_points(self) -> int:
@@ -214,6 +222,14 @@ class ModelTables:
         shapes = np.concatenate([s.mean_shape[None], s.shape_basis])  # (1 + k, n, 2)
         pos = np.einsum("nmkd,mk->nmd", shapes[:, self.pixel_vertices, :], np.asarray(self.pixel_weights, np.float64))
         return np.ascontiguousarray(pos.transpose(2, 0, 1))
+
+    @cached_property
+    def field_moments(self):
+        """The illumination field's constant sums (:class:`aamtrack.illumination.FieldMoments`),
+        made at the first field score (needs :attr:`field_coords`)."""
+        from ..illumination import FieldMoments
+
+        return FieldMoments(self.mean_texture, self.texture_basis, self.field_coords)
 
     def subset(self, step: int, group: int = SUBSET_GROUP) -> tuple["ModelTables", np.ndarray]:
         """About one in ``step`` of the texture pixels, in whole groups of ``group`` pixels of one
@@ -251,7 +267,8 @@ class ModelTables:
             at = np.floor((rank + 0.5) * (counts[tri] / share[tri])).astype(np.int64)  # < counts: spread over them
             keep = np.sort(order[first[tri] + at])
         warp = WarpTables(self.pixel_vertices[keep], self.pixel_weights[keep], self.n_points)
-        return ModelTables(warp, self.mean_texture[keep], self.texture_basis[keep]), keep
+        coords = None if self.field_coords is None else self.field_coords[keep]
+        return ModelTables(warp, self.mean_texture[keep], self.texture_basis[keep], field_coords=coords), keep
 
 
 @dataclass(frozen=True, eq=False)
@@ -366,12 +383,18 @@ class Backend(ABC):
         return self._sample(warp, f, shapes)
 
     def score(self, model: PreparedModel, frame, shapes: np.ndarray, c: np.ndarray, sigma_s: float,
-              robust_scale: float | None = None) -> ScoreResult:
+              robust_scale: float | None = None, field: bool = False) -> ScoreResult:
         """Fused per-particle score of ``(N, n, 2)`` shapes (x, y image pixels) with appearance
         ``c (N, k)`` on a frame (a handle or an array); ``sigma_s > 0`` is eq. 16's scale.
         ``robust_scale``: ``None`` for the paper's total error (eq. 4), or ``sigma_p > 0`` for
-        the per-pixel robust error (:func:`aamtrack.texture.robust_error`)."""
+        the per-pixel robust error (:func:`aamtrack.texture.robust_error`). ``field``: also the
+        error left after each particle's illumination field (:attr:`ScoreResult.field_E`; eq.
+        4's error only, and tables with ``field_coords``)."""
         model, f, shapes, c = self._particles(model, frame, shapes, c, "score")
+        if field and robust_scale is not None:
+            raise ValueError("the illumination field is fitted to eq. 4's error: robust_scale must be None with field=True")
+        if field and model.tables.field_coords is None:
+            raise ValueError("these tables have no field_coords (ModelTables.field_coords): no illumination field")
         n = len(shapes)
         sigma_s = float(sigma_s)
         if not (np.isfinite(sigma_s) and sigma_s > 0):
@@ -382,7 +405,9 @@ class Backend(ABC):
                 raise ValueError(f"robust_scale must be a positive number or None, got {robust_scale}")
         if n == 0:
             z = np.zeros(0, self.result_dtype)
-            return ScoreResult(z, z, np.zeros(0, np.int32))
+            return ScoreResult(z, z, np.zeros(0, np.int32), np.zeros(0) if field else None)
+        if field:
+            return self._field_score(model, f, shapes, c, sigma_s)
         return self._score(model, f, shapes, c, sigma_s, robust_scale)
 
     def residuals(self, model: PreparedModel, frame, shapes: np.ndarray, c: np.ndarray) -> ResidualResult:
@@ -539,6 +564,10 @@ class Backend(ABC):
     @abstractmethod
     def _score(self, model: PreparedModel, frame: UploadedImage, shapes: np.ndarray, c: np.ndarray,
                sigma_s: float, robust_scale: float | None) -> ScoreResult: ...
+
+    @abstractmethod
+    def _field_score(self, model: PreparedModel, frame: UploadedImage, shapes: np.ndarray, c: np.ndarray,
+                     sigma_s: float) -> ScoreResult: ...
 
     def _residuals(self, model: PreparedModel, frame: UploadedImage, shapes: np.ndarray, c: np.ndarray) -> ResidualResult:
         """The reference: :meth:`_sample`, then the host's :func:`aamtrack.texture.residuals` in

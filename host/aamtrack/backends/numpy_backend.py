@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..illumination import basis_products, field_error, monomials
 from ..mesh import warp_positions
 from ..texture import lorentzian, robust_error, standardise
 from .base import (Backend, EdgeResult, ModelTables, PreparedModel, PreparedWarp, SampleResult, ScoreResult,
@@ -101,6 +102,25 @@ class NumpyBackend(Backend):
             else:
                 E[sl] = robust_error(standardise(values) - g_model, robust_scale)
         return ScoreResult(E, lorentzian(E, sigma_s), nout)
+
+    def _field_score(self, model: PreparedModel, frame: UploadedImage, shapes, c, sigma_s) -> ScoreResult:
+        """The reference: each particle's residual formed, the field fitted to it directly
+        (:func:`aamtrack.illumination.field_error`)."""
+        t = model.tables
+        shapes = np.asarray(shapes, dtype=np.float64)
+        c = np.asarray(c, dtype=np.float64)
+        n = shapes.shape[0]
+        E, field_E = np.empty(n), np.empty(n)
+        nout = np.empty(n, dtype=np.int32)
+        basis = monomials(t.field_coords)
+        products = basis_products(basis)
+        for sl in _chunks(n, t.n_pixels):
+            values, nout[sl] = self._sample_chunk(t.warp, frame.data, shapes[sl])
+            g_model = t.mean_texture[None, :] + c[sl] @ t.texture_basis.T
+            r = standardise(values) - g_model
+            E[sl] = np.sum(r * r, axis=1)
+            field_E[sl] = field_error(r, g_model, basis, products)
+        return ScoreResult(E, lorentzian(E, sigma_s), nout, field_E)
 
     def _search(self, model: PreparedModel, frame: UploadedImage, P, C, damping, tol, max_iter, lm_steps, lm_damping,
                 gradient_step) -> SearchResult:

@@ -466,8 +466,14 @@ class AAMParticleFilter(Tracker):
         few = few[np.isfinite(meas.logw[few]) & (meas.E[few] < FIELD_CAP * self.model.reference_error)]
         if len(few) == 0:
             return float("nan")
-        res = self.fitter.residuals(frame, meas.P[few], meas.C[few])
-        return float(np.nanmin(self.check.field(res.r, meas.C[few]), initial=np.inf)) / self.model.reference_error
+        return float(np.nanmin(self._field_errors(frame, meas, few), initial=np.inf)) / self.model.reference_error
+
+    def _field_errors(self, frame, meas: Measurement, rows) -> np.ndarray:
+        """The error eq. 4 leaves of particles ``rows`` once each is fitted a smooth illumination
+        field, on every pixel, by the field score (:meth:`~aamtrack.backends.Backend.score`
+        with ``field=True``): ``(len(rows),)`` float64."""
+        shapes = self.model.image_shape(meas.P[rows], meas.C[rows])
+        return np.asarray(self.device.score(frame, shapes, meas.C[rows], self.opt.sigma_s, field=True).field_E)
 
     def _lit_weights(self, frame, meas: Measurement) -> pf.Weights:
         """The weights of a lit frame: the best :attr:`FIELD_RESCORE` particles by rho weighed by
@@ -476,8 +482,7 @@ class AAMParticleFilter(Tracker):
         of the shadow they cover rather than by how well they fit."""
         few = np.argsort(meas.rho)[:self.FIELD_RESCORE]
         few = few[np.isfinite(meas.logw[few])]
-        res = self.fitter.residuals(frame, meas.P[few], meas.C[few])
-        E = self.check.field(res.r, meas.C[few])
+        E = self._field_errors(frame, meas, few)
         logw = np.full(len(meas.rho), -np.inf)
         logw[few] = -np.log1p(E / (2.0 * self.opt.sigma_s**2)) / self.opt.sigma**2
         return pf.normalise(logw)

@@ -15,6 +15,7 @@ from types import MappingProxyType
 import numpy as np
 
 from ...errors import BackendUnavailable
+from ...illumination import FIELD_SUMS
 from ...texture import residuals as texture_residuals
 from .. import tuning
 from ..base import (Backend, EdgeResult, ModelTables, PreparedModel, PreparedWarp, ResidualResult, SampleResult,
@@ -185,16 +186,21 @@ class OpenCLBackend(Backend):
         name = "aam_score_runs" if runs is not None else "aam_score_group"
         score, robust = self.kernel("aam_score.cl", opts, name), self.kernel("aam_score.cl", opts, name + "_robust")
         sizes = {"n_points": np.int32(tables.n_points), "n_pixels": np.int32(tables.n_pixels)}
+        has_field = tables.field_coords is not None
+        field = self.kernel("aam_score.cl", opts, name + "_field") if has_field else None
         if runs is None:
+            table = {**sizes, "pix_vert": warp.data.tables["pix_vert"], "pix_w": warp.data.tables["pix_w"],
+                     "mean_tex": self._const(tables.mean_texture, np.float32),
+                     "basis": self._const(tables.texture_basis.T, np.float32)}  # [k][m]
+            if has_field:
+                table["pix_uv"] = self._const(np.asarray(tables.field_coords).T, np.float32)  # [2][m]
             return ModelBuffers(tables, warp, variant, tuple(opts), None, score, robust, None, None, None,
-                                MappingProxyType({**sizes, "pix_vert": warp.data.tables["pix_vert"],
-                                                  "pix_w": warp.data.tables["pix_w"],
-                                                  "mean_tex": self._const(tables.mean_texture, np.float32),
-                                                  "basis": self._const(tables.texture_basis.T, np.float32)}),  # [k][m]
-                                MappingProxyType({}))
+                                MappingProxyType(table), MappingProxyType({}), field)
         run_dst = warp.data.tables.get("run_dst")  # the warp's: the same grouping of the same pixels
         table = {**sizes, **self._run_tables(runs), "run_model": self._const(runs.run_model(), np.float32),
                  "est_runs": np.int32(estimate_runs(runs))}
+        if has_field:
+            table["run_uv"] = self._const(runs.run_uv, np.float32)
         residual = search_kernel = jacobian = None
         search = {}
         if run_dst is not None:  # the runs kernels of residuals and searches need the warp's runs too
@@ -209,7 +215,7 @@ class OpenCLBackend(Backend):
                           "run_update": self._const(runs.run_columns(s.update_matrix), np.float32),
                           "limit": self._const(s.appearance_limit, np.float32)}
         return ModelBuffers(tables, warp, variant, tuple(opts), runs, score, robust, residual, search_kernel, jacobian,
-                            MappingProxyType(table), MappingProxyType(search))
+                            MappingProxyType(table), MappingProxyType(search), field)
 
     def decide_variant(self, tables: ModelTables) -> KernelVariant:
         """The score kernel variant of a model of ``tables``' size, decided once per size on this
@@ -520,6 +526,25 @@ class OpenCLBackend(Backend):
                         inv_two_s2=np.float32(1.0 / (2.0 * sigma_s**2)),
                         inv_sp2=np.float32(0.0 if robust_scale is None else 1.0 / robust_scale**2), **outs)
         return ScoreResult(*self._finish("score" if record else None, ev, pairs, q))
+
+    def _field_score(self, model: PreparedModel, frame: UploadedImage, shapes, c, sigma_s) -> ScoreResult:
+        """``aam_score_*_field``: the score and each particle's field sums, the field fitted
+        from them on the host (:meth:`aamtrack.illumination.FieldMoments.error`)."""
+        d = model.data
+        n = len(shapes)
+        q = self.queue_for(n * d.model_tables.n_pixels, SMALL_SCORE_SAMPLES)
+        sbuf = self._to_device("shapes", shapes, np.float32, q)
+        cbuf = self._to_device("c", c, np.float32, q)
+        pairs, outs = self._outputs(q, ("E_out", n, np.float32), ("rho_out", n, np.float32), ("n_outside", n, np.int32),
+                                    ("field_out", (n, FIELD_SUMS), np.float32))
+        if d.runs is not None:
+            gs, ls = (-(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE,), (RUNS_LOCAL_SIZE,)
+        else:
+            gs, ls = (self.local_size, n), (self.local_size, 1)
+        ev = d.field_kernel.launch(q, gs, ls, d.tables, **self._image(frame), shapes=sbuf, c=cbuf, n=np.int32(n),
+                                   inv_two_s2=np.float32(1.0 / (2.0 * sigma_s**2)), **outs)
+        E, rho, n_outside, sums = self._finish("field_score", ev, pairs, q)
+        return ScoreResult(E, rho, n_outside, d.model_tables.field_moments.error(sums, c))
 
     def _edge_search(self, edges: UploadedImage, points, normals, length, accept=None) -> EdgeResult:
         knl = self.kernel("aam_edges.cl", build_options(None, None, local_size=EDGE_LOCAL_SIZE), "aam_edge_search")

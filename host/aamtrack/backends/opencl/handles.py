@@ -46,6 +46,9 @@ class ModelBuffers:
         ``pix_vert``, ``pix_w``, ``mean_tex``, ``basis``.
     search : by kernel argument name, the search tables (``mean_shape``, ``shape_basis``,
         ``run_update``, ``limit``), empty where there are none.
+    field_kernel : the score with the illumination field's sums (``aam_score_runs_field`` or
+        ``aam_score_group_field``; ``None`` where the tables have no ``field_coords``), which
+        reads ``run_uv`` or ``pix_uv`` of ``tables`` too.
     cache : buffers made at their first use: a fitter's damping factors as constant buffers,
         the host's float32 copy of the model texture (the group variant's residuals).
     """
@@ -62,6 +65,7 @@ class ModelBuffers:
     jacobian_kernel: DeviceKernel | None
     tables: MappingProxyType
     search: MappingProxyType
+    field_kernel: DeviceKernel | None = None
     cache: dict = field(default_factory=dict, compare=False, repr=False)
 
     def __repr__(self):

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ...errors import BackendUnavailable
+from ...illumination import FIELD_SUMS
 from ...texture import FLAT_TEXTURE_STD
 from ..base import ModelTables, WarpTables
 from .runs import RUNS_VECTOR
@@ -37,10 +38,11 @@ def shared_defines() -> list[str]:
     """The constants the kernels share with the host, each defined once in Python and passed to
     every build by ``-D`` (the kernels' ``#ifndef`` defaults only serve a build by hand): the
     runs kernels' vector width (:data:`~.runs.RUNS_VECTOR`, ``AAM_VEC``), the flat-texture
-    limit (:data:`aamtrack.texture.FLAT_TEXTURE_STD`, ``AAM_FLAT_STD``) and the search record's
-    fields (:data:`SEARCH_RECORD_FIELDS`, ``AAM_RECORD_FIELDS``)."""
+    limit (:data:`aamtrack.texture.FLAT_TEXTURE_STD`, ``AAM_FLAT_STD``), the search record's
+    fields (:data:`SEARCH_RECORD_FIELDS`, ``AAM_RECORD_FIELDS``) and the field score's
+    (:data:`aamtrack.illumination.FIELD_SUMS`, ``AAM_FIELD_SUMS``)."""
     return [f"-DAAM_VEC={RUNS_VECTOR}", f"-DAAM_FLAT_STD={float(FLAT_TEXTURE_STD)!r}f",
-            f"-DAAM_RECORD_FIELDS={SEARCH_RECORD_FIELDS}"]
+            f"-DAAM_RECORD_FIELDS={SEARCH_RECORD_FIELDS}", f"-DAAM_FIELD_SUMS={FIELD_SUMS}"]
 
 
 #: OpenCL C scalar types of kernel arguments and the NumPy types pyopencl packs them as.

@@ -23,7 +23,9 @@ class TriangleRuns:
     run_mean ``(M,)`` and run_basis ``(k, M)``: the model texture per run pixel (0 in padding;
     ``None`` for the runs of a warp alone); order ``(m,)``: the texture pixel of each run pixel
     that is not padding, in run order; run_dst ``(M,) int32``: the texture pixel of each run
-    pixel (-1 in the padding), where the sample kernel stores it.
+    pixel (-1 in the padding), where the sample kernel stores it; run_uv ``(2, M) float32``: the
+    illumination field's coordinates (u, v) of each run pixel (0 in padding; ``None`` where the
+    tables have no ``field_coords``).
     """
 
     tri_vert: np.ndarray
@@ -33,6 +35,7 @@ class TriangleRuns:
     run_basis: np.ndarray | None
     order: np.ndarray
     run_dst: np.ndarray
+    run_uv: np.ndarray | None = None
 
     @property
     def n_run_pixels(self) -> int:
@@ -74,14 +77,17 @@ def triangle_runs(tables: ModelTables | WarpTables, vec: int = RUNS_VECTOR) -> T
     run_dst[dest] = order
     run_ab = np.zeros((2, M), np.float32)
     run_ab[:, dest] = np.asarray(tables.pixel_weights, dtype=np.float64)[order, 1:].T
-    run_mean = run_basis = None
+    run_mean = run_basis = run_uv = None
     if isinstance(tables, ModelTables):
         run_mean = np.zeros(M, np.float32)
         run_mean[dest] = tables.mean_texture[order]
         run_basis = np.zeros((tables.n_modes, M), np.float32)
         run_basis[:, dest] = np.asarray(tables.texture_basis)[order].T
+        if tables.field_coords is not None:
+            run_uv = np.zeros((2, M), np.float32)
+            run_uv[:, dest] = np.asarray(tables.field_coords, dtype=np.float64)[order].T
     return TriangleRuns(tris.astype(np.int32), np.stack([starts, counts], axis=1).astype(np.int32), run_ab, run_mean,
-                        run_basis, order, run_dst)
+                        run_basis, order, run_dst, run_uv)
 
 
 #: The most runs whose middle vector estimates a particle's mean and sd in ``aam_score_runs``
