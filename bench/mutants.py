@@ -139,6 +139,14 @@ MUTANTS = (
            "host/aamtrack/trackers/aam_pf.py",
            "lit = field < self.opt.light_field", "lit = False",
            ("tests/test_light.py",)),
+    Mutant("field-kernel-sums-the-wrong-product", "the runs field score sums q B where it should sum q g_model B",
+           "kernels/aam_score.cl",
+           "r->fqm[i] = qg * b[i] + r->fqm[i];", "r->fqm[i] = q * b[i] + r->fqm[i];",
+           ("tests/test_kernels.py::test_field_score_on_lit_good_fits_and_flat_frames",)),
+    Mutant("particles-weighed-by-the-lit-error", "aam-pf judges a lit frame by eq. 4's error, not the field's",
+           "host/aamtrack/trackers/aam_pf.py",
+           "sigma_s, field=True).field_E)", "sigma_s, field=True).E)",
+           ("tests/test_light.py",)),
 )
 
 

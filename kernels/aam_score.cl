@@ -321,6 +321,45 @@ __kernel void aam_score_runs_robust(__global const float *frame, const int w, co
  * and run_uv [2][run_vectors * AAM_VEC] float: (u, v) of each run pixel (0 in the padding), read
  * as float8 (32-byte aligned). Each run sums its vectors, then its lanes into the totals.
  */
+/* The sums of one run for the field score: aam_score_runs' five and, per monomial B_i of the
+ * field coordinates, sum q B_i and sum q g_model B_i (AAM_VEC lanes each). */
+typedef struct {
+    aam_sums s;
+    aam_floatv fq[6], fqm[6];
+} aam_field_run;
+
+/* One vector of a run into the field score's sums, as aam_run_vector. */
+__attribute__((always_inline))
+inline void aam_run_vector_field(__global const float *frame, const int w, const int h,
+                                 __global const aam_floatv *run_a, __global const aam_floatv *run_b,
+                                 __global const aam_floatv *run_model, __global const aam_floatv *ru,
+                                 __global const aam_floatv *rv, const float *cc, const int jv, const float ox,
+                                 const float oy, const float ux, const float uy, const float vx, const float vy,
+                                 const float mean_est, const float sd_est, const bool interior, const bool masked,
+                                 const int valid, aam_field_run *r)
+{
+    const aam_floatv hv = aam_run_samples(frame, w, h, run_a, run_b, jv, ox, oy, ux, uy, vx, vy, mean_est,
+                                          interior, masked, valid, &r->s.minus_outside);
+    __global const aam_floatv *mb = run_model + jv * (N_MODES + 1);
+    aam_floatv gm = mb[0];
+#pragma unroll
+    for (int k = 0; k < N_MODES; ++k)
+        gm = cc[k] * mb[k + 1] + gm;
+    const aam_floatv q = sd_est * gm - hv;  /* 0 in the padding, where hv and gm are */
+    r->s.q += q;
+    r->s.qq = q * q + r->s.qq;
+    r->s.m += gm;
+    r->s.mm = gm * gm + r->s.mm;
+    r->s.qm = q * gm + r->s.qm;
+    const aam_floatv u = ru[jv], v = rv[jv], qg = q * gm;
+    const aam_floatv b[6] = {(aam_floatv)1.0f, u, v, u * u, u * v, v * v};
+#pragma unroll
+    for (int i = 0; i < 6; ++i) {
+        r->fq[i] = q * b[i] + r->fq[i];
+        r->fqm[i] = qg * b[i] + r->fqm[i];
+    }
+}
+
 __kernel void aam_score_runs_field(__global const float *frame, const int w, const int h,
                                    __global const float *shapes, __global const float *c, const int n,
                                    const int n_points, const int n_pixels, const int n_tris, const int run_vectors,
@@ -354,45 +393,37 @@ __kernel void aam_score_runs_field(__global const float *frame, const int w, con
     for (int t = 0; t < n_tris; ++t) {
         const bool interior = aam_run_triangle(shape, tri_vert, t, wm, hm, inside, &ox, &oy, &ux, &uy, &vx, &vy);
         const int first = tri_run[2 * t] / AAM_VEC, count = tri_run[2 * t + 1];
-        aam_floatv q1 = 0.0f, qq = 0.0f, m1 = 0.0f, mm = 0.0f, qm = 0.0f;
-        aam_floatv fq[6], fqm[6];
+        const int full_end = first + count / AAM_VEC, rest = count % AAM_VEC;
+        aam_field_run r;
+        r.s.q = r.s.qq = r.s.m = r.s.mm = r.s.qm = 0.0f;
+        r.s.minus_outside = 0;
 #pragma unroll
         for (int i = 0; i < 6; ++i)
-            fq[i] = fqm[i] = 0.0f;
-        aam_intv minus_outside = 0;
-        for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC) {
-            const aam_floatv hv = aam_run_samples(frame, w, h, ra, rb, jv, ox, oy, ux, uy, vx, vy, mean_est, interior,
-                                                  true, left, &minus_outside);
-            __global const aam_floatv *mb = rmod + jv * (N_MODES + 1);
-            aam_floatv gm = mb[0];
-#pragma unroll
-            for (int k = 0; k < N_MODES; ++k)
-                gm = cc[k] * mb[k + 1] + gm;
-            const aam_floatv q = sd_est * gm - hv;  /* 0 in the padding, where hv and gm are */
-            q1 += q;
-            qq = q * q + qq;
-            m1 += gm;
-            mm = gm * gm + mm;
-            qm = q * gm + qm;
-            const aam_floatv u = ru[jv], v = rv[jv];
-            const aam_floatv b[6] = {(aam_floatv)1.0f, u, v, u * u, u * v, v * v};
-#pragma unroll
-            for (int i = 0; i < 6; ++i) {
-                fq[i] = q * b[i] + fq[i];
-                fqm[i] = (q * gm) * b[i] + fqm[i];
-            }
+            r.fq[i] = r.fqm[i] = 0.0f;
+        if (interior) {  /* as aam_score_runs: full vectors unmasked, the rest masked */
+            for (int jv = first; jv < full_end; ++jv)
+                aam_run_vector_field(frame, w, h, ra, rb, rmod, ru, rv, cc, jv, ox, oy, ux, uy, vx, vy, mean_est, sd_est,
+                                     true, false, AAM_VEC, &r);
+            if (rest)
+                aam_run_vector_field(frame, w, h, ra, rb, rmod, ru, rv, cc, full_end, ox, oy, ux, uy, vx, vy, mean_est,
+                                     sd_est, true, true, rest, &r);
+        } else {
+            for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC)
+                aam_run_vector_field(frame, w, h, ra, rb, rmod, ru, rv, cc, jv, ox, oy, ux, uy, vx, vy, mean_est, sd_est,
+                                     false, true, left, &r);
         }
-        tot[0] += aam_hsum(q1);
-        tot[1] += aam_hsum(qq);
-        tot[2] += aam_hsum(m1);
-        tot[3] += aam_hsum(mm);
-        tot[4] += aam_hsum(qm);
+        /* the run's lanes into the totals (two-level summation, as aam_score_runs) */
+        tot[0] += aam_hsum(r.s.q);
+        tot[1] += aam_hsum(r.s.qq);
+        tot[2] += aam_hsum(r.s.m);
+        tot[3] += aam_hsum(r.s.mm);
+        tot[4] += aam_hsum(r.s.qm);
 #pragma unroll
         for (int i = 0; i < 6; ++i) {
-            tot[6 + i] += aam_hsum(fq[i]);
-            tot[12 + i] += aam_hsum(fqm[i]);
+            tot[6 + i] += aam_hsum(r.fq[i]);
+            tot[12 + i] += aam_hsum(r.fqm[i]);
         }
-        outside -= aam_hsumi(minus_outside);
+        outside -= aam_hsumi(r.s.minus_outside);
     }
     tot[5] = sd_est;
     const float E = aam_finish_E_est(tot[0], tot[1], tot[2], tot[3], tot[4], sd_est, n_pixels);

@@ -134,7 +134,7 @@ class FieldMoments:
         self.T0 = outer.sum(axis=0)
         self.T1 = M @ outer
         # sum_j M_a M_b B_i B_l: one product of M's rows weighed by each of the 36 columns
-        self.T2 = np.einsum("aj,bj,jp->abp", M, M, outer, optimize=True).reshape(len(M) ** 2, -1)
+        self.T2 = np.stack([(M * outer[:, p]) @ M.T for p in range(outer.shape[1])], axis=-1).reshape(len(M) ** 2, -1)
         self.basis_mean = B.mean(axis=0)
 
     def error(self, sums: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -158,7 +158,7 @@ class FieldMoments:
         rr = np.where(flat, s_mm, np.maximum(rr, 0.0))
         ct = np.hstack([np.ones((n, 1)), c])  # c~ = (1, c)
         lin = ct @ self.T1  # (N, 36): sum t B_i B_l
-        quad = np.einsum("na,nb,abp->np", ct, ct, self.T2.reshape(len(ct[0]), len(ct[0]), -1), optimize=True)
+        quad = (ct[:, :, None] * ct[:, None, :]).reshape(n, -1) @ self.T2  # (N, 36): sum t^2 B_i B_l
         M1, M2 = lin[:, ::k], quad[:, ::k]  # sum t B_i, sum t^2 B_i (B_0 = 1)
         # r = g_norm - t = ((se - sd) t - q - delta) / sd; a flat texture's g_norm is 0, r = -t
         b1 = np.where(flat[:, None], -M1, ((se - sd_)[:, None] * M1 - Q1 - delta[:, None] * self.T0[::k]) / sd_[:, None])
