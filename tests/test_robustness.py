@@ -310,6 +310,27 @@ def test_a_tracker_refuses_a_step_before_start_and_a_frame_of_another_size(name,
         tr.step(up[2])
 
 
+@pytest.mark.parametrize("name", ["ac", "ac-aam", "aam-pf"])
+def test_a_tracker_used_twice_gives_the_same_track(name, model, sequence):
+    """One tracker object, the same frames twice: the second track is the first (each start
+    begins from the tracker's seed), not the first's random stream carried on."""
+    from aamtrack.trackers import make_tracker
+
+    tr = make_tracker(name, model, get_backend("auto"), n_particles=60, seed=3)
+    frames = sequence.frames[:8]
+    first = [r.shape for r in tr.track(frames, sequence.landmarks[0])]
+    again = [r.shape for r in tr.track(frames, sequence.landmarks[0])]
+    np.testing.assert_array_equal(np.array(first), np.array(again))
+
+
+@pytest.mark.parametrize("bad", ["x", [[1, 2], [3]], {"a": 1}, [["1", "b"]] * 14])
+def test_an_initial_shape_that_is_not_numbers_is_an_input_error(bad, model, sequence):
+    from aamtrack.trackers import make_tracker
+
+    with pytest.raises(InputError, match="initial shape"):
+        make_tracker("aam", model, get_backend("numpy")).start(sequence.frames[0], bad)
+
+
 def test_paths_in_another_encoding(model_file, sequence_files, tmp_path):
     """File names that are not UTF-8 (a Linux name in Latin-1) read and write through every
     OpenCV call (whose bindings crash the process on such a name) and the rest: video, frames

@@ -13,7 +13,10 @@ def as_points(points, name: str = "points", n_points: int | None = None) -> np.n
     Raises :class:`InputError` naming ``name`` when the shape is wrong, the count differs from
     ``n_points`` or a value is NaN/inf.
     """
-    arr = np.asarray(points, dtype=np.float64)
+    try:
+        arr = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as e:  # strings, ragged lists, objects
+        raise InputError(f"{name} must be numbers, (n, 2) x, y pixel coordinates ({e})") from None
     if arr.ndim != 2 or arr.shape[1] != 2:
         raise InputError(f"{name} must have shape (n, 2), got {arr.shape}")
     if n_points is not None and arr.shape[0] != n_points:

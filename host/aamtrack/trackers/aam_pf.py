@@ -636,6 +636,7 @@ class AAMParticleFilter(Tracker):
     # -- the tracker ------------------------------------------------------------------------------
     def _start(self, frame, init_shape) -> FrameResult:
         self.index = 0
+        self.rng = np.random.default_rng(self.opt.seed)  # each track from the seed: the same video, the same track
         fh = self.backend.as_frame(frame)
         self._restart(self.fitter.fit_from_shape(fh, init_shape))
         return self._finish(fh, self._measure(fh, self.P, self.C, cloud=True))

@@ -181,6 +181,7 @@ class ACTracker(Tracker):
     # -- the tracker interface -------------------------------------------------------------------------
     def _start(self, frame, init_shape) -> FrameResult:
         self.index = 0
+        self.rng = np.random.default_rng(self.opt.seed)  # each track from the seed: the same video, the same track
         self.reset(np.asarray(init_shape, dtype=np.float64))
         return self._result(*self.advance(frame))
 
