@@ -147,6 +147,10 @@ MUTANTS = (
            "host/aamtrack/trackers/aam_pf.py",
            "sigma_s, field=True).field_E)", "sigma_s, field=True).E)",
            ("tests/test_light.py",)),
+    Mutant("second-track-carries-the-first-s-randomness", "aam-pf's second track goes on with the first's random stream",
+           "host/aamtrack/trackers/aam_pf.py",
+           "        self.rng = np.random.default_rng(self.opt.seed)  # each track from the seed", "        pass  # ",
+           ("tests/test_robustness.py::test_a_tracker_used_twice_gives_the_same_track",)),
 )
 
 

@@ -142,7 +142,11 @@ def test_aam_pf_takes_a_lit_frame_for_light_and_a_covered_one_for_occlusion(mode
     explains their error and the frame is not occluded; on a covered frame it does not, and the
     frame is occluded; with ``light_field`` off both are (the paper's criterion alone)."""
     h, w = sequence.frames.shape[1:3]
-    shade = cp.shadow_mask((w, h), 0.45, 0.6)
+    # a gain from x0.3 to x1.3 across the object: eq. 4's error of the best particles is 0.85
+    # of E_ref (a shadow edge that misses most of the object raises it to 0.2 only), the
+    # error the field leaves 0.11
+    x0, x1 = sequence.landmarks[5][:, 0].min(), sequence.landmarks[5][:, 0].max()
+    shade = np.clip(0.3 + (np.arange(w) - x0) / (x1 - x0), 0.3, 1.3)[None, :].astype(np.float32)
     covered = int(np.argmax(sequence.occluded_fraction))
     assert sequence.occluded_fraction[covered] > 0.5
 
@@ -151,11 +155,13 @@ def test_aam_pf_takes_a_lit_frame_for_light_and_a_covered_one_for_occlusion(mode
                           light_field=light_field)
         pf.start(sequence.frames[t - 1].astype(np.float32), sequence.landmarks[t - 1])
         frame = sequence.frames[t].astype(np.float32)
-        return pf.step(frame * shade if shaded else frame)
+        return pf.step(np.clip(frame * shade, 0, 255) if shaded else frame), pf
 
-    lit = step(5, 0.3, True)
+    lit, pf = step(5, 0.3, True)
     assert not lit.occluded and lit.info["particle_field"] < 0.3 and lit.info["n_bad"] == 0
+    # eq. 4's error alone would not have passed: it is the field that explains the light
+    assert np.exp(lit.info["min_rho"]) - 1 > 0.5 * pf.model.reference_error / (2 * pf.opt.sigma_s**2)
     assert sh.normalised_error(lit.shape, sequence.landmarks[5]) < 0.05
-    assert step(5, 0.0, True).occluded
-    hidden = step(covered, 0.3, False)
+    assert step(5, 0.0, True)[0].occluded
+    hidden = step(covered, 0.3, False)[0]
     assert hidden.occluded and not hidden.info["particle_field"] < 0.3 and hidden.info["n_bad"] == 200
