@@ -349,6 +349,17 @@ def _stop_event(name: str | None):
     return Event(name)
 
 
+def _is_set(flag) -> bool:
+    """Whether the batch's stop flag is set (``False`` without one, or where the scheduler can no
+    longer say)."""
+    if flag is None:
+        return False
+    try:
+        return bool(flag.is_set())
+    except Exception:  # noqa: BLE001 - the cluster is closing
+        return False
+
+
 def _progress_reporter(name: str, stop=None):
     """A ``progress(done, total)`` callback that sends the frame count as a Dask event and looks
     at the batch's stop flag, each at most every :data:`PROGRESS_EVERY` seconds (nothing outside
@@ -406,6 +417,7 @@ def run_job(job: Job, outdir, settings: BatchSettings, stop: str | None = None) 
     row = summary_row(job, "failed", worker=_worker_name())
     if _in_worker():
         block_interrupts()  # this task thread's, and its reader's and OpenCL's threads'
+    flag = None
     try:
         flag = _stop_event(stop)
         if flag is not None and flag.is_set():
@@ -423,14 +435,26 @@ def run_job(job: Job, outdir, settings: BatchSettings, stop: str | None = None) 
         why = str(e) if isinstance(e, Cancelled) else "stopped"
         row.update(status="cancelled", error=f"{why} (Ctrl-C)" + (f"; the rows so far are in {kept}" if kept.exists() else ""))
         return row
-    except AamtrackError as e:
-        row.update(error=str(e), bad_input=isinstance(e, InputError))
-        return row
     except Exception as e:  # noqa: BLE001 - reported in the summary, the other videos go on
-        row.update(error=f"internal error: {type(e).__name__}: {e}")
+        if _is_set(flag):  # it ended while the batch was being stopped: Ctrl-C's doing until a rerun says otherwise
+            kept = job.output(outdir).with_name(f"{job.name}.incomplete.csv")
+            row.update(status="cancelled", error=f"stopped (Ctrl-C) with: {e}" +
+                       (f"; the rows so far are in {kept}" if kept.exists() else ""))
+        elif isinstance(e, AamtrackError):
+            row.update(error=str(e), bad_input=isinstance(e, InputError))
+        else:
+            row.update(error=f"internal error: {type(e).__name__}: {e}")
         return row
     partial = job.output(outdir).with_name(f"{job.name}.incomplete.csv")
     output, error = Path(run.output), ""
+    if run.stopped_early and _is_set(flag):
+        # reading ended early while the batch was being stopped: the rows kept apart, the video
+        # cancelled (a rerun tracks it again, and says whether the file itself is cut short)
+        os.replace(output, partial)
+        row.update(status="cancelled", frames=run.frames, output=str(partial.absolute()),
+                   error=f"reading stopped after {run.frames} frames while the batch was stopped (Ctrl-C); "
+                         f"the rows so far are in {partial}")
+        return row
     if run.stopped_early:
         # a part of the video is not a result: kept apart, so that a rerun tracks it again (and
         # fails again) until it is tracked whole
