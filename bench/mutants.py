@@ -151,6 +151,10 @@ MUTANTS = (
            "host/aamtrack/trackers/aam_pf.py",
            "        self.rng = np.random.default_rng(self.opt.seed)  # each track from the seed", "        pass  # ",
            ("tests/test_robustness.py::test_a_tracker_used_twice_gives_the_same_track",)),
+    Mutant("contour-track-carries-the-last-s-randomness", "a contour tracker's new track goes on with the last one's random stream",
+           "host/aamtrack/trackers/ac.py",
+           "        if not keep_template:\n            self.rng = np.random.default_rng(self.opt.seed)", "",
+           ("tests/test_robustness.py::test_a_tracker_used_twice_gives_the_same_track",)),
 )
 
 

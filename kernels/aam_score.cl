@@ -31,12 +31,13 @@
 
 
 /* Accumulate one scalar pixel j into the five sums of the group kernel (residual
- * q = sd_est g_model - (g - mean_est), as aam_run_vector). */
-inline void aam_accumulate_pixel(__global const float *frame, const int w, const int h,
-                                 __global const float *shape, __global const int *pix_vert,
-                                 __global const float *pix_w, __global const float *mean_tex,
-                                 __global const float *basis, const float *cc, const int j, const int m,
-                                 const float mean_est, const float sd_est, float *acc, int *outside)
+ * q = sd_est g_model - (g - mean_est), as aam_run_vector); returns q, its model texture in *gm_out. */
+inline float aam_accumulate_pixel(__global const float *frame, const int w, const int h,
+                                  __global const float *shape, __global const int *pix_vert,
+                                  __global const float *pix_w, __global const float *mean_tex,
+                                  __global const float *basis, const float *cc, const int j, const int m,
+                                  const float mean_est, const float sd_est, float *acc, int *outside,
+                                  float *gm_out)
 {
     const float2 pos = aam_warp(shape, pix_vert, pix_w, j, m);
     const float hv = aam_bilinear(frame, w, h, pos.x, pos.y, outside) - mean_est;
@@ -49,6 +50,8 @@ inline void aam_accumulate_pixel(__global const float *frame, const int w, const
     acc[2] += gm;
     acc[3] = gm * gm + acc[3];
     acc[4] = q * gm + acc[4];
+    *gm_out = gm;
+    return q;
 }
 
 #if AAM_RUNS
@@ -57,14 +60,15 @@ inline void aam_accumulate_pixel(__global const float *frame, const int w, const
 
 
 /* One vector of a run into the sums: its samples, its model texture g_bar + basis c (0 in the
- * padding) and the residual q = sd_est g_model - (g - mean_est). */
+ * padding) and the residual q = sd_est g_model - (g - mean_est); returns q, the model texture in
+ * *gm_out. */
 __attribute__((always_inline))
-inline void aam_run_vector(__global const float *frame, const int w, const int h,
-                           __global const aam_floatv *run_a, __global const aam_floatv *run_b,
-                           __global const aam_floatv *run_model, const float *cc, const int jv, const float ox, const float oy,
-                           const float ux, const float uy, const float vx, const float vy,
-                           const float mean_est, const float sd_est, const bool interior,
-                           const bool masked, const int valid, aam_sums *s)
+inline aam_floatv aam_run_vector(__global const float *frame, const int w, const int h,
+                                 __global const aam_floatv *run_a, __global const aam_floatv *run_b,
+                                 __global const aam_floatv *run_model, const float *cc, const int jv, const float ox,
+                                 const float oy, const float ux, const float uy, const float vx, const float vy,
+                                 const float mean_est, const float sd_est, const bool interior,
+                                 const bool masked, const int valid, aam_sums *s, aam_floatv *gm_out)
 {
     const aam_floatv hv = aam_run_samples(frame, w, h, run_a, run_b, jv, ox, oy, ux, uy, vx, vy, mean_est,
                                           interior, masked, valid, &s->minus_outside);
@@ -81,6 +85,8 @@ inline void aam_run_vector(__global const float *frame, const int w, const int h
     s->m += gm;
     s->mm = gm * gm + s->mm;
     s->qm = q * gm + s->qm;
+    *gm_out = gm;
+    return q;
 }
 
 /* One vector of a run for the robust error: its samples minus the exact mean, scaled by 1/sd,
@@ -249,17 +255,18 @@ inline void aam_score_runs_one(__global const float *frame, const int w, const i
         aam_sums r;
         r.q = r.qq = r.m = r.mm = r.qm = 0.0f;
         r.minus_outside = 0;
+        aam_floatv gm;  /* not needed here */
         if (interior) {
             for (int jv = first; jv < full_end; ++jv)
                 aam_run_vector(frame, w, h, ra, rb, rmod, cc, jv, ox, oy, ux, uy, vx, vy, mean_est, sd_est,
-                               true, false, AAM_VEC, &r);
+                               true, false, AAM_VEC, &r, &gm);
             if (rest)
                 aam_run_vector(frame, w, h, ra, rb, rmod, cc, full_end, ox, oy, ux, uy, vx, vy, mean_est,
-                               sd_est, true, true, rest, &r);
+                               sd_est, true, true, rest, &r, &gm);
         } else {
             for (int jv = first, left = count; left > 0; ++jv, left -= AAM_VEC)
                 aam_run_vector(frame, w, h, ra, rb, rmod, cc, jv, ox, oy, ux, uy, vx, vy, mean_est, sd_est,
-                               false, true, left, &r);
+                               false, true, left, &r, &gm);
         }
         s.q += r.q;
         s.qq += r.qq;
@@ -338,19 +345,9 @@ inline void aam_run_vector_field(__global const float *frame, const int w, const
                                  const float mean_est, const float sd_est, const bool interior, const bool masked,
                                  const int valid, aam_field_run *r)
 {
-    const aam_floatv hv = aam_run_samples(frame, w, h, run_a, run_b, jv, ox, oy, ux, uy, vx, vy, mean_est,
-                                          interior, masked, valid, &r->s.minus_outside);
-    __global const aam_floatv *mb = run_model + jv * (N_MODES + 1);
-    aam_floatv gm = mb[0];
-#pragma unroll
-    for (int k = 0; k < N_MODES; ++k)
-        gm = cc[k] * mb[k + 1] + gm;
-    const aam_floatv q = sd_est * gm - hv;  /* 0 in the padding, where hv and gm are */
-    r->s.q += q;
-    r->s.qq = q * q + r->s.qq;
-    r->s.m += gm;
-    r->s.mm = gm * gm + r->s.mm;
-    r->s.qm = q * gm + r->s.qm;
+    aam_floatv gm;
+    const aam_floatv q = aam_run_vector(frame, w, h, run_a, run_b, run_model, cc, jv, ox, oy, ux, uy, vx, vy, mean_est,
+                                        sd_est, interior, masked, valid, &r->s, &gm);  /* q, gm: 0 in the padding */
     const aam_floatv u = ru[jv], v = rv[jv], qg = q * gm;
     const aam_floatv b[6] = {(aam_floatv)1.0f, u, v, u * u, u * v, v * v};
 #pragma unroll
@@ -511,6 +508,26 @@ inline void aam_group_sum2(__local float (*sums)[LOCAL_SIZE], const int lid, con
     }
 }
 
+/* n_sums sums acc[0 .. n_sums-1] and a count, per work-item, summed over the work-group into
+ * sums[q][0] and counts[0] (a tree in local memory); every work-item of the group must call it. */
+__attribute__((always_inline))
+inline void aam_group_reduce(__local float (*sums)[LOCAL_SIZE], __local int *counts, const int lid, const float *acc,
+                             const int outside, const int n_sums)
+{
+    for (int q = 0; q < n_sums; ++q)
+        sums[q][lid] = acc[q];
+    counts[lid] = outside;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    for (int s = LOCAL_SIZE / 2; s > 0; s >>= 1) {
+        if (lid < s) {
+            for (int q = 0; q < n_sums; ++q)
+                sums[q][lid] += sums[q][lid + s];
+            counts[lid] += counts[lid + s];
+        }
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+}
+
 /* Pass 1 of the group score: the texture's mean and sd estimated from one pixel per work-item,
  * spread over the texture (the estimate only needs to be close, not exact); every work-item of
  * the group must call it, and sums may be reused when it returns. */
@@ -588,16 +605,7 @@ inline void aam_score_group_one(__global const float *frame, const int w, const 
                 acc += rr / (rr * inv_sp2 + 1.0f);
             }
         }
-        sums[0][lid] = acc;
-        counts[lid] = outside;
-        barrier(CLK_LOCAL_MEM_FENCE);
-        for (int s = LOCAL_SIZE / 2; s > 0; s >>= 1) {
-            if (lid < s) {
-                sums[0][lid] += sums[0][lid + s];
-                counts[lid] += counts[lid + s];
-            }
-            barrier(CLK_LOCAL_MEM_FENCE);
-        }
+        aam_group_reduce(sums, counts, lid, &acc, outside, 1);
         if (lid == 0 && pid < n) {
             E_out[pid] = sums[0][0];
             rho_out[pid] = log1p(sums[0][0] * inv_two_s2);
@@ -615,22 +623,12 @@ inline void aam_score_group_one(__global const float *frame, const int w, const 
         float cc[N_MODES];
         for (int k = 0; k < N_MODES; ++k)
             cc[k] = c[(size_t)pid * N_MODES + k];
+        float gm;  /* not needed here */
         for (int j = lid; j < n_pixels; j += LOCAL_SIZE)
             aam_accumulate_pixel(frame, w, h, shape, pix_vert, pix_w, mean_tex, basis, cc, j, n_pixels, mean_est, sd_est,
-                                 acc, &outside);
+                                 acc, &outside, &gm);
     }
-    for (int q = 0; q < 5; ++q)
-        sums[q][lid] = acc[q];
-    counts[lid] = outside;
-    barrier(CLK_LOCAL_MEM_FENCE);
-    for (int s = LOCAL_SIZE / 2; s > 0; s >>= 1) {
-        if (lid < s) {
-            for (int q = 0; q < 5; ++q)
-                sums[q][lid] += sums[q][lid + s];
-            counts[lid] += counts[lid + s];
-        }
-        barrier(CLK_LOCAL_MEM_FENCE);
-    }
+    aam_group_reduce(sums, counts, lid, acc, outside, 5);
     if (lid == 0 && pid < n) {
         const float E = aam_finish_E_est(sums[0][0], sums[1][0], sums[2][0], sums[3][0], sums[4][0], sd_est, n_pixels);
         E_out[pid] = E;
@@ -670,17 +668,9 @@ void aam_score_group_field(__global const float *frame, const int w, const int h
         for (int k = 0; k < N_MODES; ++k)
             cc[k] = c[(size_t)pid * N_MODES + k];
         for (int j = lid; j < n_pixels; j += LOCAL_SIZE) {
-            const float2 pos = aam_warp(shape, pix_vert, pix_w, j, n_pixels);
-            const float hv = aam_bilinear(frame, w, h, pos.x, pos.y, &outside) - mean_est;
-            float gm = mean_tex[j];
-            for (int k = 0; k < N_MODES; ++k)
-                gm = cc[k] * basis[k * n_pixels + j] + gm;
-            const float q = sd_est * gm - hv;
-            acc[0] += q;
-            acc[1] = q * q + acc[1];
-            acc[2] += gm;
-            acc[3] = gm * gm + acc[3];
-            acc[4] = q * gm + acc[4];
+            float gm;
+            const float q = aam_accumulate_pixel(frame, w, h, shape, pix_vert, pix_w, mean_tex, basis, cc, j, n_pixels,
+                                                 mean_est, sd_est, acc, &outside, &gm);  /* acc[0..4] */
             const float u = pix_uv[j], v = pix_uv[n_pixels + j];
             const float b[6] = {1.0f, u, v, u * u, u * v, v * v};
             for (int i = 0; i < 6; ++i) {
@@ -689,18 +679,7 @@ void aam_score_group_field(__global const float *frame, const int w, const int h
             }
         }
     }
-    for (int q = 0; q < AAM_FIELD_SUMS; ++q)
-        sums[q][lid] = acc[q];
-    counts[lid] = outside;
-    barrier(CLK_LOCAL_MEM_FENCE);
-    for (int s = LOCAL_SIZE / 2; s > 0; s >>= 1) {
-        if (lid < s) {
-            for (int q = 0; q < AAM_FIELD_SUMS; ++q)
-                sums[q][lid] += sums[q][lid + s];
-            counts[lid] += counts[lid + s];
-        }
-        barrier(CLK_LOCAL_MEM_FENCE);
-    }
+    aam_group_reduce(sums, counts, lid, acc, outside, AAM_FIELD_SUMS);
     if (lid == 0 && pid < n) {
         const float E = aam_finish_E_est(sums[0][0], sums[1][0], sums[2][0], sums[3][0], sums[4][0], sd_est, n_pixels);
         E_out[pid] = E;

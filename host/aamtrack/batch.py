@@ -316,24 +316,19 @@ def worker_backend(kind: str = "auto", device: str | None = None, variant: str |
     return _BACKENDS[key]
 
 
-def _in_worker() -> bool:
-    """Whether this runs in a Dask worker's task."""
+def _current_worker():
+    """The Dask worker whose task this is, or ``None`` outside one."""
     try:
         from distributed import get_worker
 
-        get_worker()
-        return True
+        return get_worker()
     except (ImportError, ValueError):
-        return False
+        return None
 
 
 def _worker_name() -> str:
-    try:
-        from distributed import get_worker
-
-        return get_worker().address
-    except (ImportError, ValueError):
-        return f"pid {os.getpid()}"
+    worker = _current_worker()
+    return worker.address if worker is not None else f"pid {os.getpid()}"
 
 
 class Cancelled(Exception):
@@ -364,11 +359,8 @@ def _progress_reporter(name: str, stop=None):
     """A ``progress(done, total)`` callback that sends the frame count as a Dask event and looks
     at the batch's stop flag, each at most every :data:`PROGRESS_EVERY` seconds (nothing outside
     a Dask worker); it raises :class:`Cancelled` once the flag is set."""
-    try:
-        from distributed import get_worker
-
-        worker = get_worker()
-    except (ImportError, ValueError):
+    worker = _current_worker()
+    if worker is None:
         return None
     last = [0.0]
 
@@ -415,7 +407,7 @@ def run_job(job: Job, outdir, settings: BatchSettings, stop: str | None = None) 
     from .runner import track_video
 
     row = summary_row(job, "failed", worker=_worker_name())
-    if _in_worker():
+    if _current_worker() is not None:
         block_interrupts()  # this task thread's, and its reader's and OpenCL's threads'
     flag = None
     try:

@@ -130,7 +130,7 @@ class FieldMoments:
         M = np.vstack([np.asarray(mean_texture, np.float64)[None], np.asarray(texture_basis, np.float64).T])  # (k+1, m)
         outer = basis_products(B)  # (m, 36)
         self.n_pixels = int(B.shape[0])
-        self.k = int(B.shape[1])
+        self.n_basis = int(B.shape[1])  # the monomials, 6
         self.T0 = outer.sum(axis=0)
         self.T1 = M @ outer
         # sum_j M_a M_b B_i B_l: one product of M's rows weighed by each of the 36 columns
@@ -143,9 +143,9 @@ class FieldMoments:
         Returns ``(N,)`` float64."""
         S = np.asarray(sums, dtype=np.float64)
         c = np.asarray(c, dtype=np.float64)
-        n, k, m = len(S), self.k, float(self.n_pixels)
+        n, nb, m = len(S), self.n_basis, float(self.n_pixels)
         s_q, s_qq, s_m, s_mm, s_qm, se = S[:, :6].T
-        Q1, Q2 = S[:, 6:6 + k], S[:, 6 + k:6 + 2 * k]
+        Q1, Q2 = S[:, 6:6 + nb], S[:, 6 + nb:6 + 2 * nb]
         # the texture's exact moments and eq. 4's error from the kernel's sums (aam_finish_E_est,
         # in float64): g_norm = (h - delta) / sd, h = g - mean_est, q = se t - h
         delta = (se * s_m - s_q) / m
@@ -159,19 +159,19 @@ class FieldMoments:
         ct = np.hstack([np.ones((n, 1)), c])  # c~ = (1, c)
         lin = ct @ self.T1  # (N, 36): sum t B_i B_l
         quad = (ct[:, :, None] * ct[:, None, :]).reshape(n, -1) @ self.T2  # (N, 36): sum t^2 B_i B_l
-        M1, M2 = lin[:, ::k], quad[:, ::k]  # sum t B_i, sum t^2 B_i (B_0 = 1)
+        M1, M2 = lin[:, ::nb], quad[:, ::nb]  # sum t B_i, sum t^2 B_i (B_0 = 1)
         # r = g_norm - t = ((se - sd) t - q - delta) / sd; a flat texture's g_norm is 0, r = -t
-        b1 = np.where(flat[:, None], -M1, ((se - sd_)[:, None] * M1 - Q1 - delta[:, None] * self.T0[::k]) / sd_[:, None])
+        b1 = np.where(flat[:, None], -M1, ((se - sd_)[:, None] * M1 - Q1 - delta[:, None] * self.T0[::nb]) / sd_[:, None])
         bt = np.where(flat[:, None], -M2, ((se - sd_)[:, None] * M2 - Q2 - delta[:, None] * M1) / sd_[:, None])
-        G = np.empty((n, 2 * k, 2 * k))
-        G[:, :k, :k] = quad.reshape(n, k, k)
-        G[:, :k, k:] = lin.reshape(n, k, k)
-        G[:, k:, :k] = G[:, :k, k:].transpose(0, 2, 1)
-        G[:, k:, k:] = self.T0.reshape(k, k)
+        G = np.empty((n, 2 * nb, 2 * nb))
+        G[:, :nb, :nb] = quad.reshape(n, nb, nb)
+        G[:, :nb, nb:] = lin.reshape(n, nb, nb)
+        G[:, nb:, :nb] = G[:, :nb, nb:].transpose(0, 2, 1)
+        G[:, nb:, nb:] = self.T0.reshape(nb, nb)
         b = np.hstack([bt, b1])
         x = _solve(G, b)
         left = np.maximum(rr - np.sum(x * b, axis=1), 0.0)
-        gain = 1.0 + x[:, :k] @ self.basis_mean
+        gain = 1.0 + x[:, :nb] @ self.basis_mean
         return np.where(gain >= MIN_GAIN, left, rr)
 
 

@@ -107,8 +107,12 @@ class ACTracker(Tracker):
 
     # -- set-up and re-initialisation ----------------------------------------------------------------
     def reset(self, shape: np.ndarray, keep_template: bool = False) -> None:
-        """Put every particle on the contour of a full shape ``(n, 2)`` (the AAM's result)."""
+        """Put every particle on the contour of a full shape ``(n, 2)`` (the AAM's result);
+        without ``keep_template`` a new track begins: a new template, and the random stream from
+        the seed again (the same video, the same track)."""
         Q = self.spline.control_points_through(self.model.contour_points(shape))
+        if not keep_template:
+            self.rng = np.random.default_rng(self.opt.seed)
         if not keep_template or not hasattr(self, "space"):
             self.space = ShapeSpace(Q, self.opt.shape_space)
             size = float(sh.shape_size(shape))
@@ -181,7 +185,6 @@ class ACTracker(Tracker):
     # -- the tracker interface -------------------------------------------------------------------------
     def _start(self, frame, init_shape) -> FrameResult:
         self.index = 0
-        self.rng = np.random.default_rng(self.opt.seed)  # each track from the seed: the same video, the same track
         self.reset(np.asarray(init_shape, dtype=np.float64))
         return self._result(*self.advance(frame))
 

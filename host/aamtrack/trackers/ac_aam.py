@@ -106,7 +106,6 @@ class ACAAMTracker(Tracker):
 
     def _start(self, frame, init_shape) -> FrameResult:
         self.index = 0
-        self.ac.rng = np.random.default_rng(self.ac.opt.seed)  # each track from the seed: the same video, the same track
         self.was_occluded = False
         fit = self.fitter.fit_from_shape(frame, init_shape)
         self.ac.reset(fit.shape)

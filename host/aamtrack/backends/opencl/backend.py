@@ -512,39 +512,36 @@ class OpenCLBackend(Backend):
 
     def _run_score(self, d: ModelBuffers, frame: UploadedImage, shapes, c, sigma_s, robust_scale,
                    record: bool = True) -> ScoreResult:
-        n = len(shapes)
-        q = self.queue_for(n * d.model_tables.n_pixels, SMALL_SCORE_SAMPLES)
-        sbuf = self._to_device("shapes", shapes, np.float32, q)
-        cbuf = self._to_device("c", c, np.float32, q)
-        pairs, outs = self._outputs(q, ("E_out", n, np.float32), ("rho_out", n, np.float32), ("n_outside", n, np.int32))
         knl = d.score_kernel if robust_scale is None else d.robust_kernel  # the robust error: a kernel of the same program
-        if d.runs is not None:
-            gs, ls = (-(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE,), (RUNS_LOCAL_SIZE,)
-        else:
-            gs, ls = (self.local_size, n), (self.local_size, 1)
-        ev = knl.launch(q, gs, ls, d.tables, **self._image(frame), shapes=sbuf, c=cbuf, n=np.int32(n),
-                        inv_two_s2=np.float32(1.0 / (2.0 * sigma_s**2)),
-                        inv_sp2=np.float32(0.0 if robust_scale is None else 1.0 / robust_scale**2), **outs)
-        return ScoreResult(*self._finish("score" if record else None, ev, pairs, q))
+        inv_sp2 = np.float32(0.0 if robust_scale is None else 1.0 / robust_scale**2)
+        return ScoreResult(*self._launch_score(d, knl, frame, shapes, c, sigma_s, "score" if record else None,
+                                               inv_sp2=inv_sp2))
 
     def _field_score(self, model: PreparedModel, frame: UploadedImage, shapes, c, sigma_s) -> ScoreResult:
         """``aam_score_*_field``: the score and each particle's field sums, the field fitted
         from them on the host (:meth:`aamtrack.illumination.FieldMoments.error`)."""
         d = model.data
+        E, rho, n_outside, sums = self._launch_score(d, d.field_kernel, frame, shapes, c, sigma_s, "field_score",
+                                                     extra=(("field_out", (len(shapes), FIELD_SUMS), np.float32),))
+        return ScoreResult(E, rho, n_outside, d.model_tables.field_moments.error(sums, c))
+
+    def _launch_score(self, d: ModelBuffers, knl, frame: UploadedImage, shapes, c, sigma_s, label, extra=(), **named):
+        """One launch of score kernel ``knl`` over ``shapes``: its outputs ``E``, ``rho``,
+        ``n_outside`` and the ``extra`` ones (``(argument name, shape, dtype)``), copied back;
+        ``label``: the profiling label (``None``: not recorded)."""
         n = len(shapes)
         q = self.queue_for(n * d.model_tables.n_pixels, SMALL_SCORE_SAMPLES)
         sbuf = self._to_device("shapes", shapes, np.float32, q)
         cbuf = self._to_device("c", c, np.float32, q)
         pairs, outs = self._outputs(q, ("E_out", n, np.float32), ("rho_out", n, np.float32), ("n_outside", n, np.int32),
-                                    ("field_out", (n, FIELD_SUMS), np.float32))
+                                    *extra)
         if d.runs is not None:
             gs, ls = (-(-n // RUNS_LOCAL_SIZE) * RUNS_LOCAL_SIZE,), (RUNS_LOCAL_SIZE,)
         else:
             gs, ls = (self.local_size, n), (self.local_size, 1)
-        ev = d.field_kernel.launch(q, gs, ls, d.tables, **self._image(frame), shapes=sbuf, c=cbuf, n=np.int32(n),
-                                   inv_two_s2=np.float32(1.0 / (2.0 * sigma_s**2)), **outs)
-        E, rho, n_outside, sums = self._finish("field_score", ev, pairs, q)
-        return ScoreResult(E, rho, n_outside, d.model_tables.field_moments.error(sums, c))
+        ev = knl.launch(q, gs, ls, d.tables, **self._image(frame), shapes=sbuf, c=cbuf, n=np.int32(n),
+                        inv_two_s2=np.float32(1.0 / (2.0 * sigma_s**2)), **named, **outs)
+        return self._finish(label, ev, pairs, q)
 
     def _edge_search(self, edges: UploadedImage, points, normals, length, accept=None) -> EdgeResult:
         knl = self.kernel("aam_edges.cl", build_options(None, None, local_size=EDGE_LOCAL_SIZE), "aam_edge_search")
